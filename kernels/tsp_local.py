@@ -296,10 +296,137 @@ def _three_opt_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype
 
 
 @wp.func
+def _flip_logged(tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                 lk_log: wp.array2d(dtype=wp.int32), slot: int, c: int, x: int, y: int, u: int, n: int):
+    """The 2-opt move of :func:`_two_opt_move` (remove (x, y), (u, v), add (x, u), (y, v)),
+    recording the reversed positions in ``lk_log[c, slot..slot+1]``: reversing them again
+    undoes it."""
+    i0 = int(0)
+    j0 = int(0)
+    if _succ(tour, pos, c, x, n) == y:
+        i0 = pos[c, y]
+        j0 = pos[c, u]
+    else:
+        i0 = pos[c, u]
+        j0 = pos[c, y]
+    lk_log[c, slot] = i0
+    lk_log[c, slot + 1] = j0
+    _reverse(tour, pos, c, i0, j0, n)
+
+
+@wp.func
+def _lk_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
+             tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+             queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
+             qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int, n: int,
+             k_neigh: int, breadth1: int, breadth2: int, max_depth: int):
+    """Lin–Kernighan move from ``t1`` (Johnson–McGeoch's variant): a chain of 2-opt flips, each
+    removing (t1, t2) and (t3, t4) and adding (t2, t3), (t4, t1), so every step is a tour; the
+    chain goes on from t2 := t4 while the partial gain G + c(t1, t2) − c(t2, t3) stays positive,
+    never removing an edge it added, up to ``max_depth`` flips. The first two levels try
+    ``breadth1`` and ``breadth2`` candidates t3 (cheapest first), deeper ones the best
+    look-ahead c(t3, t4) − c(t2, t3). The tour is kept at the chain's best prefix (flips after it
+    undone from the log); returns that gain (0, tour unchanged, when no prefix gains)."""
+    eps = wp.float64(1e-10)
+    zero = wp.float64(0.0)
+    stride = 5
+    for fwd0 in range(2):
+        stop1 = int(0)
+        for alt1 in range(breadth1):
+            if stop1 == 1:
+                break
+            for alt2 in range(breadth2):
+                t2 = _step(tour, pos, c, t1, n, fwd0)
+                fwd = int(fwd0)
+                gain = wp.float64(0.0)
+                best_gain = wp.float64(0.0)
+                best_depth = int(0)
+                depth = int(0)
+                stop2 = int(0)
+                while depth < max_depth:
+                    g_open = gain + costs[t1, t2]
+                    want = int(-1)
+                    if depth == 0:
+                        want = alt1
+                    elif depth == 1:
+                        want = alt2
+                    t3 = int(-1)
+                    t4 = int(-1)
+                    seen = int(0)
+                    best_score = wp.float64(-1.0e300)
+                    for k in range(k_neigh):
+                        cand = neigh[t2, k]
+                        if g_open - costs[t2, cand] <= eps:
+                            break
+                        if cand == t1:
+                            continue
+                        cand4 = _step(tour, pos, c, cand, n, 1 - fwd)
+                        if cand4 == t2:
+                            continue
+                        tabu = int(0)
+                        for d in range(depth):
+                            a = lk_log[c, stride * d + 2]
+                            b = lk_log[c, stride * d + 3]
+                            if (a == cand and b == cand4) or (a == cand4 and b == cand):
+                                tabu = 1
+                        if tabu == 1:
+                            continue
+                        if want >= 0:
+                            if seen == want:
+                                t3 = cand
+                                t4 = cand4
+                                break
+                            seen = seen + 1
+                        else:
+                            score = costs[cand, cand4] - costs[t2, cand]
+                            if score > best_score:
+                                best_score = score
+                                t3 = cand
+                                t4 = cand4
+                    if t3 < 0:
+                        if depth == 0:
+                            stop1 = 1
+                        if depth <= 1:
+                            stop2 = 1
+                        break
+                    delta = costs[t1, t2] + costs[t3, t4] - costs[t2, t3] - costs[t4, t1]
+                    lk_log[c, stride * depth + 2] = t2
+                    lk_log[c, stride * depth + 3] = t3
+                    lk_log[c, stride * depth + 4] = t4
+                    _flip_logged(tour, pos, lk_log, stride * depth, c, t1, t2, t4, n)
+                    gain = gain + delta
+                    depth = depth + 1
+                    if gain > best_gain + eps:
+                        best_gain = gain
+                        best_depth = depth
+                    t2 = t4
+                    if _succ(tour, pos, c, t1, n) == t2:
+                        fwd = 1
+                    else:
+                        fwd = 0
+                if max_depth < 2:
+                    stop2 = 1
+                while depth > best_depth:
+                    depth = depth - 1
+                    _reverse(tour, pos, c, lk_log[c, stride * depth], lk_log[c, stride * depth + 1], n)
+                if best_gain > eps:
+                    _push(queue, inq, qstate, c, t1, n)
+                    for d in range(best_depth):
+                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 2], n)
+                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 3], n)
+                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 4], n)
+                    return best_gain
+                if stop1 == 1 or stop2 == 1:
+                    break
+    return zero
+
+
+@wp.func
 def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
                   queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
-                  qstate: wp.array2d(dtype=wp.int32), c: int, n: int, k_neigh: int, k_deep: int):
+                  qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, n: int,
+                  k_neigh: int, k_deep: int, lk_breadth1: int, lk_breadth2: int, lk_depth: int):
     """Run moves until the queue of active cities is empty; returns the total gain."""
     total = wp.float64(0.0)
     while qstate[c, 1] > 0:
@@ -310,6 +437,9 @@ def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=w
         g = _improve_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh)
         if g == wp.float64(0.0) and k_deep > 0:
             g = _three_opt_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh, k_deep)
+        if g == wp.float64(0.0) and lk_depth > 0:
+            g = _lk_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, lk_breadth1,
+                         lk_breadth2, lk_depth)
         total = total + g
     return total
 
@@ -334,9 +464,13 @@ def ils_kernel(
     inq: wp.array2d(dtype=wp.int32),
     qstate: wp.array2d(dtype=wp.int32),
     buf: wp.array2d(dtype=wp.int32),
+    lk_log: wp.array2d(dtype=wp.int32),
     n: int,
     k_neigh: int,
     k_deep: int,
+    lk_breadth1: int,
+    lk_breadth2: int,
+    lk_depth: int,
     kicks: int,
     seg_max: int,
     seed: int,
@@ -355,7 +489,8 @@ def ils_kernel(
         qstate[c, 1] = 0
         for i in range(n):
             _push(queue, inq, qstate, c, tour[c, i], n)
-        _local_search(costs, neigh, tour, pos, queue, inq, qstate, c, n, k_neigh, k_deep)
+        _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_breadth1,
+                      lk_breadth2, lk_depth)
         best_cost[c] = _tour_length(costs, tour, c, n)
         for i in range(n):
             best[c, i] = tour[c, i]
@@ -452,7 +587,8 @@ def ils_kernel(
         _push(queue, inq, qstate, c, c1, n)
         _push(queue, inq, qstate, c, d1, n)
         _push(queue, inq, qstate, c, e, n)
-        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, c, n, k_neigh, k_deep)
+        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_breadth1,
+                      lk_breadth2, lk_depth)
         if cur < best_cost[c] - eps:
             best_cost[c] = cur
             for k in range(n):

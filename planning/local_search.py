@@ -78,7 +78,7 @@ def _cost(costs, tour):
 def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial_tour=None, seed: int = 0,
                       kicks: int | None = None, chains: int | None = None, k_neighbours: int = 10,
                       use_fast_tsp: bool = True, round_kicks: int | None = None, neighbours=None,
-                      k_deep: int = 5, device=None):
+                      k_deep: int = 5, lk_depth: int = 10, lk_breadth: tuple = (5, 3), device=None):
     """Best closed tour found by iterated local search.
 
     Parameters
@@ -104,6 +104,10 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     k_deep : int
         Candidates tried for the third exchange of sequential 3-opt moves (0: 2-opt and Or-opt
         only).
+    lk_depth : int
+        Most 2-opt flips of one Lin–Kernighan move (0: no LK moves).
+    lk_breadth : (int, int)
+        Candidates tried at the first and second level of an LK move.
     neighbours : array_like (n, k), optional
         Candidate lists of the moves (each row a city's candidates, best first); default the
         ``k_neighbours`` cheapest cities. The exact solver passes LP reduced-cost neighbours.
@@ -176,12 +180,15 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         d_inq = wp.zeros((chains, n), dtype=wp.int32)
         d_q = wp.zeros((chains, 2), dtype=wp.int32)
         d_buf = wp.zeros((chains, n + 3), dtype=wp.int32)
+        lk_depth = max(0, int(lk_depth))
+        b1, b2 = (max(1, int(b)) for b in lk_breadth)
+        d_lk_log = wp.zeros((chains, 5 * max(1, lk_depth)), dtype=wp.int32)
 
         def launch(kick_count, first, round_seed):
             def one(chain):
                 wp.launch(ils_kernel, dim=1 if on_cpu else chains, device=dev,
                           inputs=[d_costs, d_neigh, d_tour, d_pos, d_best, d_best_cost, d_queue, d_inq, d_q, d_buf,
-                                  n, k, int(k_deep), int(kick_count), seg_max, int(round_seed), int(first), int(chain)])
+                                  d_lk_log, n, k, int(k_deep), b1, b2, lk_depth, int(kick_count), seg_max, int(round_seed), int(first), int(chain)])
             if on_cpu:
                 cpu_parallel_map(one, range(chains), workers=chains)
             else:
@@ -189,7 +196,8 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
             wp.synchronize_device(dev)
 
         total_kicks = kicks if kicks is not None else (None if time_limit is not None else 50 * n)
-        per_round = int(round_kicks) if round_kicks else max(200, 20 * n)
+        # with a time limit start small (a kick costs 10 µs to 1 ms) and let the rounds grow
+        per_round = int(round_kicks) if round_kicks else (max(200, 20 * n) if time_limit is None else 100)
         if total_kicks is not None:
             per_round = min(per_round, int(total_kicks))
         done = 0
