@@ -315,6 +315,208 @@ def _flip_logged(tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int3
 
 
 @wp.func
+def _tabu(lk_log: wp.array2d(dtype=wp.int32), c: int, base: int, steps: int, x: int, y: int):
+    """True when (x, y) is an edge added by one of the first ``steps`` sub-moves of the chain
+    (its cities t2..t6 are stored from ``base``, five per step: added edges (t2, t3), (t4, t5))."""
+    for d in range(steps):
+        a = lk_log[c, base + 5 * d]
+        b = lk_log[c, base + 5 * d + 1]
+        e = lk_log[c, base + 5 * d + 2]
+        f = lk_log[c, base + 5 * d + 3]
+        if (a == x and b == y) or (a == y and b == x) or (e == x and f == y) or (e == y and f == x):
+            return True
+    return False
+
+
+@wp.func
+def _best_sub_move(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
+                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                   lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int, t2: int, g0: wp.float64, n: int,
+                   k_neigh: int, k_deep: int, base: int, steps: int, scratch: int):
+    """The first gainful sequential 2- or 3-opt sub-move that removes (t1, t2) (partial gains
+    from ``g0`` = gain so far + c(t1, t2)), else the one whose open gain
+    g0 − c(t2,t3) + c(t3,t4) − c(t4,t5) + c(t5,t6) is largest (to continue the chain from
+    (t1, t6)). Writes kind (−1 none; 0 2-opt; 1 two 2-opt moves; 2, 3 segment exchanges),
+    gainful flag and t3..t6 to ``lk_log[c, scratch..]``; returns the closed gain (gainful) or
+    the open gain. Removed edges never are edges the chain added (``_tabu``)."""
+    eps = wp.float64(1e-10)
+    fwd = int(0)
+    if _succ(tour, pos, c, t1, n) == t2:
+        fwd = 1
+    lk_log[c, scratch] = -1
+    lk_log[c, scratch + 1] = 0
+    best_open = wp.float64(-1.0e300)
+    for k3 in range(k_neigh):
+        t3 = neigh[t2, k3]
+        g1 = g0 - costs[t2, t3]
+        if g1 <= eps:
+            break
+        if t3 == t1 or t3 == _step(tour, pos, c, t2, n, fwd):
+            continue
+        for side in range(2):
+            t4 = int(0)
+            if side == 0:
+                t4 = _step(tour, pos, c, t3, n, 1 - fwd)
+            else:
+                t4 = _step(tour, pos, c, t3, n, fwd)
+            if t4 == t2 or t4 == t1:
+                continue
+            if _tabu(lk_log, c, base, steps, t3, t4):
+                continue
+            g2 = g1 + costs[t3, t4]
+            if side == 0:
+                gain2 = g2 - costs[t4, t1]
+                if gain2 > eps:
+                    lk_log[c, scratch] = 0
+                    lk_log[c, scratch + 1] = 1
+                    lk_log[c, scratch + 2] = t3
+                    lk_log[c, scratch + 3] = t4
+                    lk_log[c, scratch + 4] = -1
+                    lk_log[c, scratch + 5] = -1
+                    return gain2
+            for k5 in range(k_deep):
+                t5 = neigh[t4, k5]
+                g3 = g2 - costs[t4, t5]
+                if g3 <= eps:
+                    break
+                if t5 == t1 or t5 == t3:
+                    continue
+                if side == 0:
+                    # after the 2-opt move the tour reads t1 t4 ... t2 t3 ...; t6 precedes t5
+                    t6 = int(0)
+                    if _between(pos, c, t2, t5, t4, fwd, n):
+                        t6 = _step(tour, pos, c, t5, n, fwd)
+                    else:
+                        t6 = _step(tour, pos, c, t5, n, 1 - fwd)
+                    if t6 == t4 or t6 == t1:
+                        continue
+                    if _tabu(lk_log, c, base, steps, t5, t6):
+                        continue
+                    g_open = g3 + costs[t5, t6]
+                    gain = g_open - costs[t6, t1]
+                    if gain > eps or g_open > best_open:
+                        lk_log[c, scratch] = 1
+                        lk_log[c, scratch + 2] = t3
+                        lk_log[c, scratch + 3] = t4
+                        lk_log[c, scratch + 4] = t5
+                        lk_log[c, scratch + 5] = t6
+                        best_open = g_open
+                        if gain > eps:
+                            lk_log[c, scratch + 1] = 1
+                            return gain
+                else:
+                    if not _between(pos, c, t2, t5, t3, fwd, n):
+                        continue
+                    for s6 in range(2):
+                        t6 = int(0)
+                        if s6 == 0:
+                            t6 = _step(tour, pos, c, t5, n, fwd)
+                        else:
+                            if t5 == t2:
+                                continue
+                            t6 = _step(tour, pos, c, t5, n, 1 - fwd)
+                        if _tabu(lk_log, c, base, steps, t5, t6):
+                            continue
+                        g_open = g3 + costs[t5, t6]
+                        gain = g_open - costs[t6, t1]
+                        if gain > eps or g_open > best_open:
+                            lk_log[c, scratch] = 2 + s6
+                            lk_log[c, scratch + 2] = t3
+                            lk_log[c, scratch + 3] = t4
+                            lk_log[c, scratch + 4] = t5
+                            lk_log[c, scratch + 5] = t6
+                            best_open = g_open
+                            if gain > eps:
+                                lk_log[c, scratch + 1] = 1
+                                return gain
+    return best_open
+
+
+@wp.func
+def _apply_sub_move(tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                    lk_log: wp.array2d(dtype=wp.int32), c: int, flips: int, kind: int,
+                    t1: int, t2: int, t3: int, t4: int, t5: int, t6: int, n: int):
+    """Apply a sub-move of :func:`_best_sub_move` as 2-opt moves logged from flip ``flips``;
+    returns the number of flips."""
+    if kind == 0:
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t4, n)
+        return 1
+    if kind == 1:
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t4, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t1, t4, t6, n)
+        return 2
+    if kind == 2:
+        # t1 [t2..t5][t6..t3] t4 -> t1 [t6..t3][t2..t5] t4
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t3, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t1, t3, t6, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 4, c, t3, t5, t2, n)
+        return 3
+    # t1 [t2..t6][t5..t3] t4 -> t1 [t6..t2][t3..t5] t4
+    _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t6, n)
+    _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t2, t5, t3, n)
+    return 2
+
+
+@wp.func
+def _lk_chain_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
+                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                   queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
+                   qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int,
+                   n: int, k_neigh: int, k_deep: int, max_steps: int):
+    """Lin–Kernighan move from ``t1`` built of sequential 3-opt sub-moves (as LKH's with 3-opt
+    basic moves): each step picks, among the sub-moves that remove the chain's open edge
+    (t1, t2), the first gainful one (applied, done) or else the one of largest open gain, which is
+    applied (a worse tour that has edge (t1, t6)) and the chain goes on from (t1, t6), up to
+    ``max_steps`` sub-moves. Alternatives are evaluated on the tour as it stands (no trial flips);
+    a chain that ends without gain is undone from the flip log. ``max_steps`` = 1 is plain
+    sequential 3-opt. Returns the gain (0, tour unchanged, when none)."""
+    zero = wp.float64(0.0)
+    eps = wp.float64(1e-10)
+    base = 6 * max_steps
+    scratch = 11 * max_steps
+    for fwd0 in range(2):
+        t2 = _step(tour, pos, c, t1, n, fwd0)
+        gained = wp.float64(0.0)
+        flips = int(0)
+        for step in range(max_steps):
+            value = _best_sub_move(costs, neigh, tour, pos, lk_log, c, t1, t2, gained + costs[t1, t2], n,
+                                   k_neigh, k_deep, base, step, scratch)
+            kind = lk_log[c, scratch]
+            if kind < 0:
+                break
+            gainful = lk_log[c, scratch + 1]
+            if gainful == 0 and (step == max_steps - 1 or value <= eps):
+                break
+            t3 = lk_log[c, scratch + 2]
+            t4 = lk_log[c, scratch + 3]
+            t5 = lk_log[c, scratch + 4]
+            t6 = lk_log[c, scratch + 5]
+            flips = flips + _apply_sub_move(tour, pos, lk_log, c, flips, kind, t1, t2, t3, t4, t5, t6, n)
+            lk_log[c, base + 5 * step] = t2
+            lk_log[c, base + 5 * step + 1] = t3
+            lk_log[c, base + 5 * step + 2] = t4
+            lk_log[c, base + 5 * step + 3] = t5
+            lk_log[c, base + 5 * step + 4] = t6
+            if gainful == 1:
+                _push(queue, inq, qstate, c, t1, n)
+                for d in range(step + 1):
+                    for k in range(5):
+                        x = lk_log[c, base + 5 * d + k]
+                        if x >= 0:
+                            _push(queue, inq, qstate, c, x, n)
+                return value
+            gained = value - costs[t6, t1]
+            if _succ(tour, pos, c, t1, n) != t6 and _pred(tour, pos, c, t1, n) != t6:
+                break  # not the expected tour (cannot happen for a valid sub-move): stop, undo
+            t2 = t6
+        # no gain: undo this chain's flips, last first
+        while flips > 0:
+            flips = flips - 1
+            _reverse(tour, pos, c, lk_log[c, 2 * flips], lk_log[c, 2 * flips + 1], n)
+    return zero
+
+
+@wp.func
 def _lk_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
              tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
              queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
@@ -435,9 +637,12 @@ def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=w
         qstate[c, 1] = qstate[c, 1] - 1
         inq[c, a] = 0
         g = _improve_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh)
-        if g == wp.float64(0.0) and k_deep > 0:
+        if g == wp.float64(0.0) and k_deep > 0 and lk_breadth1 < 0:
+            g = _lk_chain_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, k_deep,
+                               lk_depth)
+        elif g == wp.float64(0.0) and k_deep > 0:
             g = _three_opt_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh, k_deep)
-        if g == wp.float64(0.0) and lk_depth > 0:
+        if g == wp.float64(0.0) and lk_depth > 0 and lk_breadth1 > 0:
             g = _lk_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, lk_breadth1,
                          lk_breadth2, lk_depth)
         total = total + g

@@ -37,7 +37,7 @@ from scipy import sparse
 from scipy.optimize import linprog
 from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
 
-__all__ = ["exact_tour"]
+__all__ = ["exact_tour", "merge_tours"]
 
 _X_EPS = 1e-6
 #: a cut is added when violated by more than this
@@ -141,10 +141,12 @@ def _components(n, ei, ej, x, thresh):
     return connected_components(g, directed=False)
 
 
-def _min_cut_sets(n, ei, ej, x, max_sets=50, below=2.0, with_paths=False):
+def _min_cut_sets(n, ei, ej, x, max_sets=50, below=2.0, with_paths=False, max_flows=None):
     """City sets with x(δ(S)) < ``below`` (2: the violated subtour cuts) from max-flow minimum
     cuts on the support graph with x_e = 1 edges contracted (which hides no violated cut).
-    ``with_paths`` also returns the contracted paths of 3 or more cities."""
+    ``with_paths`` also returns the contracted paths of 3 or more cities. ``max_flows`` limits the
+    flows to that many sinks (evenly spread over the supernodes; the rest are skipped): a
+    heuristic separation, cheaper by as much (any set of valid cuts gives a valid bound)."""
     one = x > 1.0 - _X_EPS
     nsup, label = connected_components(
         sparse.csr_matrix((np.ones(one.sum()), (ei[one], ej[one])), shape=(n, n)), directed=False
@@ -168,7 +170,10 @@ def _min_cut_sets(n, ei, ej, x, max_sets=50, below=2.0, with_paths=False):
     seen = set()
     threshold = int(below * scale * (1.0 - 1e-6))
     # each supernode's cut value is known without a flow: check those first
-    for t in range(1, nsup):
+    sinks = np.arange(1, nsup)
+    if max_flows is not None and len(sinks) > max_flows:
+        sinks = sinks[np.random.default_rng(len(ei) + nsup).permutation(len(sinks))[:max_flows]]
+    for t in sinks.tolist():
         res = maximum_flow(g, 0, t)
         if res.flow_value >= threshold:
             continue
@@ -331,7 +336,7 @@ class _LP:
         return 0, res.x, float(res.fun), rc, u, w
 
 
-def _separate(n, ei, ej, x, pool: _CutPool, exact_subtours=True) -> int:
+def _separate(n, ei, ej, x, pool: _CutPool, exact_subtours=True, max_flows=None) -> int:
     """Add violated cuts for the LP point ``x``; returns how many were added."""
     added = 0
     ncomp, lab = _components(n, ei, ej, x, _X_EPS)
@@ -339,7 +344,7 @@ def _separate(n, ei, ej, x, pool: _CutPool, exact_subtours=True) -> int:
         for k in range(ncomp):
             added += pool.add_subtour(lab == k)
     elif exact_subtours:
-        for s in _min_cut_sets(n, ei, ej, x):
+        for s in _min_cut_sets(n, ei, ej, x, max_flows=max_flows):
             added += pool.add_subtour(s)
     for handle, teeth in _blossoms(n, ei, ej, x):
         added += pool.add_comb(handle, teeth)
@@ -350,6 +355,99 @@ def _dense_reduced_costs(m, u, pool: _CutPool, w):
     rc = m - u[:, None] - u[None, :] - pool.dual_matrix(w)
     np.fill_diagonal(rc, np.inf)
     return rc
+
+
+def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_rounds, primal, log,
+                    node_flows=None):
+    """Best-first branch and cut over the edges ``(fi, fj)`` from the root bound ``lb`` and the
+    incumbent ``best`` (cost ``ub``); ``rc_root`` are the root LP's reduced costs on those edges
+    (root fixing against the improving incumbent), ``primal(nodes, x, lp)`` an optional primal
+    heuristic returning a tour or None; ``node_flows`` limits the max-flow separation at the
+    nodes (see :func:`_min_cut_sets`). Returns (best tour, lower bound, nodes, timed out)."""
+    n = m.shape[0]
+    tol = 1e-9 * max(1.0, ub)
+    out_of_time = lambda: deadline is not None and time.perf_counter() > deadline  # noqa: E731
+    lp = _LP(m, n, fi, fj, pool)
+    counter = 0
+    heap = [(lb, counter, lo0, np.ones(len(fi)))]
+    nodes = 0
+    timed_out = False
+    while heap:
+        bound, _, lo, hi = heapq.heappop(heap)
+        if bound >= ub - tol:
+            heap.clear()
+            break
+        if out_of_time():
+            heapq.heappush(heap, (bound, -1, lo, hi))
+            timed_out = True
+            break
+        nodes += 1
+        # root reduced-cost fixing against the incumbent, which may have improved since
+        lo = np.where(rc_root < -(ub - lb + tol), 1.0, lo)
+        hi = np.where((rc_root > ub - lb + tol) & (lo == 0), 0.0, hi)
+        obj = bound
+        x = None
+        pruned = False
+        for _round in range(node_rounds):
+            status, x, obj, rc_e, u, w = lp.solve(lo, hi)
+            if status == 2 or obj >= ub - tol:
+                pruned = True
+                break
+            # exact (max-flow) subtour separation once per node: later rounds re-check only
+            # connectivity and blossoms, which is where most of a node's bound comes from
+            if not _separate(n, fi, fj, x, pool, exact_subtours=_round == 0, max_flows=node_flows):
+                break
+        else:
+            status, x, obj, rc_e, u, w = lp.solve(lo, hi)
+            pruned = status == 2 or obj >= ub - tol
+        if pruned:
+            continue
+        integral = np.all((x < _X_EPS) | (x > 1.0 - _X_EPS))
+        if integral:
+            ncomp, _ = _components(n, fi, fj, x, 0.5)
+            if ncomp == 1:
+                sel = x > 0.5
+                tour = _tour_from_edges(n, fi[sel], fj[sel])
+                z = float(m[tour, np.roll(tour, -1)].sum())
+                if z < ub - tol:
+                    best, ub = tour, z
+                    log(f"node {nodes}: new tour {ub:.6f}")
+                    heap = [h for h in heap if h[0] < ub - tol]
+                    heapq.heapify(heap)
+                continue
+            # integral but disconnected: the components are cuts (rounds ran out)
+            _separate(n, fi, fj, x, pool)
+            counter += 1
+            heapq.heappush(heap, (obj, counter, lo, hi))
+            continue
+        tour = None if primal is None else primal(nodes, x, lp)
+        if tour is not None:
+            z = float(m[tour, np.roll(tour, -1)].sum())
+            if z < ub - tol:
+                best, ub = tour, z
+                log(f"node {nodes}: heuristic tour {ub:.6f}")
+                heap = [h for h in heap if h[0] < ub - tol]
+                heapq.heapify(heap)
+                if obj >= ub - tol:
+                    continue
+        # local reduced-cost fixing against the incumbent
+        node_gap = ub - obj
+        lo = lo.copy()
+        hi = hi.copy()
+        hi[(rc_e > node_gap + tol) & (lo == 0)] = 0.0
+        lo[(rc_e < -(node_gap + tol)) & (hi == 1)] = 1.0
+        frac = np.flatnonzero((x > _X_EPS) & (x < 1.0 - _X_EPS))
+        score = np.abs(x[frac] - 0.5) - 1e-3 * lp.cost[frac] / max(1e-12, lp.cost.max())
+        e = int(frac[np.argmin(score)])
+        for value in (1.0, 0.0):
+            clo, chi = lo.copy(), hi.copy()
+            clo[e] = chi[e] = value
+            counter += 1
+            heapq.heappush(heap, (obj, counter, clo, chi))
+        if nodes % 20 == 0:
+            log(f"node {nodes}: bound {obj:.6f}, open {len(heap)}, cuts {len(pool)}")
+    lower = ub if not heap else min(ub, min(h[0] for h in heap))
+    return best, lower, nodes, timed_out
 
 
 def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None, k_neighbours: int = 8,
@@ -474,92 +572,125 @@ def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None
     log(f"gap {gap:.6f}: {len(fi)} edges kept of {n * (n - 1) // 2}, {int(lo0.sum())} fixed to 1")
 
     # 4. best-first branch and cut over the kept edges
-    lp = _LP(m, n, fi, fj, pool)
-    rc_root = rc[fi, fj]
-    counter = 0
-    heap = [(lb, counter, lo0, np.ones(len(fi)))]
-    nodes = 0
-    timed_out = False
-    while heap:
-        bound, _, lo, hi = heapq.heappop(heap)
-        if bound >= ub - tol:
-            heap.clear()
-            break
-        if out_of_time():
-            heapq.heappush(heap, (bound, -1, lo, hi))
-            timed_out = True
-            break
-        nodes += 1
-        # root reduced-cost fixing against the incumbent, which may have improved since
-        lo = np.where(rc_root < -(ub - lb + tol), 1.0, lo)
-        hi = np.where((rc_root > ub - lb + tol) & (lo == 0), 0.0, hi)
-        obj = bound
-        x = None
-        pruned = False
-        for _round in range(node_rounds):
-            status, x, obj, rc_e, u, w = lp.solve(lo, hi)
-            if status == 2 or obj >= ub - tol:
-                pruned = True
-                break
-            # exact (max-flow) subtour separation once per node: later rounds re-check only
-            # connectivity and blossoms, which is where most of a node's bound comes from
-            if not _separate(n, fi, fj, x, pool, exact_subtours=_round == 0):
-                break
-        else:
-            status, x, obj, rc_e, u, w = lp.solve(lo, hi)
-            pruned = status == 2 or obj >= ub - tol
-        if pruned:
-            continue
-        integral = np.all((x < _X_EPS) | (x > 1.0 - _X_EPS))
-        if integral:
-            ncomp, _ = _components(n, fi, fj, x, 0.5)
-            if ncomp == 1:
-                sel = x > 0.5
-                tour = _tour_from_edges(n, fi[sel], fj[sel])
-                z = float(m[tour, np.roll(tour, -1)].sum())
-                if z < ub - tol:
-                    best, ub = tour, z
-                    log(f"node {nodes}: new tour {ub:.6f}")
-                    heap = [h for h in heap if h[0] < ub - tol]
-                    heapq.heapify(heap)
-                continue
-            # integral but disconnected: the components are cuts (rounds ran out)
-            _separate(n, fi, fj, x, pool)
-            counter += 1
-            heapq.heappush(heap, (obj, counter, lo, hi))
-            continue
-        # primal heuristic: the node's LP point rounded to a tour and polished (at nodes 1, 2,
-        # 4, 8, ...): different LP points lead the local search to other tours
-        if nodes & (nodes - 1) == 0:
-            pri = x - 1e-3 * lp.cost / max(1e-12, lp.cost.max())
-            tour, _ = local_search_tour(m, time_limit=min(0.3, 0.03 + 0.0002 * n),
-                                        initial_tour=_greedy_tour(m, fi, fj, pri), neighbours=order,
-                                        seed=nodes, device=device)
-            z = float(m[tour, np.roll(tour, -1)].sum())
-            if z < ub - tol:
-                best, ub = tour, z
-                log(f"node {nodes}: heuristic tour {ub:.6f}")
-                heap = [h for h in heap if h[0] < ub - tol]
-                heapq.heapify(heap)
-                if obj >= ub - tol:
-                    continue
-        # local reduced-cost fixing against the incumbent
-        node_gap = ub - obj
-        lo = lo.copy()
-        hi = hi.copy()
-        hi[(rc_e > node_gap + tol) & (lo == 0)] = 0.0
-        lo[(rc_e < -(node_gap + tol)) & (hi == 1)] = 1.0
-        frac = np.flatnonzero((x > _X_EPS) & (x < 1.0 - _X_EPS))
-        score = np.abs(x[frac] - 0.5) - 1e-3 * lp.cost[frac] / max(1e-12, lp.cost.max())
-        e = int(frac[np.argmin(score)])
-        for value in (1.0, 0.0):
-            clo, chi = lo.copy(), hi.copy()
-            clo[e] = chi[e] = value
-            counter += 1
-            heapq.heappush(heap, (obj, counter, clo, chi))
-        if verbose and nodes % 20 == 0:
-            log(f"node {nodes}: bound {obj:.6f}, open {len(heap)}, cuts {len(pool)}")
-    lower = ub if not heap else min(ub, min(h[0] for h in heap))
+    def primal(nodes, x, lp):
+        # the node's LP point rounded to a tour and polished (at nodes 1, 2, 4, 8, ...):
+        # different LP points lead the local search to other tours
+        if nodes & (nodes - 1):
+            return None
+        pri = x - 1e-3 * lp.cost / max(1e-12, lp.cost.max())
+        tour, _ = local_search_tour(m, time_limit=min(0.3, 0.03 + 0.0002 * n),
+                                    initial_tour=_greedy_tour(m, fi, fj, pri), neighbours=order,
+                                    seed=nodes, device=device)
+        return tour
+
+    best, lower, nodes, timed_out = _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc[fi, fj], deadline,
+                                                    node_rounds, primal, log)
     info.update({"nodes": nodes, "cuts": len(pool), "timed_out": timed_out})
-    log(f"done: {nodes} nodes, bound {lower:.6f}, tour {ub:.6f}")
+    log(f"done: {nodes} nodes, bound {lower:.6f}, tour {float(m[best, np.roll(best, -1)].sum()):.6f}")
     return best, lower, info
+
+
+def merge_tours(m: np.ndarray, tours, time_limit: float | None = None, node_rounds: int = 6,
+                fix_common: bool = False, polish_kicks: int | None = None, node_flows: int | None = 30,
+                device=None, verbose: bool = False):
+    """Best tour of the graph formed by the edges of ``tours`` (tour merging, as Applegate,
+    Bixby, Chvátal and Cook's, here by branch and cut on that sparse graph).
+
+    Good tours of one instance share most edges and differ in small regions; the union of their
+    edges is a sparse graph (a few more edges than cities) that holds them all, so its best tour
+    is never worse than the best of them and often better than any, taking each region from
+    whichever tour (or mix of tours) does it best. The LP is the subtour LP with blossoms over the
+    union edges only, so it is small and fast.
+
+    Parameters
+    ----------
+    m : numpy.ndarray (n, n)
+        Symmetric costs (s), zero diagonal.
+    tours : sequence of array_like
+        Closed tours (permutations of ``0..n-1``).
+    time_limit : float, optional
+        Seconds; when reached the best tour found so far is returned.
+    node_rounds : int
+        Cutting rounds per branch-and-cut node.
+    fix_common : bool
+        Keep the edges that every tour uses (a restriction that makes the search faster; the
+        result is then the best tour of the union graph through all common edges).
+    polish_kicks : int, optional
+        Kicks of the local search that polishes rounded LP points at nodes 1, 2, 4, ... (a
+        primal heuristic; default ``n // 2``, 0 for none).
+    node_flows : int, optional
+        Max-flow sinks of the subtour separation at branch-and-cut nodes (None: all, exact).
+    device : str, optional
+        Warp device of that local search.
+    verbose : bool
+        Print progress.
+
+    Returns
+    -------
+    (tour, info)
+        ``tour`` is optimal over the union graph unless ``info["timed_out"]``; its cost is at
+        most the cheapest input tour's.
+    """
+    t0 = time.perf_counter()
+    deadline = None if time_limit is None else t0 + float(time_limit)
+    n = m.shape[0]
+    polish_kicks = n // 2 if polish_kicks is None else int(polish_kicks)
+    log = (lambda *a: print("[merge %.2fs]" % (time.perf_counter() - t0), *a)) if verbose else (lambda *a: None)
+    tours = [np.asarray(t, dtype=np.int64) for t in tours]
+    if not tours:
+        raise ValueError("tours: expected at least one tour")
+    for t in tours:
+        if t.shape != (n,) or not np.array_equal(np.sort(t), np.arange(n)):
+            raise ValueError(f"tours: expected permutations of 0..{n - 1}")
+    costs = [float(m[t, np.roll(t, -1)].sum()) for t in tours]
+    k = int(np.argmin(costs))
+    best, ub = tours[k], costs[k]
+    keys = np.unique(np.concatenate([np.minimum(t, np.roll(t, -1)) * n + np.maximum(t, np.roll(t, -1))
+                                     for t in tours]))
+    fi, fj = keys // n, keys % n
+    info = {"union_edges": int(len(fi)), "best_input": ub}
+    if len(fi) == n:  # all tours are the same cycle
+        return best, info
+    tol = 1e-9 * max(1.0, ub)
+    pool = _CutPool(n)
+    lp = _LP(m, n, fi, fj, pool)
+    lo_common = np.zeros(len(fi))
+    if fix_common:
+        count = np.zeros(len(fi), dtype=np.int64)
+        for t in tours:
+            count += np.isin(keys, np.minimum(t, np.roll(t, -1)) * n + np.maximum(t, np.roll(t, -1)))
+        lo_common = (count == len(tours)).astype(float)
+    rounds = 0
+    while True:
+        rounds += 1
+        status, x, lb, rc_e, u, w = lp.solve(lo_common)
+        if status != 0 or deadline is not None and time.perf_counter() > deadline:
+            break
+        added = _separate(n, fi, fj, x, pool)
+        log(f"LP {lb:.6f}: +{added} cuts ({len(pool)})")
+        if not added or lb >= ub - tol:
+            break
+    info.update({"lp_rounds": rounds, "lp_bound": float(lb)})
+    if status != 0 or lb >= ub - tol:
+        info.update({"nodes": 0, "timed_out": deadline is not None and time.perf_counter() > deadline})
+        return best, info
+    # reduced-cost fixing is valid here too: within the union graph
+    gap = ub - lb
+    lo0 = np.maximum(lo_common, (rc_e < -(gap + tol)).astype(float))
+    def primal(nodes, x, lp):
+        # at nodes 1, 2, 4, ...: the LP point rounded to a tour and polished by a short local
+        # search (a time-limited merge then still gains where the LP is nearly integral)
+        if nodes & (nodes - 1) or polish_kicks <= 0:
+            return None
+        from .local_search import local_search_tour
+
+        pri = x - 1e-3 * lp.cost / max(1e-12, lp.cost.max())
+        tour, _ = local_search_tour(m, time_limit=None, kicks=polish_kicks, chains=1, merge=False, seed=nodes,
+                                    initial_tour=_greedy_tour(m, fi, fj, pri), use_fast_tsp=False, device=device)
+        return tour
+
+    best, lower, nodes, timed_out = _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_e, deadline,
+                                                    node_rounds, primal, log, node_flows=node_flows)
+    info.update({"nodes": nodes, "timed_out": timed_out, "cuts": len(pool)})
+    log(f"done: {nodes} nodes, tour {float(m[best, np.roll(best, -1)].sum()):.6f}")
+    return best, info

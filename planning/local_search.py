@@ -78,8 +78,9 @@ def _cost(costs, tour):
 def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial_tour=None, seed: int = 0,
                       kicks: int | None = None, chains: int | None = None, k_neighbours: int = 10,
                       use_fast_tsp: bool = True, round_kicks: int | None = None, neighbours=None,
-                      k_deep: int = 5, lk_depth: int = 10, lk_breadth: tuple = (5, 3), device=None):
-    """Best closed tour found by iterated local search.
+                      k_deep: int = 5, lk_depth: int = 10, lk_breadth: tuple = (3, 1), merge: bool | None = None,
+                      merge_chains: int = 6, merge_after: float = 0.65, device=None):
+    """Best closed tour found by iterated local search, optionally followed by tour merging.
 
     Parameters
     ----------
@@ -111,6 +112,13 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     neighbours : array_like (n, k), optional
         Candidate lists of the moves (each row a city's candidates, best first); default the
         ``k_neighbours`` cheapest cities. The exact solver passes LP reduced-cost neighbours.
+    merge : bool, optional
+        Merge the chains' best tours at the end (:func:`planning.exact.merge_tours`: the best
+        tour of the graph of their edges). Default: with a time limit and n >= 100.
+    merge_chains : int
+        Chains when merging and ``chains`` is not given (diverse tours to merge).
+    merge_after : float
+        Fraction of ``time_limit`` given to the chains; merging gets the rest.
     device : str, optional
         Warp device (None: CUDA if present, else CPU).
 
@@ -142,6 +150,40 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         info["seeded_by"] = "held_karp"
         return _held_karp_tour(costs)[0], info
 
+    if merge is None:
+        merge = time_limit is not None and kicks is None and n >= 100
+    merge = bool(merge) and n >= 12
+    if merge and chains is None:
+        chains = merge_chains
+    ils_limit = time_limit
+    if merge and time_limit is not None:
+        ils_limit = merge_after * time_limit - (time.perf_counter() - t0)
+    tours, tour_costs, run = _ils_chains(costs, start, ils_limit, seed, kicks, chains, k_neighbours, round_kicks,
+                                         neighbours, k_deep, lk_depth, lk_breadth, device,
+                                         "given" if initial_tour is not None else "nearest")
+    info.update(run)
+    c = int(np.argmin(tour_costs))
+    tour = tours[c].astype(np.int64)
+    info["tracked_cost"] = float(tour_costs[c])
+    if merge and len(tours) > 1:
+        from .exact import merge_tours
+
+        left = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
+        merged, minfo = merge_tours(costs, tours.astype(np.int64), time_limit=left, fix_common=True, device=device)
+        info["merge"] = {"best_chain_cost": float(tour_costs[c]), "union_edges": minfo["union_edges"],
+                         "nodes": minfo.get("nodes", 0), "timed_out": bool(minfo.get("timed_out", False))}
+        if _cost(costs, merged) < _cost(costs, tour):
+            tour = merged
+        info["tracked_cost"] = _cost(costs, tour)
+    return tour, info
+
+
+def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, round_kicks, neighbours, k_deep,
+                lk_depth, lk_breadth, device, starts="given"):
+    """Run the kernel's chains from ``start``; returns (every chain's best tour (chains, n),
+    their costs, info)."""
+    t0 = time.perf_counter()
+    n = costs.shape[0]
     import kernels.tsp_local
     from cbct.device import init_warp
     from kernels.tsp_local import ils_kernel
@@ -166,8 +208,12 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     tours = np.empty((chains, n), dtype=np.int32)
     tours[0] = start
     for c in range(1, chains):
-        # other chains start from the same tour rotated: their kicks differ by seed
-        tours[c] = np.roll(start, int(rng.integers(n)))
+        if starts == "given":
+            # other chains start from the same tour rotated: their kicks differ by seed
+            tours[c] = np.roll(start, int(rng.integers(n)))
+        else:
+            # diverse tours (to merge): nearest neighbour from other first cities
+            tours[c] = _nearest_neighbour(costs, int(rng.integers(n)))
     seg_max = max(1, min(50, n // 10))
     with wp.ScopedDevice(dev):
         d_costs = wp.array(costs, dtype=wp.float64)
@@ -181,8 +227,8 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         d_q = wp.zeros((chains, 2), dtype=wp.int32)
         d_buf = wp.zeros((chains, n + 3), dtype=wp.int32)
         lk_depth = max(0, int(lk_depth))
-        b1, b2 = (max(1, int(b)) for b in lk_breadth)
-        d_lk_log = wp.zeros((chains, 5 * max(1, lk_depth)), dtype=wp.int32)
+        b1, b2 = (int(b) for b in lk_breadth)
+        d_lk_log = wp.zeros((chains, 11 * max(1, lk_depth) + 6), dtype=wp.int32)
 
         def launch(kick_count, first, round_seed):
             def one(chain):
@@ -222,8 +268,5 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
                     per_round = int(max(50, min(this * 4, this * (0.1 * time_limit) / spent, this * left / spent)))
         best_costs = d_best_cost.numpy()
         best = d_best.numpy()
-    c = int(np.argmin(best_costs))
-    tour = best[c].astype(np.int64)
-    info.update({"kicks_per_chain": int(done), "chains": chains, "rounds": rounds, "device": dev,
-                 "tracked_cost": float(best_costs[c])})
-    return tour, info
+    info = {"kicks_per_chain": int(done), "chains": chains, "rounds": rounds, "device": dev}
+    return best, best_costs, info
