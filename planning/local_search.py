@@ -22,7 +22,7 @@ import numpy as np
 
 from cbct.device import cpu_parallel_map, cpu_workers, resolve_device
 
-__all__ = ["local_search_tour", "neighbour_lists", "fast_tsp_available"]
+__all__ = ["local_search_tour", "neighbour_lists", "alpha_neighbour_lists", "fast_tsp_available"]
 
 
 def fast_tsp_available() -> bool:
@@ -44,6 +44,82 @@ def neighbour_lists(costs: np.ndarray, k: int) -> np.ndarray:
     vals = np.take_along_axis(c, part, axis=1)
     order = np.argsort(vals, axis=1, kind="stable")
     return np.ascontiguousarray(np.take_along_axis(part, order, axis=1).astype(np.int32))
+
+
+
+def alpha_neighbour_lists(costs: np.ndarray, k: int, iterations: int = 100, k_graph: int = 10):
+    """``(n, k)`` int32 candidate lists by Helsgaun's alpha-nearness (LKH), and a lower bound.
+
+    A subgradient ascent on Held and Karp's 1-tree bound (node 0 special; the spanning trees on
+    the ``k_graph`` nearest-neighbour graph) gives node penalties ``pi``; on the transformed
+    costs ``c_ij + pi_i + pi_j`` the alpha value of an edge is how much the minimum 1-tree grows
+    when it must contain that edge: the cost less the largest edge on the tree path between its
+    ends, which is the single-linkage cophenetic distance (``scipy.cluster.hierarchy``). Optimal
+    tour edges have small alpha: on UTR move-time instances the 5 alpha-nearest cover nearly all
+    of them, where the 8–10 cheapest are needed. Ties are broken by cost.
+
+    Returns
+    -------
+    (lists, lower_bound) : ((n, k) int32, float)
+        Candidates best first; the best 1-tree bound found (s), a valid lower bound on every tour.
+    """
+    from scipy import sparse
+    from scipy.cluster.hierarchy import cophenet, linkage
+    from scipy.sparse.csgraph import minimum_spanning_tree
+    from scipy.spatial.distance import squareform
+
+    n = costs.shape[0]
+    k = max(1, min(int(k), n - 1))
+    if n < 5:
+        return neighbour_lists(costs, k), 0.0
+    nb = neighbour_lists(costs, min(int(k_graph), n - 1))
+    a = np.repeat(np.arange(n), nb.shape[1])
+    b = nb.ravel().astype(np.int64)
+    key = np.unique(np.minimum(a, b) * n + np.maximum(a, b))
+    ei, ej = key // n, key % n
+    inner = (ei != 0) & (ej != 0)
+    ei, ej = ei[inner], ej[inner]
+    base = costs[ei, ej]
+    pi = np.zeros(n)
+    best_lb, best_pi = -np.inf, pi
+    step = 0.01 * float(base.mean())
+    shift = 1.0 + float(costs.max())  # keeps tree weights positive (zero entries are "no edge")
+    for it in range(int(iterations)):
+        w = base + pi[ei] + pi[ej]
+        tree = minimum_spanning_tree(sparse.csr_matrix((w + shift, (ei, ej)), shape=(n, n))).tocoo()
+        if tree.nnz != n - 2:
+            break  # the candidate graph is disconnected: keep the last complete bound
+        deg = np.bincount(tree.row, minlength=n) + np.bincount(tree.col, minlength=n)
+        r0 = costs[0] + pi + pi[0]
+        r0[0] = np.inf
+        two = np.argpartition(r0, 1)[:2]
+        deg[two] += 1
+        deg[0] = 2
+        lb = float(tree.data.sum() - shift * (n - 2) + r0[two].sum() - 2.0 * pi.sum())
+        if lb > best_lb:
+            best_lb, best_pi = lb, pi.copy()
+        v = deg - 2
+        if not v.any():
+            break  # the 1-tree is a tour
+        pi = pi + step * v
+        if it % 10 == 9:
+            step *= 0.7
+    pi = best_pi
+    cp = costs + pi[:, None] + pi[None, :]
+    sub = cp[1:, 1:]
+    lift = 1.0 - float(sub.min())
+    d = sub + lift
+    np.fill_diagonal(d, 0.0)
+    beta = squareform(cophenet(linkage(squareform(d, checks=False), method="single"))) - lift
+    alpha = np.empty((n, n))
+    alpha[1:, 1:] = sub - beta
+    r0 = cp[0].copy()
+    r0[0] = np.inf
+    second = np.partition(r0, 1)[1]
+    alpha[0, :] = alpha[:, 0] = np.maximum(cp[0] - second, 0.0)
+    np.fill_diagonal(alpha, np.inf)
+    order = np.lexsort((costs, alpha), axis=1)[:, :k]
+    return np.ascontiguousarray(order.astype(np.int32)), float(best_lb)
 
 
 def _nearest_neighbour(costs: np.ndarray, first: int) -> np.ndarray:
@@ -79,7 +155,8 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
                       kicks: int | None = None, chains: int | None = None, k_neighbours: int = 10,
                       use_fast_tsp: bool = True, round_kicks: int | None = None, neighbours=None,
                       k_deep: int = 5, lk_depth: int = 10, lk_breadth: tuple = (3, 1), merge: bool | None = None,
-                      merge_chains: int = 6, merge_after: float = 0.65, device=None):
+                      merge_chains: int = 6, merge_after: float = 0.65, kick_segment: int = 50,
+                      candidates: str = "nearest", merge_rounds: int = 2, device=None):
     """Best closed tour found by iterated local search, optionally followed by tour merging.
 
     Parameters
@@ -118,7 +195,15 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     merge_chains : int
         Chains when merging and ``chains`` is not given (diverse tours to merge).
     merge_after : float
-        Fraction of ``time_limit`` given to the chains; merging gets the rest.
+        Fraction of each round's time given to the chains; merging gets the rest.
+    merge_rounds : int
+        Rounds of chains + merge when merging; the chains of later rounds start from the
+        merged tour and the next merge includes it.
+    kick_segment : int
+        Longest segment (cities) of a local double-bridge kick.
+    candidates : str
+        ``"nearest"`` (the ``k_neighbours`` cheapest cities) or ``"alpha"``
+        (:func:`alpha_neighbour_lists`); ignored when ``neighbours`` is given.
     device : str, optional
         Warp device (None: CUDA if present, else CPU).
 
@@ -153,33 +238,53 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     if merge is None:
         merge = time_limit is not None and kicks is None and n >= 100
     merge = bool(merge) and n >= 12
+    rounds = max(1, int(merge_rounds)) if merge else 1
     if merge and chains is None:
         chains = merge_chains
-    ils_limit = time_limit
-    if merge and time_limit is not None:
-        ils_limit = merge_after * time_limit - (time.perf_counter() - t0)
-    tours, tour_costs, run = _ils_chains(costs, start, ils_limit, seed, kicks, chains, k_neighbours, round_kicks,
-                                         neighbours, k_deep, lk_depth, lk_breadth, device,
-                                         "given" if initial_tour is not None else "nearest")
-    info.update(run)
-    c = int(np.argmin(tour_costs))
-    tour = tours[c].astype(np.int64)
-    info["tracked_cost"] = float(tour_costs[c])
-    if merge and len(tours) > 1:
-        from .exact import merge_tours
+    if neighbours is None and candidates == "alpha":
+        # once for all rounds
+        neighbours = alpha_neighbour_lists(costs, k_neighbours)[0]
+    tour, tour_cost = start, _cost(costs, start)
+    starts = "given" if initial_tour is not None else "nearest"
+    info["merges"] = []
+    total_kicks = 0
+    for r in range(rounds):
+        ils_limit = time_limit
+        if merge and time_limit is not None:
+            # this round's share of the time left; merging gets the part after merge_after
+            left = time_limit - (time.perf_counter() - t0)
+            ils_limit = merge_after * left / (rounds - r)
+        tours, tour_costs, run = _ils_chains(costs, tour, ils_limit, seed + 7919 * r, kicks, chains, k_neighbours,
+                                             round_kicks, neighbours, k_deep, lk_depth, lk_breadth, kick_segment,
+                                             device, starts, candidates)
+        total_kicks += run["kicks_per_chain"]
+        info.update(run)
+        c = int(np.argmin(tour_costs))
+        if r == 0 or tour_costs[c] < tour_cost:
+            tour, tour_cost = tours[c].astype(np.int64), float(tour_costs[c])
+        if merge and len(tours) > 1:
+            from .exact import merge_tours
 
-        left = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
-        merged, minfo = merge_tours(costs, tours.astype(np.int64), time_limit=left, fix_common=True, device=device)
-        info["merge"] = {"best_chain_cost": float(tour_costs[c]), "union_edges": minfo["union_edges"],
-                         "nodes": minfo.get("nodes", 0), "timed_out": bool(minfo.get("timed_out", False))}
-        if _cost(costs, merged) < _cost(costs, tour):
-            tour = merged
-        info["tracked_cost"] = _cost(costs, tour)
+            left = None
+            if time_limit is not None:
+                left = (time_limit - (time.perf_counter() - t0)) / (rounds - r)
+            parents = np.vstack([tours.astype(np.int64), tour[None, :]]) if r > 0 else tours.astype(np.int64)
+            merged, minfo = merge_tours(costs, parents, time_limit=left, fix_common=True, device=device)
+            z = _cost(costs, merged)
+            info["merges"].append({"best_parent_cost": float(min(tour_cost, tour_costs.min())), "cost": z,
+                                   "union_edges": minfo["union_edges"], "nodes": minfo.get("nodes", 0),
+                                   "timed_out": bool(minfo.get("timed_out", False))})
+            if z < tour_cost:
+                tour, tour_cost = merged, z
+        # later rounds start every chain from the incumbent (their kicks differ by seed)
+        starts = "given"
+    info["kicks_per_chain"] = total_kicks
+    info["tracked_cost"] = tour_cost
     return tour, info
 
 
 def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, round_kicks, neighbours, k_deep,
-                lk_depth, lk_breadth, device, starts="given"):
+                lk_depth, lk_breadth, kick_segment, device, starts="given", candidates="nearest"):
     """Run the kernel's chains from ``start``; returns (every chain's best tour (chains, n),
     their costs, info)."""
     t0 = time.perf_counter()
@@ -203,7 +308,7 @@ def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, rou
         k = neigh.shape[1]
     else:
         k = max(1, min(int(k_neighbours), n - 1))
-        neigh = neighbour_lists(costs, k)
+        neigh = alpha_neighbour_lists(costs, k)[0] if candidates == "alpha" else neighbour_lists(costs, k)
     rng = np.random.default_rng(seed)
     tours = np.empty((chains, n), dtype=np.int32)
     tours[0] = start
@@ -214,7 +319,7 @@ def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, rou
         else:
             # diverse tours (to merge): nearest neighbour from other first cities
             tours[c] = _nearest_neighbour(costs, int(rng.integers(n)))
-    seg_max = max(1, min(50, n // 10))
+    seg_max = max(1, min(int(kick_segment), n // 10))
     with wp.ScopedDevice(dev):
         d_costs = wp.array(costs, dtype=wp.float64)
         d_neigh = wp.array(neigh, dtype=wp.int32)
