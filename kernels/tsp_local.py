@@ -1,14 +1,16 @@
-"""Warp kernel: iterated local search (2-opt, Or-opt, sequential 3-opt) for symmetric TSP tours.
+"""Warp kernel: iterated local search (2-opt, Or-opt, Lin–Kernighan) for symmetric TSP tours.
 
 One thread runs one independent search chain over its own rows of the state arrays (array
 representation of the tour with a position index, a FIFO of "active" cities with don't-look
-bits). Moves: 2-opt and Or-opt over neighbour lists, then sequential 3-opt moves (Lin–Kernighan
-depth 3, both the 2-opt-closable and the segment-exchange cases). Each kick is a double bridge
-(three consecutive segments B C D -> D C B, a non-sequential 4-change that 3-opt moves cannot
-undo), either local (short random segments) or between cities near in space (cut after a random
-city and three of its neighbours' neighbours), followed by local search from the touched cities;
-a kicked tour that ends worse than the chain's best is rolled back. The kernel is pure: costs,
-neighbour lists and state arrays in, state arrays out.
+bits). Moves: 2-opt and Or-opt over neighbour lists, then Lin–Kernighan moves built of sequential
+3-opt sub-moves (as LKH's with 3-opt basic moves): every alternative of a step is evaluated on the
+tour as it stands, the first gainful sub-move ends the move, else the one of largest open gain is
+applied and the chain goes on from it; a chain without gain is undone from its flip log. Each kick
+is a double bridge (three consecutive segments B C D -> D C B, a non-sequential 4-change that
+sequential moves cannot undo), either local (short random segments) or between cities near in
+space (cut after a random city and three of its neighbours' neighbours), followed by local search
+from the touched cities; a kicked tour that ends worse than the chain's best is rolled back. The
+kernel is pure: costs, neighbour lists and state arrays in, state arrays out.
 """
 
 import warp as wp
@@ -193,106 +195,6 @@ def _between(pos: wp.array2d(dtype=wp.int32), c: int, a: int, x: int, b: int, fw
     if fwd == 1:
         return (pos[c, x] - pos[c, a] + n) % n <= (pos[c, b] - pos[c, a] + n) % n
     return (pos[c, a] - pos[c, x] + n) % n <= (pos[c, a] - pos[c, b] + n) % n
-
-
-@wp.func
-def _three_opt_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
-                    tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
-                    queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
-                    qstate: wp.array2d(dtype=wp.int32), c: int, t1: int, n: int, k_neigh: int, k_deep: int):
-    """First improving sequential 3-opt move from ``t1`` (Lin–Kernighan notation: remove
-    (t1,t2), add (t2,t3), remove (t3,t4), add (t4,t5), remove (t5,t6), add (t6,t1), every partial
-    gain positive). With t4 before t3 the first exchange closes as a 2-opt move and the third
-    one is a second 2-opt move on the result; with t4 after t3, t5 must lie between t2 and t3 and
-    both neighbours t6 of t5 close a tour (a segment exchange, or two reversals). Applied as
-    2-opt moves; returns the gain (0 when none)."""
-    eps = wp.float64(1e-10)
-    zero = wp.float64(0.0)
-    for fwd in range(2):
-        t2 = _step(tour, pos, c, t1, n, fwd)
-        g0 = costs[t1, t2]
-        for k3 in range(k_neigh):
-            t3 = neigh[t2, k3]
-            g1 = g0 - costs[t2, t3]
-            if g1 <= eps:
-                break
-            if t3 == t1 or t3 == _step(tour, pos, c, t2, n, fwd):
-                continue
-            for side in range(2):
-                t4 = int(0)
-                if side == 0:
-                    t4 = _step(tour, pos, c, t3, n, 1 - fwd)
-                else:
-                    t4 = _step(tour, pos, c, t3, n, fwd)
-                if t4 == t2 or t4 == t1:
-                    continue
-                g2 = g1 + costs[t3, t4]
-                if side == 0:
-                    gain2 = g2 - costs[t4, t1]
-                    if gain2 > eps:
-                        _two_opt_move(tour, pos, c, t1, t2, t4, t3, n)
-                        _push(queue, inq, qstate, c, t1, n)
-                        _push(queue, inq, qstate, c, t2, n)
-                        _push(queue, inq, qstate, c, t3, n)
-                        _push(queue, inq, qstate, c, t4, n)
-                        return gain2
-                for k5 in range(k_deep):
-                    t5 = neigh[t4, k5]
-                    g3 = g2 - costs[t4, t5]
-                    if g3 <= eps:
-                        break
-                    if t5 == t1 or t5 == t3:
-                        continue
-                    if side == 0:
-                        # after the 2-opt move the tour reads t1 t4 ... t2 t3 ...; t6 precedes t5
-                        t6 = int(0)
-                        if _between(pos, c, t2, t5, t4, fwd, n):
-                            t6 = _step(tour, pos, c, t5, n, fwd)
-                        else:
-                            t6 = _step(tour, pos, c, t5, n, 1 - fwd)
-                        if t6 == t4 or t6 == t1:
-                            continue
-                        gain = g3 + costs[t5, t6] - costs[t6, t1]
-                        if gain > eps:
-                            _two_opt_move(tour, pos, c, t1, t2, t4, t3, n)
-                            _two_opt_move(tour, pos, c, t1, t4, t6, t5, n)
-                            _push(queue, inq, qstate, c, t1, n)
-                            _push(queue, inq, qstate, c, t2, n)
-                            _push(queue, inq, qstate, c, t3, n)
-                            _push(queue, inq, qstate, c, t4, n)
-                            _push(queue, inq, qstate, c, t5, n)
-                            _push(queue, inq, qstate, c, t6, n)
-                            return gain
-                    else:
-                        if not _between(pos, c, t2, t5, t3, fwd, n):
-                            continue
-                        for s6 in range(2):
-                            t6 = int(0)
-                            if s6 == 0:
-                                t6 = _step(tour, pos, c, t5, n, fwd)
-                            else:
-                                if t5 == t2:
-                                    continue
-                                t6 = _step(tour, pos, c, t5, n, 1 - fwd)
-                            gain = g3 + costs[t5, t6] - costs[t6, t1]
-                            if gain > eps:
-                                if s6 == 0:
-                                    # t1 [t2..t5][t6..t3] t4 -> t1 [t6..t3][t2..t5] t4
-                                    _two_opt_move(tour, pos, c, t1, t2, t3, t4, n)
-                                    _two_opt_move(tour, pos, c, t1, t3, t6, t5, n)
-                                    _two_opt_move(tour, pos, c, t3, t5, t2, t4, n)
-                                else:
-                                    # t1 [t2..t6][t5..t3] t4 -> t1 [t6..t2][t3..t5] t4
-                                    _two_opt_move(tour, pos, c, t1, t2, t6, t5, n)
-                                    _two_opt_move(tour, pos, c, t2, t5, t3, t4, n)
-                                _push(queue, inq, qstate, c, t1, n)
-                                _push(queue, inq, qstate, c, t2, n)
-                                _push(queue, inq, qstate, c, t3, n)
-                                _push(queue, inq, qstate, c, t4, n)
-                                _push(queue, inq, qstate, c, t5, n)
-                                _push(queue, inq, qstate, c, t6, n)
-                                return gain
-    return zero
 
 
 @wp.func
@@ -517,118 +419,11 @@ def _lk_chain_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=
 
 
 @wp.func
-def _lk_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
-             tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
-             queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
-             qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int, n: int,
-             k_neigh: int, breadth1: int, breadth2: int, max_depth: int):
-    """Lin–Kernighan move from ``t1`` (Johnson–McGeoch's variant): a chain of 2-opt flips, each
-    removing (t1, t2) and (t3, t4) and adding (t2, t3), (t4, t1), so every step is a tour; the
-    chain goes on from t2 := t4 while the partial gain G + c(t1, t2) − c(t2, t3) stays positive,
-    never removing an edge it added, up to ``max_depth`` flips. The first two levels try
-    ``breadth1`` and ``breadth2`` candidates t3 (cheapest first), deeper ones the best
-    look-ahead c(t3, t4) − c(t2, t3). The tour is kept at the chain's best prefix (flips after it
-    undone from the log); returns that gain (0, tour unchanged, when no prefix gains)."""
-    eps = wp.float64(1e-10)
-    zero = wp.float64(0.0)
-    stride = 5
-    for fwd0 in range(2):
-        stop1 = int(0)
-        for alt1 in range(breadth1):
-            if stop1 == 1:
-                break
-            for alt2 in range(breadth2):
-                t2 = _step(tour, pos, c, t1, n, fwd0)
-                fwd = int(fwd0)
-                gain = wp.float64(0.0)
-                best_gain = wp.float64(0.0)
-                best_depth = int(0)
-                depth = int(0)
-                stop2 = int(0)
-                while depth < max_depth:
-                    g_open = gain + costs[t1, t2]
-                    want = int(-1)
-                    if depth == 0:
-                        want = alt1
-                    elif depth == 1:
-                        want = alt2
-                    t3 = int(-1)
-                    t4 = int(-1)
-                    seen = int(0)
-                    best_score = wp.float64(-1.0e300)
-                    for k in range(k_neigh):
-                        cand = neigh[t2, k]
-                        if g_open - costs[t2, cand] <= eps:
-                            break
-                        if cand == t1:
-                            continue
-                        cand4 = _step(tour, pos, c, cand, n, 1 - fwd)
-                        if cand4 == t2:
-                            continue
-                        tabu = int(0)
-                        for d in range(depth):
-                            a = lk_log[c, stride * d + 2]
-                            b = lk_log[c, stride * d + 3]
-                            if (a == cand and b == cand4) or (a == cand4 and b == cand):
-                                tabu = 1
-                        if tabu == 1:
-                            continue
-                        if want >= 0:
-                            if seen == want:
-                                t3 = cand
-                                t4 = cand4
-                                break
-                            seen = seen + 1
-                        else:
-                            score = costs[cand, cand4] - costs[t2, cand]
-                            if score > best_score:
-                                best_score = score
-                                t3 = cand
-                                t4 = cand4
-                    if t3 < 0:
-                        if depth == 0:
-                            stop1 = 1
-                        if depth <= 1:
-                            stop2 = 1
-                        break
-                    delta = costs[t1, t2] + costs[t3, t4] - costs[t2, t3] - costs[t4, t1]
-                    lk_log[c, stride * depth + 2] = t2
-                    lk_log[c, stride * depth + 3] = t3
-                    lk_log[c, stride * depth + 4] = t4
-                    _flip_logged(tour, pos, lk_log, stride * depth, c, t1, t2, t4, n)
-                    gain = gain + delta
-                    depth = depth + 1
-                    if gain > best_gain + eps:
-                        best_gain = gain
-                        best_depth = depth
-                    t2 = t4
-                    if _succ(tour, pos, c, t1, n) == t2:
-                        fwd = 1
-                    else:
-                        fwd = 0
-                if max_depth < 2:
-                    stop2 = 1
-                while depth > best_depth:
-                    depth = depth - 1
-                    _reverse(tour, pos, c, lk_log[c, stride * depth], lk_log[c, stride * depth + 1], n)
-                if best_gain > eps:
-                    _push(queue, inq, qstate, c, t1, n)
-                    for d in range(best_depth):
-                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 2], n)
-                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 3], n)
-                        _push(queue, inq, qstate, c, lk_log[c, stride * d + 4], n)
-                    return best_gain
-                if stop1 == 1 or stop2 == 1:
-                    break
-    return zero
-
-
-@wp.func
 def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
                   queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
                   qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, n: int,
-                  k_neigh: int, k_deep: int, lk_breadth1: int, lk_breadth2: int, lk_depth: int):
+                  k_neigh: int, k_deep: int, lk_steps: int):
     """Run moves until the queue of active cities is empty; returns the total gain."""
     total = wp.float64(0.0)
     while qstate[c, 1] > 0:
@@ -637,17 +432,11 @@ def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=w
         qstate[c, 1] = qstate[c, 1] - 1
         inq[c, a] = 0
         g = _improve_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh)
-        if g == wp.float64(0.0) and k_deep > 0 and lk_breadth1 < 0:
+        if g == wp.float64(0.0) and k_deep > 0:
             g = _lk_chain_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, k_deep,
-                               lk_depth)
-        elif g == wp.float64(0.0) and k_deep > 0:
-            g = _three_opt_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh, k_deep)
-        if g == wp.float64(0.0) and lk_depth > 0 and lk_breadth1 > 0:
-            g = _lk_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, lk_breadth1,
-                         lk_breadth2, lk_depth)
+                               lk_steps)
         total = total + g
     return total
-
 
 @wp.func
 def _tour_length(costs: wp.array2d(dtype=wp.float64), tour: wp.array2d(dtype=wp.int32), c: int, n: int):
@@ -673,9 +462,7 @@ def ils_kernel(
     n: int,
     k_neigh: int,
     k_deep: int,
-    lk_breadth1: int,
-    lk_breadth2: int,
-    lk_depth: int,
+    lk_steps: int,
     kicks: int,
     seg_max: int,
     seed: int,
@@ -694,8 +481,7 @@ def ils_kernel(
         qstate[c, 1] = 0
         for i in range(n):
             _push(queue, inq, qstate, c, tour[c, i], n)
-        _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_breadth1,
-                      lk_breadth2, lk_depth)
+        _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_steps)
         best_cost[c] = _tour_length(costs, tour, c, n)
         for i in range(n):
             best[c, i] = tour[c, i]
@@ -792,8 +578,7 @@ def ils_kernel(
         _push(queue, inq, qstate, c, c1, n)
         _push(queue, inq, qstate, c, d1, n)
         _push(queue, inq, qstate, c, e, n)
-        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_breadth1,
-                      lk_breadth2, lk_depth)
+        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_steps)
         if cur < best_cost[c] - eps:
             best_cost[c] = cur
             for k in range(n):

@@ -1,13 +1,20 @@
-"""Iterated local search (2-opt, Or-opt, sequential 3-opt) on a symmetric cost matrix (Warp
-kernel driver).
+"""Iterated Lin–Kernighan search and tour merging on a symmetric cost matrix (Warp kernel
+driver).
 
 The search itself is :func:`kernels.tsp_local.ils_kernel`: each chain starts from a
-nearest-neighbour (or given) tour, descends with 2-opt, Or-opt and sequential 3-opt moves over
-the ``k`` nearest neighbours of each city (or given candidate lists), then repeats kick (double
-bridge, local or between cities near in space) + descent, keeping its best tour. On the CPU
-the chains run as separate launches from a thread pool (Warp CPU launches are serial and
-release the GIL), on CUDA as one launch. Time limits are honoured between
-launches of ``round_kicks`` kicks.
+nearest-neighbour (or given) tour, descends with 2-opt, Or-opt and Lin–Kernighan moves (chains of
+sequential 3-opt sub-moves) over candidate lists, then repeats kick (double bridge, local or
+between cities near in space) + descent, keeping its best tour. Candidates are by default the 6
+alpha-nearest cities of each (Helsgaun's alpha-nearness from a Held–Karp 1-tree ascent,
+:func:`alpha_neighbour_lists`), else the cheapest, or lists given by the caller. On the CPU the
+chains run as separate launches from a thread pool (Warp CPU launches are serial and release the
+GIL), on CUDA as one launch. Time limits are honoured between launches of ``round_kicks`` kicks.
+
+With a time limit (n >= 100) the search runs in rounds: several chains from different starts,
+then their best tours are *merged* (:func:`planning.exact.merge_tours`: the best tour of the
+graph of their edges, by branch and cut on that sparse graph); the next round's chains start from
+the merged tour and are merged with it again. Good tours differ in small regions, so the merged
+tour takes each region from whichever tour does it best.
 
 When the optional ``fast-tsp`` package (MIT licence) is installed it is run first on the
 matrix rounded to 16-bit integers, and its tour seeds the chains, which then polish it on the
@@ -152,11 +159,11 @@ def _cost(costs, tour):
 
 
 def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial_tour=None, seed: int = 0,
-                      kicks: int | None = None, chains: int | None = None, k_neighbours: int = 10,
+                      kicks: int | None = None, chains: int | None = None, k_neighbours: int = 6,
                       use_fast_tsp: bool = True, round_kicks: int | None = None, neighbours=None,
-                      k_deep: int = 5, lk_depth: int = 10, lk_breadth: tuple = (3, 1), merge: bool | None = None,
-                      merge_chains: int = 6, merge_after: float = 0.65, kick_segment: int = 50,
-                      candidates: str = "nearest", merge_rounds: int = 2, device=None):
+                      k_deep: int = 6, lk_steps: int = 10, merge: bool | None = None,
+                      merge_chains: int = 4, merge_after: float = 0.75, kick_segment: int = 50,
+                      candidates: str = "alpha", merge_rounds: int = 2, device=None):
     """Best closed tour found by iterated local search, optionally followed by tour merging.
 
     Parameters
@@ -180,12 +187,10 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     round_kicks : int, optional
         Kicks per launch between time checks.
     k_deep : int
-        Candidates tried for the third exchange of sequential 3-opt moves (0: 2-opt and Or-opt
-        only).
-    lk_depth : int
-        Most 2-opt flips of one Lin–Kernighan move (0: no LK moves).
-    lk_breadth : (int, int)
-        Candidates tried at the first and second level of an LK move.
+        Candidates tried for the third exchange of the 3-opt sub-moves of Lin–Kernighan moves
+        (0: 2-opt and Or-opt only).
+    lk_steps : int
+        Most 3-opt sub-moves of one Lin–Kernighan move (1: plain sequential 3-opt).
     neighbours : array_like (n, k), optional
         Candidate lists of the moves (each row a city's candidates, best first); default the
         ``k_neighbours`` cheapest cities. The exact solver passes LP reduced-cost neighbours.
@@ -255,7 +260,7 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
             left = time_limit - (time.perf_counter() - t0)
             ils_limit = merge_after * left / (rounds - r)
         tours, tour_costs, run = _ils_chains(costs, tour, ils_limit, seed + 7919 * r, kicks, chains, k_neighbours,
-                                             round_kicks, neighbours, k_deep, lk_depth, lk_breadth, kick_segment,
+                                             round_kicks, neighbours, k_deep, lk_steps, kick_segment,
                                              device, starts, candidates)
         total_kicks += run["kicks_per_chain"]
         info.update(run)
@@ -284,7 +289,7 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
 
 
 def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, round_kicks, neighbours, k_deep,
-                lk_depth, lk_breadth, kick_segment, device, starts="given", candidates="nearest"):
+                lk_steps, kick_segment, device, starts="given", candidates="nearest"):
     """Run the kernel's chains from ``start``; returns (every chain's best tour (chains, n),
     their costs, info)."""
     t0 = time.perf_counter()
@@ -331,15 +336,14 @@ def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, rou
         d_inq = wp.zeros((chains, n), dtype=wp.int32)
         d_q = wp.zeros((chains, 2), dtype=wp.int32)
         d_buf = wp.zeros((chains, n + 3), dtype=wp.int32)
-        lk_depth = max(0, int(lk_depth))
-        b1, b2 = (int(b) for b in lk_breadth)
-        d_lk_log = wp.zeros((chains, 11 * max(1, lk_depth) + 6), dtype=wp.int32)
+        lk_steps = max(1, int(lk_steps))
+        d_lk_log = wp.zeros((chains, 11 * lk_steps + 6), dtype=wp.int32)
 
         def launch(kick_count, first, round_seed):
             def one(chain):
                 wp.launch(ils_kernel, dim=1 if on_cpu else chains, device=dev,
                           inputs=[d_costs, d_neigh, d_tour, d_pos, d_best, d_best_cost, d_queue, d_inq, d_q, d_buf,
-                                  d_lk_log, n, k, int(k_deep), b1, b2, lk_depth, int(kick_count), seg_max, int(round_seed), int(first), int(chain)])
+                                  d_lk_log, n, k, int(k_deep), lk_steps, int(kick_count), seg_max, int(round_seed), int(first), int(chain)])
             if on_cpu:
                 cpu_parallel_map(one, range(chains), workers=chains)
             else:
