@@ -71,9 +71,7 @@ def alpha_neighbour_lists(costs: np.ndarray, k: int, iterations: int = 100, k_gr
         Candidates best first; the best 1-tree bound found (s), a valid lower bound on every tour.
     """
     from scipy import sparse
-    from scipy.cluster.hierarchy import cophenet, linkage
     from scipy.sparse.csgraph import minimum_spanning_tree
-    from scipy.spatial.distance import squareform
 
     n = costs.shape[0]
     k = max(1, min(int(k), n - 1))
@@ -111,22 +109,35 @@ def alpha_neighbour_lists(costs: np.ndarray, k: int, iterations: int = 100, k_gr
         pi = pi + step * v
         if it % 10 == 9:
             step *= 0.7
-    pi = best_pi
+    alpha = _alpha_values(costs, best_pi)
+    order = np.lexsort((costs, alpha), axis=1)[:, :k]
+    return np.ascontiguousarray(order.astype(np.int32)), float(best_lb)
+
+
+def _alpha_values(costs: np.ndarray, pi: np.ndarray) -> np.ndarray:
+    """Alpha-nearness of every edge on the costs ``c_ij + pi_i + pi_j``: the increase of the
+    minimum 1-tree (node 0 special) when the edge must be in it; inf on the diagonal."""
+    from scipy.cluster.hierarchy import cophenet, linkage
+    from scipy.spatial.distance import squareform
+
+    n = costs.shape[0]
     cp = costs + pi[:, None] + pi[None, :]
     sub = cp[1:, 1:]
+    # the largest edge on the minimum spanning tree path between two nodes is their
+    # single-linkage merge height (shifted so that all distances are positive)
     lift = 1.0 - float(sub.min())
     d = sub + lift
     np.fill_diagonal(d, 0.0)
     beta = squareform(cophenet(linkage(squareform(d, checks=False), method="single"))) - lift
     alpha = np.empty((n, n))
     alpha[1:, 1:] = sub - beta
+    # node 0 keeps its two cheapest edges: another edge replaces the second cheapest
     r0 = cp[0].copy()
     r0[0] = np.inf
     second = np.partition(r0, 1)[1]
     alpha[0, :] = alpha[:, 0] = np.maximum(cp[0] - second, 0.0)
     np.fill_diagonal(alpha, np.inf)
-    order = np.lexsort((costs, alpha), axis=1)[:, :k]
-    return np.ascontiguousarray(order.astype(np.int32)), float(best_lb)
+    return alpha
 
 
 def _nearest_neighbour(costs: np.ndarray, first: int) -> np.ndarray:

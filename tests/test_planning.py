@@ -598,3 +598,105 @@ def test_local_search_moves_keep_the_tracked_cost_and_beat_two_opt_alone():
     # a 3-opt local optimum is a 2-opt/Or-opt one too, reached from the same start: not worse
     assert tsp.tour_cost(c, descent) <= tsp.tour_cost(c, plain) + 1e-9
     assert tsp.tour_cost(c, deep) <= tsp.tour_cost(c, descent) + 1e-9
+
+
+def _held_karp_cost(c):
+    return tsp.solve_held_karp(c).cost
+
+
+def test_lin_kernighan_chains_keep_the_tracked_cost_and_beat_plain_three_opt():
+    from planning.local_search import local_search_tour, neighbour_lists
+
+    c = _utr_matrix(400, 4)
+    nb = neighbour_lists(c, 8)
+    start = np.random.default_rng(0).permutation(400)
+    costs = {}
+    for steps in (1, 10):
+        # the same start and candidates: 3-opt descent vs LK descent, then with kicks
+        t, info = local_search_tour(c, time_limit=None, kicks=0, initial_tour=start, neighbours=nb, chains=1,
+                                    lk_steps=steps)
+        assert sorted(t.tolist()) == list(range(400))
+        assert info["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t), abs=1e-9)
+        costs[steps] = tsp.tour_cost(c, t)
+        t2, info2 = local_search_tour(c, time_limit=None, kicks=1000, initial_tour=t, neighbours=nb, chains=1,
+                                      lk_steps=steps, seed=3)
+        assert info2["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t2), abs=1e-9)
+        assert tsp.tour_cost(c, t2) <= costs[steps] + 1e-9  # never worse than its start
+    # deep moves reach a much better local optimum from a random tour (typically 2-3x closer)
+    assert costs[10] < costs[1]
+
+
+def test_heuristic_with_merging_agrees_with_held_karp_and_never_worsens_its_start():
+    from planning.local_search import local_search_tour
+
+    for seed in range(3):
+        c = _utr_matrix(14, seed) if seed < 2 else _random_symmetric(14, seed)
+        opt = _held_karp_cost(c)
+        start = np.random.default_rng(seed).permutation(14)
+        t, info = local_search_tour(c, time_limit=0.3, merge=True, chains=3, initial_tour=start, seed=seed)
+        assert sorted(t.tolist()) == list(range(14))
+        assert info["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t), abs=1e-9)
+        assert tsp.tour_cost(c, t) == pytest.approx(opt, rel=1e-9)
+        assert info["merges"] and all(m["cost"] <= m["best_parent_cost"] + 1e-9 for m in info["merges"])
+    c = _utr_matrix(200, 5)
+    start = np.random.default_rng(1).permutation(200)
+    res = tsp.solve_local_search(c, time_limit=0.6, initial_order=start, use_fast_tsp=False)
+    _check_result(res, c)
+    assert res.cost <= tsp.tour_cost(c, start)
+    assert len(res.info["merges"]) == 2
+
+
+def test_merge_tours_is_optimal_over_the_union_graph():
+    from planning.exact import merge_tours
+
+    rng = np.random.default_rng(7)
+    for seed in range(4):
+        n = 12
+        c = _utr_matrix(n, 20 + seed) if seed % 2 else _random_symmetric(n, seed)
+        tours = [rng.permutation(n) for _ in range(3)]
+        merged, info = merge_tours(c, tours)
+        assert sorted(merged.tolist()) == list(range(n))
+        # independent truth: Held-Karp on the matrix where edges outside the union cost more
+        # than any tour
+        allowed = np.zeros((n, n), dtype=bool)
+        for t in tours:
+            allowed[t, np.roll(t, -1)] = allowed[np.roll(t, -1), t] = True
+        a, b = merged, np.roll(merged, -1)
+        assert allowed[a, b].all()  # the merged tour uses union edges only
+        restricted = np.where(allowed, c, c + 1000.0)
+        assert tsp.tour_cost(c, merged) == pytest.approx(_held_karp_cost(restricted), rel=1e-9)
+        assert tsp.tour_cost(c, merged) <= min(tsp.tour_cost(c, t) for t in tours) + 1e-9
+    with pytest.raises(ValueError, match="tours"):
+        merge_tours(c, [np.arange(n - 1)])
+
+
+def test_alpha_values_are_the_forced_one_tree_increase_and_the_bound_is_valid():
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    from planning.local_search import _alpha_values, alpha_neighbour_lists
+
+    n = 9
+    c = _utr_matrix(n, 11)
+    pi = np.random.default_rng(2).uniform(-0.3, 0.3, n)
+    alpha = _alpha_values(c, pi)
+    cp = c + pi[:, None] + pi[None, :]
+
+    def one_tree(w):
+        # minimum spanning tree of nodes 1..n-1 plus node 0's two cheapest edges
+        sub = w[1:, 1:] + 100.0  # positive weights: zeros are "no edge" for scipy
+        np.fill_diagonal(sub, 0.0)
+        return minimum_spanning_tree(sub).sum() - 100.0 * (n - 2) + np.sort(w[0, 1:])[:2].sum()
+
+    base = one_tree(cp)
+    for i in range(n):
+        for j in range(i + 1, n):
+            forced = cp.copy()
+            forced[i, j] = forced[j, i] = cp[i, j] - 50.0  # cheap enough to be in every 1-tree
+            assert alpha[i, j] == pytest.approx(one_tree(forced) + 50.0 - base, abs=1e-9)
+            assert alpha[i, j] >= -1e-9
+    # the ascent's 1-tree bound is below the optimum, the lists are valid candidates
+    c = _utr_matrix(13, 3)
+    lists, bound = alpha_neighbour_lists(c, 5)
+    assert bound <= _held_karp_cost(c) + 1e-9
+    assert lists.shape == (13, 5) and np.all(lists != np.arange(13)[:, None])
+    assert all(len(set(row)) == 5 for row in lists.tolist())
