@@ -16,6 +16,9 @@ joint space as in ch. 2 Methods (:data:`planning.costs.UTR_JOINT_RANGES`). Rows:
 * ``table-4-4``: 20 random views, given/random order vs optimised.
 * ``gtsp``: 30 views × 16 IK pairs (synthetic branch families) and robot-IK views, branches and
   order chosen together, against the nearest-branch practice.
+
+``--quick`` (CI) runs one small case of most rows in a few seconds; the full mode is the one whose
+numbers are reported.
 """
 
 from __future__ import annotations
@@ -117,10 +120,59 @@ def _peers(c, opt, n, seed, quick, rows):
                      ratio_to_optimum=rnd / opt))
 
 
+def _run_quick(device=None) -> list[dict]:
+    """A few seconds: one small instance of every row kind (CI smoke run)."""
+    rows: list[dict] = []
+    q = pc.random_configurations(300, rng=0)
+    t0 = time.perf_counter()
+    pc.move_time_matrix(q)
+    rows.append(_row("cost-matrix", 300, time.perf_counter() - t0, method="trapezoid, UTR"))
+    for n in (5, 9):
+        c = _instance(n, n)
+        r = tsp.solve_brute_force(c)
+        rows.append(_row("table-4-1", n, r.seconds, method="brute_force", cost=r.cost, optimal=r.optimal,
+                         dissertation_seconds=DISSERTATION_TABLE_4_1[n]))
+    for n in (5, 9, 12):
+        c = _instance(n, n)
+        r = tsp.solve_exact(c)
+        rows.append(_row("table-4-1", n, r.seconds, method="exact", cost=r.cost, optimal=r.optimal,
+                         dissertation_seconds=DISSERTATION_TABLE_4_1[n]))
+    for n in (30, 50):
+        c = _instance(n, 1000 + n)
+        ex = tsp.solve_exact(c, device=device)
+        ttr = tsp.solve_branch_and_bound(c, to_the_right=True)
+        rows.append(_row("table-4-2", n, ttr.seconds, method="to-the-right", cost=ttr.cost,
+                         lower_bound=ttr.lower_bound, optimal=ttr.optimal, gap_percent=_gap(ttr.cost, ex.cost),
+                         dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
+        rows.append(_row("table-4-2", n, ex.seconds, method="exact", cost=ex.cost, lower_bound=ex.lower_bound,
+                         optimal=ex.optimal, dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
+    c = _instance(100, 0)
+    ex = tsp.solve_exact(c, device=device)
+    rows.append(_row("exact", 100, ex.seconds, method="exact", seed=0, cost=ex.cost, lower_bound=ex.lower_bound,
+                     optimal=ex.optimal, edges_kept=ex.info.get("edges_kept"), nodes=ex.info.get("nodes")))
+    r = tsp.solve_local_search(c, time_limit=0.3, use_fast_tsp=False, device=device)
+    rows.append(_row("heuristic", 100, r.seconds, method="local (pure)", seed=0, cost=r.cost,
+                     gap_percent=_gap(r.cost, ex.cost)))
+    q = pc.random_configurations(20, rng=0)
+    c = pc.move_time_matrix(q)
+    ex = tsp.solve_exact(c)
+    rows.append(_row("table-4-4", 20, ex.seconds, method="exact", seed=0,
+                     given_order_seconds=tsp.tour_cost(c, np.arange(20)), optimised_seconds=ex.cost,
+                     dissertation_random=56.18, dissertation_optimised=25.11))
+    views = gtsp.synthetic_branches(10, rng=0)
+    d = gtsp.branch_cost_tensor(views, pc.BOTH_LIMITS)
+    e = gtsp.solve_gtsp(d, "exact", time_limit=1.0)
+    rows.append(_row("gtsp", 10, e.seconds, method="exact, 1 s limit (synthetic 2x8 branches)", cost=e.cost,
+                     lower_bound=e.lower_bound, optimal=e.optimal, gap_percent=_gap(e.cost, e.lower_bound)))
+    return rows
+
+
 def run(quick: bool = False, device=None) -> list[dict]:
     rows: list[dict] = []
     # warm the Warp kernel so compilation stays out of the numbers
     tsp.solve_local_search(_instance(50, 0), time_limit=0.05, device=device)
+    if quick:
+        return rows + _run_quick(device)
 
     # cost matrix
     q = pc.random_configurations(1000, rng=0)

@@ -451,7 +451,7 @@ def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_
 
 
 def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None, k_neighbours: int = 8,
-               device=None, verbose: bool = False, node_rounds: int = 6):
+               device=None, verbose: bool = False, node_rounds: int = 6, node_flows: int | None = None):
     """Optimal closed tour of the symmetric matrix ``m`` (zero diagonal) by branch and cut.
 
     Parameters
@@ -470,6 +470,9 @@ def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None
         Print progress.
     node_rounds : int
         Cutting rounds per branch-and-cut node.
+    node_flows : int, optional
+        Max-flow sinks of the subtour separation at branch-and-cut nodes (None: all, exact
+        separation; a number: cheaper nodes with possibly weaker bounds).
 
     Returns
     -------
@@ -584,7 +587,7 @@ def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None
         return tour
 
     best, lower, nodes, timed_out = _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc[fi, fj], deadline,
-                                                    node_rounds, primal, log)
+                                                    node_rounds, primal, log, node_flows=node_flows)
     info.update({"nodes": nodes, "cuts": len(pool), "timed_out": timed_out})
     log(f"done: {nodes} nodes, bound {lower:.6f}, tour {float(m[best, np.roll(best, -1)].sum()):.6f}")
     return best, lower, info
