@@ -2,8 +2,9 @@
 
 Modules: :mod:`planning.costs` (synchronised rest-to-rest move times, Table 4-3 limits),
 :mod:`planning.tsp` (brute force, Held–Karp, Little's branch and bound and its to-the-right
-variation, nearest neighbour, 2-opt/Or-opt local search, proven-optimal integer programming),
-:mod:`planning.gtsp` (one IK branch per view chosen with the order), :mod:`planning.views`
+variation, nearest neighbour, iterated Lin–Kernighan search with tour merging, proven-optimal
+integer programming), :mod:`planning.gtsp` (one IK branch per view chosen with the order),
+:mod:`planning.views`
 (CSV files, random views, imaging views -> joint configurations via :mod:`robots`).
 Units: mm, rad, s.
 """

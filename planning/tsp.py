@@ -23,8 +23,9 @@ Solvers (:func:`solve` dispatches by name):
                        (Fig. 4-3), depth first with a heuristic upper bound
 ``to-the-right``       the same, stopping at the first complete tour (Table 4-2)     heuristic
 ``nearest``            nearest neighbour                                            heuristic
-``local``              2-opt + Or-opt iterated local search (Warp kernel), polished  heuristic
-                       fast-tsp tour when that optional package is installed
+``local``              iterated Lin–Kernighan search (Warp kernel, alpha-nearness    heuristic
+                       candidates) with tour merging; polishes a fast-tsp tour when
+                       that optional package is installed
 ``exact``              integer program with subtour cuts and reduced-cost edge        exact
                        fixing (scipy.optimize.milp / HiGHS), proves optimality
 =====================  ===========================================================  =========
@@ -544,7 +545,7 @@ def solve_branch_and_bound(costs, open_path: bool = False, start=None, to_the_ri
         Seconds; the exact search stops there and returns the best tour and bound so far.
     initial_order : array_like, optional
         A known order whose cost seeds the upper bound (exact search only). By default the
-        exact search is seeded with the 2-opt/Or-opt tour of :func:`solve_local_search`.
+        exact search is seeded with the tour of :func:`solve_local_search`.
     node_limit : int, optional
         Stop after this many expanded nodes.
     """
@@ -602,7 +603,7 @@ def solve_nearest_neighbour(costs, open_path: bool = False, start=None) -> TourR
 def solve_local_search(costs, open_path: bool = False, start=None, time_limit: float | None = 1.0,
                        initial_order=None, seed: int = 0, kicks: int | None = None,
                        use_fast_tsp: bool = True, device=None) -> TourResult:
-    """2-opt + Or-opt iterated local search (see :mod:`planning.local_search`)."""
+    """Iterated Lin–Kernighan search with tour merging (see :mod:`planning.local_search`)."""
     from .local_search import local_search_tour
 
     t0 = time.perf_counter()
