@@ -584,6 +584,55 @@ def test_cuts_found_are_valid_for_every_tour_and_cut_off_the_lp_point():
     assert found["subtour"] > 0 and found["comb"] > 0
 
 
+def test_warm_started_lp_equals_the_linprog_lp_and_both_prove_the_same_optimum(monkeypatch):
+    """The branch and cut's warm-started HiGHS LP (SciPy's bindings) against linprog from
+    scratch: the same optimum value and reduced costs under the same cuts and the random bounds
+    of branch-and-cut nodes, infeasible nodes included; then the whole exact solver on both."""
+    from planning import exact
+
+    if exact._highs_core() is None:
+        pytest.skip("this SciPy has no HiGHS bindings: only the linprog path exists")
+    rng = np.random.default_rng(8)
+    n = 40
+    c = _utr_matrix(n, 21)
+    ei, ej = np.triu_indices(n, 1)
+    pool = exact._CutPool(n)
+    warm, cold = exact._make_lp(c, n, ei, ej, pool), exact._LP(c, n, ei, ej, pool)
+    assert isinstance(warm, exact._WarmLP)
+    for _ in range(8):  # cutting rounds: rows are added to the warm LP between solves
+        s_w, x_w, obj_w, rc_w, *_ = warm.solve()
+        s_c, x_c, obj_c, rc_c, *_ = cold.solve()
+        assert s_w == s_c == 0 and obj_w == pytest.approx(obj_c, rel=1e-10)
+        if not exact._separate(n, ei, ej, x_c, pool):
+            break
+    assert len(pool) > 0
+    statuses = set()
+    for _ in range(30):  # node bounds: some edges fixed to 0 or 1
+        lo, hi = np.zeros(len(ei)), np.ones(len(ei))
+        pick = rng.choice(len(ei), 6, replace=False)
+        ones = pick[:rng.integers(0, 4)]
+        lo[ones] = 1.0
+        hi[pick[len(ones):]] = 0.0
+        (s_w, _, obj_w, rc_w, *_), (s_c, _, obj_c, rc_c, *_) = warm.solve(lo, hi), cold.solve(lo, hi)
+        assert s_w == s_c
+        statuses.add(s_w)
+        if s_w == 0:
+            assert obj_w == pytest.approx(obj_c, rel=1e-9)
+            # the duals may differ (degenerate LPs) but each must be a valid certificate: forcing
+            # a free edge into the LP raises its value by at least that edge's reduced cost
+            free = np.flatnonzero((lo == 0) & (hi == 1))
+            for e in free[np.argsort(-rc_w[free])][:2]:
+                forced = lo.copy()
+                forced[e] = 1.0
+                s_f, _, obj_f, *_ = cold.solve(forced, hi)
+                assert s_f == 2 or obj_f >= obj_w + rc_w[e] - 1e-7 * obj_w
+    assert 0 in statuses
+    ref = tsp.solve_exact(c)
+    monkeypatch.setattr(exact, "_highs_core", lambda: None)
+    slow = tsp.solve_exact(c)
+    assert ref.optimal and slow.optimal and ref.cost == pytest.approx(slow.cost, rel=1e-12)
+
+
 def test_local_search_moves_keep_the_tracked_cost_and_beat_two_opt_alone():
     from planning.local_search import local_search_tour
 
