@@ -60,8 +60,11 @@ VARIANTS = {
 }
 
 
-def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, repeat):
-    """Time the backprojection kernels on one problem with the data already on the device."""
+def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, repeat, keep=True):
+    """Time the backprojection kernels on one problem with the data already on the device.
+
+    ``keep=False`` frees each kernel's volume before the next one runs (large ladder sizes:
+    one 2048^3 volume is 32 GiB)."""
     import warp as wp
 
     from cbct.fdk import _Backprojector, _voxel_matrices, view_weights
@@ -89,7 +92,9 @@ def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, 
                 bp.add(views, matrices, weights)
 
         t = time_call(once, device=device, warmup=1, repeat=repeat)
-        volumes[name] = bp.volume
+        if keep:
+            volumes[name] = bp.volume
+        del bp
         rows.append({"name": f"backprojection/{name}", "size": label, "seconds": t["seconds"],
                      "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS", "runs": t["runs"]})
     return rows, volumes, matrices, weights
@@ -202,7 +207,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                          "note": f"needs {need / 2**30:.1f} GiB of device memory"})
             continue
         r, vols, _, _ = _backprojection_rows(geometry, g, device, filtered, ["columns", "columns-long", "texture"],
-                                             f"{size}^3 x {main['views']}", max(1, min(repeat, 3)))
+                                             f"{size}^3 x {main['views']}", max(1, min(repeat, 3)), keep=False)
         if on_gpu:
             r[0]["peak_device_bytes"] = int(4 * (g.n_voxels + filtered.size))
         rows += r

@@ -1,15 +1,29 @@
 #!/usr/bin/env bash
-# On a CUDA machine, from the repository root: run every CUDA test and the GPU benchmarks
-# (the dissertation's 512^3 problem, the 128^3..2048^3 ladder, phantoms, the 2048^3 streaming
-# entry). Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md from the JSON with
-#   python -m benchmarks.results_md benchmarks/runs/*.json $OUT/gpu-*.json
-# CBCT_BENCH_LADDER (e.g. "1024" or "none") shortens the ladder when time is short.
+# On a CUDA machine, from the repository root: the CUDA tests and the GPU benchmarks, in steps
+# that each fit one call of the device tool:
+#   bash benchmarks/gpu-check.sh tests recon        # CUDA tests; the dissertation's 512^3 problem
+#   bash benchmarks/gpu-check.sh ladder phantoms    # the 512^3 problem again + the 128^3..2048^3 ladder; phantoms
+#   bash benchmarks/gpu-check.sh scale              # out-of-core 2048^3 FDK under a 16 GB budget
+# (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
+#   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
+# STEP_TIMEOUT (seconds, default 580) bounds each step, so one failure does not eat the call.
 set -u
 out=${OUT:-.}
+limit=${STEP_TIMEOUT:-580}
 export PYTHONUNBUFFERED=1
+steps=${*:-tests recon ladder phantoms scale}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-python3 -m pytest -q -rs -p no:cacheprovider tests -k cuda 2>&1 | tee "$out/pytest-cuda.log" | tail -15
-python3 -m benchmarks --only reconstruction --device cuda --json "$out/gpu-reconstruction.json" 2>&1 \
-    | tee "$out/bench-reconstruction.log" | tail -40
-python3 -m benchmarks --only phantoms,scale --device cuda --json "$out/gpu-phantoms-scale.json" 2>&1 \
-    | tee "$out/bench-phantoms-scale.log" | tail -20
+for step in $steps; do
+    echo "== $step ($(date +%T))"
+    case $step in
+        tests) timeout "$limit" python3 -m pytest -q -rs -p no:cacheprovider tests -k cuda 2>&1 \
+                   | tee "$out/pytest-cuda.log" | tail -25 ;;
+        recon) CBCT_BENCH_LADDER=none timeout "$limit" python3 -m benchmarks --only reconstruction --device cuda \
+                   --json "$out/gpu-reconstruction.json" 2>&1 | tee "$out/bench-reconstruction.log" | tail -30 ;;
+        ladder) timeout "$limit" python3 -m benchmarks --only reconstruction --device cuda \
+                   --json "$out/gpu-reconstruction-ladder.json" 2>&1 | tee "$out/bench-ladder.log" | tail -30 ;;
+        phantoms|scale) timeout "$limit" python3 -m benchmarks --only "$step" --device cuda \
+                   --json "$out/gpu-$step.json" 2>&1 | tee "$out/bench-$step.log" | tail -20 ;;
+        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale)"; exit 2 ;;
+    esac
+done

@@ -578,6 +578,32 @@ def test_cuda_and_cpu_compute_the_same_function():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(a).max())
 
 
+@pytest.mark.skipif(not cuda_available(), reason="no CUDA GPU")
+def test_every_cuda_kernel_variant_matches_the_cpu():
+    """Each GPU-only path (texture sampling of the ray-marcher, the column, texture and voxel
+    backprojection kernels, the tile-FFT device filter) against the CPU on one tilted scan.
+    Hardware texture filtering keeps 8 fractional bits, hence the looser texture tolerances."""
+    rng = np.random.default_rng(5)
+    g = random_geometry(rng, n=6, shape=(24, 30), distance=70.0)
+    grid = VolumeGrid((20, 22, 18), (1.0, 0.9, 1.1))
+    x = rng.random(grid.shape).astype(np.float32)
+    ref = forward_project(x, g, grid, method="raymarch", device="cpu")
+    for sampler, tol in (("exact", 1e-4), ("texture", 5e-3)):
+        got = forward_project(x, g, grid, method="raymarch", sampler=sampler, device="cuda")
+        assert np.abs(got - ref).max() <= tol * np.abs(ref).max(), sampler
+    c = circle(np.linspace(0, 2 * np.pi, 40, endpoint=False))
+    p = line_integrals(c, BALL)
+    grid = VolumeGrid(24, 2.0)
+    import warnings
+
+    warnings.simplefilter("error")  # the device filter's host fallback warns: that is a failure here
+    for window in ("ram-lak", "hann"):
+        cpu = fdk(p, c, grid, filter=window, device="cpu")
+        for kernel, tol in (("columns", 1e-4), ("voxel", 1e-4), ("texture", 5e-3)):
+            got = fdk(p, c, grid, filter=window, backprojector=kernel, device="cuda")
+            assert np.abs(got - cpu).max() <= tol * np.abs(cpu).max(), (window, kernel)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_device_arrays_in_and_out(device):
     import warp as wp
