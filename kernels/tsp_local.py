@@ -1,14 +1,16 @@
-"""Warp kernel: iterated local search (2-opt, Or-opt, sequential 3-opt) for symmetric TSP tours.
+"""Warp kernel: iterated local search (2-opt, Or-opt, Lin–Kernighan) for symmetric TSP tours.
 
 One thread runs one independent search chain over its own rows of the state arrays (array
 representation of the tour with a position index, a FIFO of "active" cities with don't-look
-bits). Moves: 2-opt and Or-opt over neighbour lists, then sequential 3-opt moves (Lin–Kernighan
-depth 3, both the 2-opt-closable and the segment-exchange cases). Each kick is a double bridge
-(three consecutive segments B C D -> D C B, a non-sequential 4-change that 3-opt moves cannot
-undo), either local (short random segments) or between cities near in space (cut after a random
-city and three of its neighbours' neighbours), followed by local search from the touched cities;
-a kicked tour that ends worse than the chain's best is rolled back. The kernel is pure: costs,
-neighbour lists and state arrays in, state arrays out.
+bits). Moves: 2-opt and Or-opt over neighbour lists, then Lin–Kernighan moves built of sequential
+3-opt sub-moves (as LKH's with 3-opt basic moves): every alternative of a step is evaluated on the
+tour as it stands, the first gainful sub-move ends the move, else the one of largest open gain is
+applied and the chain goes on from it; a chain without gain is undone from its flip log. Each kick
+is a double bridge (three consecutive segments B C D -> D C B, a non-sequential 4-change that
+sequential moves cannot undo), either local (short random segments) or between cities near in
+space (cut after a random city and three of its neighbours' neighbours), followed by local search
+from the touched cities; a kicked tour that ends worse than the chain's best is rolled back. The
+kernel is pure: costs, neighbour lists and state arrays in, state arrays out.
 """
 
 import warp as wp
@@ -196,102 +198,223 @@ def _between(pos: wp.array2d(dtype=wp.int32), c: int, a: int, x: int, b: int, fw
 
 
 @wp.func
-def _three_opt_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
-                    tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
-                    queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
-                    qstate: wp.array2d(dtype=wp.int32), c: int, t1: int, n: int, k_neigh: int, k_deep: int):
-    """First improving sequential 3-opt move from ``t1`` (Lin–Kernighan notation: remove
-    (t1,t2), add (t2,t3), remove (t3,t4), add (t4,t5), remove (t5,t6), add (t6,t1), every partial
-    gain positive). With t4 before t3 the first exchange closes as a 2-opt move and the third
-    one is a second 2-opt move on the result; with t4 after t3, t5 must lie between t2 and t3 and
-    both neighbours t6 of t5 close a tour (a segment exchange, or two reversals). Applied as
-    2-opt moves; returns the gain (0 when none)."""
+def _flip_logged(tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                 lk_log: wp.array2d(dtype=wp.int32), slot: int, c: int, x: int, y: int, u: int, n: int):
+    """The 2-opt move of :func:`_two_opt_move` (remove (x, y), (u, v), add (x, u), (y, v)),
+    recording the reversed positions in ``lk_log[c, slot..slot+1]``: reversing them again
+    undoes it."""
+    i0 = int(0)
+    j0 = int(0)
+    if _succ(tour, pos, c, x, n) == y:
+        i0 = pos[c, y]
+        j0 = pos[c, u]
+    else:
+        i0 = pos[c, u]
+        j0 = pos[c, y]
+    lk_log[c, slot] = i0
+    lk_log[c, slot + 1] = j0
+    _reverse(tour, pos, c, i0, j0, n)
+
+
+@wp.func
+def _tabu(lk_log: wp.array2d(dtype=wp.int32), c: int, base: int, steps: int, x: int, y: int):
+    """True when (x, y) is an edge added by one of the first ``steps`` sub-moves of the chain
+    (its cities t2..t6 are stored from ``base``, five per step: added edges (t2, t3), (t4, t5))."""
+    for d in range(steps):
+        a = lk_log[c, base + 5 * d]
+        b = lk_log[c, base + 5 * d + 1]
+        e = lk_log[c, base + 5 * d + 2]
+        f = lk_log[c, base + 5 * d + 3]
+        if (a == x and b == y) or (a == y and b == x) or (e == x and f == y) or (e == y and f == x):
+            return True
+    return False
+
+
+@wp.func
+def _best_sub_move(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
+                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                   lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int, t2: int, g0: wp.float64, n: int,
+                   k_neigh: int, k_deep: int, base: int, steps: int, scratch: int):
+    """The first gainful sequential 2- or 3-opt sub-move that removes (t1, t2) (partial gains
+    from ``g0`` = gain so far + c(t1, t2)), else the one whose open gain
+    g0 − c(t2,t3) + c(t3,t4) − c(t4,t5) + c(t5,t6) is largest (to continue the chain from
+    (t1, t6)). Writes kind (−1 none; 0 2-opt; 1 two 2-opt moves; 2, 3 segment exchanges),
+    gainful flag and t3..t6 to ``lk_log[c, scratch..]``; returns the closed gain (gainful) or
+    the open gain. Removed edges never are edges the chain added (``_tabu``)."""
     eps = wp.float64(1e-10)
-    zero = wp.float64(0.0)
-    for fwd in range(2):
-        t2 = _step(tour, pos, c, t1, n, fwd)
-        g0 = costs[t1, t2]
-        for k3 in range(k_neigh):
-            t3 = neigh[t2, k3]
-            g1 = g0 - costs[t2, t3]
-            if g1 <= eps:
-                break
-            if t3 == t1 or t3 == _step(tour, pos, c, t2, n, fwd):
+    fwd = int(0)
+    if _succ(tour, pos, c, t1, n) == t2:
+        fwd = 1
+    lk_log[c, scratch] = -1
+    lk_log[c, scratch + 1] = 0
+    best_open = wp.float64(-1.0e300)
+    for k3 in range(k_neigh):
+        t3 = neigh[t2, k3]
+        g1 = g0 - costs[t2, t3]
+        if g1 <= eps:
+            break
+        if t3 == t1 or t3 == _step(tour, pos, c, t2, n, fwd):
+            continue
+        for side in range(2):
+            t4 = int(0)
+            if side == 0:
+                t4 = _step(tour, pos, c, t3, n, 1 - fwd)
+            else:
+                t4 = _step(tour, pos, c, t3, n, fwd)
+            if t4 == t2 or t4 == t1:
                 continue
-            for side in range(2):
-                t4 = int(0)
-                if side == 0:
-                    t4 = _step(tour, pos, c, t3, n, 1 - fwd)
-                else:
-                    t4 = _step(tour, pos, c, t3, n, fwd)
-                if t4 == t2 or t4 == t1:
+            if _tabu(lk_log, c, base, steps, t3, t4):
+                continue
+            g2 = g1 + costs[t3, t4]
+            if side == 0:
+                gain2 = g2 - costs[t4, t1]
+                if gain2 > eps:
+                    lk_log[c, scratch] = 0
+                    lk_log[c, scratch + 1] = 1
+                    lk_log[c, scratch + 2] = t3
+                    lk_log[c, scratch + 3] = t4
+                    lk_log[c, scratch + 4] = -1
+                    lk_log[c, scratch + 5] = -1
+                    return gain2
+            for k5 in range(k_deep):
+                t5 = neigh[t4, k5]
+                g3 = g2 - costs[t4, t5]
+                if g3 <= eps:
+                    break
+                if t5 == t1 or t5 == t3:
                     continue
-                g2 = g1 + costs[t3, t4]
                 if side == 0:
-                    gain2 = g2 - costs[t4, t1]
-                    if gain2 > eps:
-                        _two_opt_move(tour, pos, c, t1, t2, t4, t3, n)
-                        _push(queue, inq, qstate, c, t1, n)
-                        _push(queue, inq, qstate, c, t2, n)
-                        _push(queue, inq, qstate, c, t3, n)
-                        _push(queue, inq, qstate, c, t4, n)
-                        return gain2
-                for k5 in range(k_deep):
-                    t5 = neigh[t4, k5]
-                    g3 = g2 - costs[t4, t5]
-                    if g3 <= eps:
-                        break
-                    if t5 == t1 or t5 == t3:
+                    # after the 2-opt move the tour reads t1 t4 ... t2 t3 ...; t6 precedes t5
+                    t6 = int(0)
+                    if _between(pos, c, t2, t5, t4, fwd, n):
+                        t6 = _step(tour, pos, c, t5, n, fwd)
+                    else:
+                        t6 = _step(tour, pos, c, t5, n, 1 - fwd)
+                    if t6 == t4 or t6 == t1:
                         continue
-                    if side == 0:
-                        # after the 2-opt move the tour reads t1 t4 ... t2 t3 ...; t6 precedes t5
+                    if _tabu(lk_log, c, base, steps, t5, t6):
+                        continue
+                    g_open = g3 + costs[t5, t6]
+                    gain = g_open - costs[t6, t1]
+                    if gain > eps or g_open > best_open:
+                        lk_log[c, scratch] = 1
+                        lk_log[c, scratch + 2] = t3
+                        lk_log[c, scratch + 3] = t4
+                        lk_log[c, scratch + 4] = t5
+                        lk_log[c, scratch + 5] = t6
+                        best_open = g_open
+                        if gain > eps:
+                            lk_log[c, scratch + 1] = 1
+                            return gain
+                else:
+                    if not _between(pos, c, t2, t5, t3, fwd, n):
+                        continue
+                    for s6 in range(2):
                         t6 = int(0)
-                        if _between(pos, c, t2, t5, t4, fwd, n):
+                        if s6 == 0:
                             t6 = _step(tour, pos, c, t5, n, fwd)
                         else:
+                            if t5 == t2:
+                                continue
                             t6 = _step(tour, pos, c, t5, n, 1 - fwd)
-                        if t6 == t4 or t6 == t1:
+                        if _tabu(lk_log, c, base, steps, t5, t6):
                             continue
-                        gain = g3 + costs[t5, t6] - costs[t6, t1]
-                        if gain > eps:
-                            _two_opt_move(tour, pos, c, t1, t2, t4, t3, n)
-                            _two_opt_move(tour, pos, c, t1, t4, t6, t5, n)
-                            _push(queue, inq, qstate, c, t1, n)
-                            _push(queue, inq, qstate, c, t2, n)
-                            _push(queue, inq, qstate, c, t3, n)
-                            _push(queue, inq, qstate, c, t4, n)
-                            _push(queue, inq, qstate, c, t5, n)
-                            _push(queue, inq, qstate, c, t6, n)
-                            return gain
-                    else:
-                        if not _between(pos, c, t2, t5, t3, fwd, n):
-                            continue
-                        for s6 in range(2):
-                            t6 = int(0)
-                            if s6 == 0:
-                                t6 = _step(tour, pos, c, t5, n, fwd)
-                            else:
-                                if t5 == t2:
-                                    continue
-                                t6 = _step(tour, pos, c, t5, n, 1 - fwd)
-                            gain = g3 + costs[t5, t6] - costs[t6, t1]
+                        g_open = g3 + costs[t5, t6]
+                        gain = g_open - costs[t6, t1]
+                        if gain > eps or g_open > best_open:
+                            lk_log[c, scratch] = 2 + s6
+                            lk_log[c, scratch + 2] = t3
+                            lk_log[c, scratch + 3] = t4
+                            lk_log[c, scratch + 4] = t5
+                            lk_log[c, scratch + 5] = t6
+                            best_open = g_open
                             if gain > eps:
-                                if s6 == 0:
-                                    # t1 [t2..t5][t6..t3] t4 -> t1 [t6..t3][t2..t5] t4
-                                    _two_opt_move(tour, pos, c, t1, t2, t3, t4, n)
-                                    _two_opt_move(tour, pos, c, t1, t3, t6, t5, n)
-                                    _two_opt_move(tour, pos, c, t3, t5, t2, t4, n)
-                                else:
-                                    # t1 [t2..t6][t5..t3] t4 -> t1 [t6..t2][t3..t5] t4
-                                    _two_opt_move(tour, pos, c, t1, t2, t6, t5, n)
-                                    _two_opt_move(tour, pos, c, t2, t5, t3, t4, n)
-                                _push(queue, inq, qstate, c, t1, n)
-                                _push(queue, inq, qstate, c, t2, n)
-                                _push(queue, inq, qstate, c, t3, n)
-                                _push(queue, inq, qstate, c, t4, n)
-                                _push(queue, inq, qstate, c, t5, n)
-                                _push(queue, inq, qstate, c, t6, n)
+                                lk_log[c, scratch + 1] = 1
                                 return gain
+    return best_open
+
+
+@wp.func
+def _apply_sub_move(tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                    lk_log: wp.array2d(dtype=wp.int32), c: int, flips: int, kind: int,
+                    t1: int, t2: int, t3: int, t4: int, t5: int, t6: int, n: int):
+    """Apply a sub-move of :func:`_best_sub_move` as 2-opt moves logged from flip ``flips``;
+    returns the number of flips."""
+    if kind == 0:
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t4, n)
+        return 1
+    if kind == 1:
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t4, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t1, t4, t6, n)
+        return 2
+    if kind == 2:
+        # t1 [t2..t5][t6..t3] t4 -> t1 [t6..t3][t2..t5] t4
+        _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t3, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t1, t3, t6, n)
+        _flip_logged(tour, pos, lk_log, 2 * flips + 4, c, t3, t5, t2, n)
+        return 3
+    # t1 [t2..t6][t5..t3] t4 -> t1 [t6..t2][t3..t5] t4
+    _flip_logged(tour, pos, lk_log, 2 * flips, c, t1, t2, t6, n)
+    _flip_logged(tour, pos, lk_log, 2 * flips + 2, c, t2, t5, t3, n)
+    return 2
+
+
+@wp.func
+def _lk_chain_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
+                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
+                   queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
+                   qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, t1: int,
+                   n: int, k_neigh: int, k_deep: int, max_steps: int):
+    """Lin–Kernighan move from ``t1`` built of sequential 3-opt sub-moves (as LKH's with 3-opt
+    basic moves): each step picks, among the sub-moves that remove the chain's open edge
+    (t1, t2), the first gainful one (applied, done) or else the one of largest open gain, which is
+    applied (a worse tour that has edge (t1, t6)) and the chain goes on from (t1, t6), up to
+    ``max_steps`` sub-moves. Alternatives are evaluated on the tour as it stands (no trial flips);
+    a chain that ends without gain is undone from the flip log. ``max_steps`` = 1 is plain
+    sequential 3-opt. Returns the gain (0, tour unchanged, when none)."""
+    zero = wp.float64(0.0)
+    eps = wp.float64(1e-10)
+    base = 6 * max_steps
+    scratch = 11 * max_steps
+    for fwd0 in range(2):
+        t2 = _step(tour, pos, c, t1, n, fwd0)
+        gained = wp.float64(0.0)
+        flips = int(0)
+        for step in range(max_steps):
+            value = _best_sub_move(costs, neigh, tour, pos, lk_log, c, t1, t2, gained + costs[t1, t2], n,
+                                   k_neigh, k_deep, base, step, scratch)
+            kind = lk_log[c, scratch]
+            if kind < 0:
+                break
+            gainful = lk_log[c, scratch + 1]
+            if gainful == 0 and (step == max_steps - 1 or value <= eps):
+                break
+            t3 = lk_log[c, scratch + 2]
+            t4 = lk_log[c, scratch + 3]
+            t5 = lk_log[c, scratch + 4]
+            t6 = lk_log[c, scratch + 5]
+            flips = flips + _apply_sub_move(tour, pos, lk_log, c, flips, kind, t1, t2, t3, t4, t5, t6, n)
+            lk_log[c, base + 5 * step] = t2
+            lk_log[c, base + 5 * step + 1] = t3
+            lk_log[c, base + 5 * step + 2] = t4
+            lk_log[c, base + 5 * step + 3] = t5
+            lk_log[c, base + 5 * step + 4] = t6
+            if gainful == 1:
+                _push(queue, inq, qstate, c, t1, n)
+                for d in range(step + 1):
+                    for k in range(5):
+                        x = lk_log[c, base + 5 * d + k]
+                        if x >= 0:
+                            _push(queue, inq, qstate, c, x, n)
+                return value
+            gained = value - costs[t6, t1]
+            if _succ(tour, pos, c, t1, n) != t6 and _pred(tour, pos, c, t1, n) != t6:
+                break  # not the expected tour (cannot happen for a valid sub-move): stop, undo
+            t2 = t6
+        # no gain: undo this chain's flips, last first
+        while flips > 0:
+            flips = flips - 1
+            _reverse(tour, pos, c, lk_log[c, 2 * flips], lk_log[c, 2 * flips + 1], n)
     return zero
 
 
@@ -299,7 +422,8 @@ def _three_opt_city(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype
 def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=wp.int32),
                   tour: wp.array2d(dtype=wp.int32), pos: wp.array2d(dtype=wp.int32),
                   queue: wp.array2d(dtype=wp.int32), inq: wp.array2d(dtype=wp.int32),
-                  qstate: wp.array2d(dtype=wp.int32), c: int, n: int, k_neigh: int, k_deep: int):
+                  qstate: wp.array2d(dtype=wp.int32), lk_log: wp.array2d(dtype=wp.int32), c: int, n: int,
+                  k_neigh: int, k_deep: int, lk_steps: int):
     """Run moves until the queue of active cities is empty; returns the total gain."""
     total = wp.float64(0.0)
     while qstate[c, 1] > 0:
@@ -309,10 +433,10 @@ def _local_search(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=w
         inq[c, a] = 0
         g = _improve_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh)
         if g == wp.float64(0.0) and k_deep > 0:
-            g = _three_opt_city(costs, neigh, tour, pos, queue, inq, qstate, c, a, n, k_neigh, k_deep)
+            g = _lk_chain_city(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, a, n, k_neigh, k_deep,
+                               lk_steps)
         total = total + g
     return total
-
 
 @wp.func
 def _tour_length(costs: wp.array2d(dtype=wp.float64), tour: wp.array2d(dtype=wp.int32), c: int, n: int):
@@ -334,9 +458,11 @@ def ils_kernel(
     inq: wp.array2d(dtype=wp.int32),
     qstate: wp.array2d(dtype=wp.int32),
     buf: wp.array2d(dtype=wp.int32),
+    lk_log: wp.array2d(dtype=wp.int32),
     n: int,
     k_neigh: int,
     k_deep: int,
+    lk_steps: int,
     kicks: int,
     seg_max: int,
     seed: int,
@@ -355,7 +481,7 @@ def ils_kernel(
         qstate[c, 1] = 0
         for i in range(n):
             _push(queue, inq, qstate, c, tour[c, i], n)
-        _local_search(costs, neigh, tour, pos, queue, inq, qstate, c, n, k_neigh, k_deep)
+        _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_steps)
         best_cost[c] = _tour_length(costs, tour, c, n)
         for i in range(n):
             best[c, i] = tour[c, i]
@@ -452,7 +578,7 @@ def ils_kernel(
         _push(queue, inq, qstate, c, c1, n)
         _push(queue, inq, qstate, c, d1, n)
         _push(queue, inq, qstate, c, e, n)
-        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, c, n, k_neigh, k_deep)
+        cur = cur - _local_search(costs, neigh, tour, pos, queue, inq, qstate, lk_log, c, n, k_neigh, k_deep, lk_steps)
         if cur < best_cost[c] - eps:
             best_cost[c] = cur
             for k in range(n):

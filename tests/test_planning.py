@@ -584,6 +584,55 @@ def test_cuts_found_are_valid_for_every_tour_and_cut_off_the_lp_point():
     assert found["subtour"] > 0 and found["comb"] > 0
 
 
+def test_warm_started_lp_equals_the_linprog_lp_and_both_prove_the_same_optimum(monkeypatch):
+    """The branch and cut's warm-started HiGHS LP (SciPy's bindings) against linprog from
+    scratch: the same optimum value and reduced costs under the same cuts and the random bounds
+    of branch-and-cut nodes, infeasible nodes included; then the whole exact solver on both."""
+    from planning import exact
+
+    if exact._highs_core() is None:
+        pytest.skip("this SciPy has no HiGHS bindings: only the linprog path exists")
+    rng = np.random.default_rng(8)
+    n = 40
+    c = _utr_matrix(n, 21)
+    ei, ej = np.triu_indices(n, 1)
+    pool = exact._CutPool(n)
+    warm, cold = exact._make_lp(c, n, ei, ej, pool), exact._LP(c, n, ei, ej, pool)
+    assert isinstance(warm, exact._WarmLP)
+    for _ in range(8):  # cutting rounds: rows are added to the warm LP between solves
+        s_w, x_w, obj_w, rc_w, *_ = warm.solve()
+        s_c, x_c, obj_c, rc_c, *_ = cold.solve()
+        assert s_w == s_c == 0 and obj_w == pytest.approx(obj_c, rel=1e-10)
+        if not exact._separate(n, ei, ej, x_c, pool):
+            break
+    assert len(pool) > 0
+    statuses = set()
+    for _ in range(30):  # node bounds: some edges fixed to 0 or 1
+        lo, hi = np.zeros(len(ei)), np.ones(len(ei))
+        pick = rng.choice(len(ei), 6, replace=False)
+        ones = pick[:rng.integers(0, 4)]
+        lo[ones] = 1.0
+        hi[pick[len(ones):]] = 0.0
+        (s_w, _, obj_w, rc_w, *_), (s_c, _, obj_c, rc_c, *_) = warm.solve(lo, hi), cold.solve(lo, hi)
+        assert s_w == s_c
+        statuses.add(s_w)
+        if s_w == 0:
+            assert obj_w == pytest.approx(obj_c, rel=1e-9)
+            # the duals may differ (degenerate LPs) but each must be a valid certificate: forcing
+            # a free edge into the LP raises its value by at least that edge's reduced cost
+            free = np.flatnonzero((lo == 0) & (hi == 1))
+            for e in free[np.argsort(-rc_w[free])][:2]:
+                forced = lo.copy()
+                forced[e] = 1.0
+                s_f, _, obj_f, *_ = cold.solve(forced, hi)
+                assert s_f == 2 or obj_f >= obj_w + rc_w[e] - 1e-7 * obj_w
+    assert 0 in statuses
+    ref = tsp.solve_exact(c)
+    monkeypatch.setattr(exact, "_highs_core", lambda: None)
+    slow = tsp.solve_exact(c)
+    assert ref.optimal and slow.optimal and ref.cost == pytest.approx(slow.cost, rel=1e-12)
+
+
 def test_local_search_moves_keep_the_tracked_cost_and_beat_two_opt_alone():
     from planning.local_search import local_search_tour
 
@@ -598,3 +647,105 @@ def test_local_search_moves_keep_the_tracked_cost_and_beat_two_opt_alone():
     # a 3-opt local optimum is a 2-opt/Or-opt one too, reached from the same start: not worse
     assert tsp.tour_cost(c, descent) <= tsp.tour_cost(c, plain) + 1e-9
     assert tsp.tour_cost(c, deep) <= tsp.tour_cost(c, descent) + 1e-9
+
+
+def _held_karp_cost(c):
+    return tsp.solve_held_karp(c).cost
+
+
+def test_lin_kernighan_chains_keep_the_tracked_cost_and_beat_plain_three_opt():
+    from planning.local_search import local_search_tour, neighbour_lists
+
+    c = _utr_matrix(400, 4)
+    nb = neighbour_lists(c, 8)
+    start = np.random.default_rng(0).permutation(400)
+    costs = {}
+    for steps in (1, 10):
+        # the same start and candidates: 3-opt descent vs LK descent, then with kicks
+        t, info = local_search_tour(c, time_limit=None, kicks=0, initial_tour=start, neighbours=nb, chains=1,
+                                    lk_steps=steps)
+        assert sorted(t.tolist()) == list(range(400))
+        assert info["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t), abs=1e-9)
+        costs[steps] = tsp.tour_cost(c, t)
+        t2, info2 = local_search_tour(c, time_limit=None, kicks=1000, initial_tour=t, neighbours=nb, chains=1,
+                                      lk_steps=steps, seed=3)
+        assert info2["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t2), abs=1e-9)
+        assert tsp.tour_cost(c, t2) <= costs[steps] + 1e-9  # never worse than its start
+    # deep moves reach a much better local optimum from a random tour (typically 2-3x closer)
+    assert costs[10] < costs[1]
+
+
+def test_heuristic_with_merging_agrees_with_held_karp_and_never_worsens_its_start():
+    from planning.local_search import local_search_tour
+
+    for seed in range(3):
+        c = _utr_matrix(14, seed) if seed < 2 else _random_symmetric(14, seed)
+        opt = _held_karp_cost(c)
+        start = np.random.default_rng(seed).permutation(14)
+        t, info = local_search_tour(c, time_limit=0.3, merge=True, chains=3, initial_tour=start, seed=seed)
+        assert sorted(t.tolist()) == list(range(14))
+        assert info["tracked_cost"] == pytest.approx(tsp.tour_cost(c, t), abs=1e-9)
+        assert tsp.tour_cost(c, t) == pytest.approx(opt, rel=1e-9)
+        assert info["merges"] and all(m["cost"] <= m["best_parent_cost"] + 1e-9 for m in info["merges"])
+    c = _utr_matrix(200, 5)
+    start = np.random.default_rng(1).permutation(200)
+    res = tsp.solve_local_search(c, time_limit=0.6, initial_order=start, use_fast_tsp=False)
+    _check_result(res, c)
+    assert res.cost <= tsp.tour_cost(c, start)
+    assert len(res.info["merges"]) == 2
+
+
+def test_merge_tours_is_optimal_over_the_union_graph():
+    from planning.exact import merge_tours
+
+    rng = np.random.default_rng(7)
+    for seed in range(4):
+        n = 12
+        c = _utr_matrix(n, 20 + seed) if seed % 2 else _random_symmetric(n, seed)
+        tours = [rng.permutation(n) for _ in range(3)]
+        merged, info = merge_tours(c, tours)
+        assert sorted(merged.tolist()) == list(range(n))
+        # independent truth: Held-Karp on the matrix where edges outside the union cost more
+        # than any tour
+        allowed = np.zeros((n, n), dtype=bool)
+        for t in tours:
+            allowed[t, np.roll(t, -1)] = allowed[np.roll(t, -1), t] = True
+        a, b = merged, np.roll(merged, -1)
+        assert allowed[a, b].all()  # the merged tour uses union edges only
+        restricted = np.where(allowed, c, c + 1000.0)
+        assert tsp.tour_cost(c, merged) == pytest.approx(_held_karp_cost(restricted), rel=1e-9)
+        assert tsp.tour_cost(c, merged) <= min(tsp.tour_cost(c, t) for t in tours) + 1e-9
+    with pytest.raises(ValueError, match="tours"):
+        merge_tours(c, [np.arange(n - 1)])
+
+
+def test_alpha_values_are_the_forced_one_tree_increase_and_the_bound_is_valid():
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    from planning.local_search import _alpha_values, alpha_neighbour_lists
+
+    n = 9
+    c = _utr_matrix(n, 11)
+    pi = np.random.default_rng(2).uniform(-0.3, 0.3, n)
+    alpha = _alpha_values(c, pi)
+    cp = c + pi[:, None] + pi[None, :]
+
+    def one_tree(w):
+        # minimum spanning tree of nodes 1..n-1 plus node 0's two cheapest edges
+        sub = w[1:, 1:] + 100.0  # positive weights: zeros are "no edge" for scipy
+        np.fill_diagonal(sub, 0.0)
+        return minimum_spanning_tree(sub).sum() - 100.0 * (n - 2) + np.sort(w[0, 1:])[:2].sum()
+
+    base = one_tree(cp)
+    for i in range(n):
+        for j in range(i + 1, n):
+            forced = cp.copy()
+            forced[i, j] = forced[j, i] = cp[i, j] - 50.0  # cheap enough to be in every 1-tree
+            assert alpha[i, j] == pytest.approx(one_tree(forced) + 50.0 - base, abs=1e-9)
+            assert alpha[i, j] >= -1e-9
+    # the ascent's 1-tree bound is below the optimum, the lists are valid candidates
+    c = _utr_matrix(13, 3)
+    lists, bound = alpha_neighbour_lists(c, 5)
+    assert bound <= _held_karp_cost(c) + 1e-9
+    assert lists.shape == (13, 5) and np.all(lists != np.arange(13)[:, None])
+    assert all(len(set(row)) == 5 for row in lists.tolist())
