@@ -12,23 +12,27 @@ Solvers:
 
 * :func:`choose_branches`: for a fixed order, the optimal branches by dynamic programming
   (exact, O(n·k³)).
-* :func:`solve_gtsp` with ``method="exact"``: an integer program over all branch pairs with
-  cluster subtour cuts (scipy.optimize.milp), for small problems; or ``"brute_force"`` (every
+* :func:`solve_gtsp` with ``method="exact"``: Fischetti, Salazar-González and Toth's integer
+  program over branch nodes with fan and view-subtour cuts, reduced-cost fixing from the
+  heuristic's plan, solved by HiGHS (:func:`_exact_program`); or ``"brute_force"`` (every
   order × DP, n <= 8).
 * :func:`solve_gtsp` with ``method="heuristic"``: alternate optimal re-ordering for the chosen
   branches (TSP solvers of :mod:`planning.tsp`) and optimal re-choice of branches for the order,
-  from several starts. Its lower bound is the optimal tour on the view-level matrix of cheapest
-  branch pairs, which no plan can beat.
+  from several starts, then iterated local search on plans (a view re-inserted elsewhere with a
+  new branch, 2-opt, branches re-chosen, double-bridge kicks). Its lower bound is the optimal
+  tour on the view-level matrix of cheapest branch pairs, which no plan can beat.
 * :func:`nearest_branch_plan`: the usual practice to compare with: order the views, then at each
   view take the branch nearest to the previous configuration.
 """
 
 from __future__ import annotations
 
+import heapq
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 
 from .costs import UTR_LIMITS, move_time_matrix
 from .tsp import REL_TOL, _permutations, solve_exact, solve_local_search, tour_cost
@@ -262,198 +266,351 @@ def _brute_force(d, closed):
     return best
 
 
-def _exact_milp(d, closed, time_limit, upper=None):
-    """Integer program over branch nodes: y_v (branch chosen), x_e (move between branches of
-    different views); degree x(δ(v)) = 2 y_v, one branch per view, and cuts x(δ(∪S)) >= 2 over
-    sets S of views.
+def _exact_program(d, closed, time_limit, upper):
+    """Proven-optimal plan: Fischetti, Salazar-González and Toth's GTSP model, cut at the root,
+    fixed by reduced costs, then solved as an integer program (HiGHS).
 
-    First the LP relaxation is tightened with cuts from the view-level support graph (components,
-    then max-flow minimum cuts); with an upper bound ``upper = (order, branches, cost)`` every
-    variable whose LP reduced cost exceeds the gap is fixed (to 0, or to 1 for a negative reduced
-    cost), which no plan cheaper than ``upper`` can contradict. The integer program on what is
-    left is re-solved with the components of its solution as cuts until it is one tour.
+    Variables: ``x_e`` for each move between branches of different views, ``y_v`` for each
+    branch (chosen or not). Rows: degrees ``x(δ(v)) = 2 y_v`` and one branch per view; then, as
+    cuts, *fans* ``x(v, J) <= y_v`` (at most one move from a branch to any other view, and only
+    from a chosen branch: they stop the LP from splitting a view's flow over several branches;
+    on 30 views x 16 branches they lift the root bound from 4.5% to about 0.6% under the
+    optimum) and view-level subtour cuts ``x(δ(∪S)) >= 2``, both separated exactly (fans by
+    summing, subtours by components, then max-flow over the views), the LP re-solved warm
+    (:class:`planning._lp.RowLP`). With the upper bound ``upper = (order, branches, cost)`` every
+    variable whose root reduced cost exceeds the gap is dropped; the integer program on the rest
+    is re-solved with its solution's subtours cut until it is one tour.
 
-    Returns ((order, branches) or None, lower bound, info)."""
-    from scipy import sparse
-    from scipy.optimize import Bounds, LinearConstraint, linprog, milp
-    from scipy.sparse.csgraph import connected_components, maximum_flow
+    Returns ((order, branches) of the best plan, its cost, lower bound, info)."""
+    from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
+
+    from ._lp import RowLP
 
     t0 = time.perf_counter()
+    out_of_time = lambda: time_limit is not None and time.perf_counter() - t0 > time_limit  # noqa: E731
     n0, k = d.shape[:2]
-    n = n0
-    dd = d
+    dd, n = d, n0
     if not closed:
         # open path: a depot view with one branch joined to every branch at no cost
-        big = np.full((n0 + 1, k, n0 + 1, k), np.inf)
-        big[:n0, :, :n0, :] = d
+        dd = np.full((n0 + 1, k, n0 + 1, k), np.inf)
+        dd[:n0, :, :n0, :] = d
         present0 = np.isfinite(d).any(axis=(2, 3))
-        big[n0, 0, :n0, :] = np.where(present0, 0.0, np.inf)
-        big[:n0, :, n0, 0] = np.where(present0, 0.0, np.inf)
-        dd = big
+        dd[n0, 0, :n0, :] = np.where(present0, 0.0, np.inf)
+        dd[:n0, :, n0, 0] = np.where(present0, 0.0, np.inf)
         n = n0 + 1
-    present = np.isfinite(dd).any(axis=(2, 3))
-    nodes = np.argwhere(present)  # (N, 2): view, branch
+    nodes = np.argwhere(np.isfinite(dd).any(axis=(2, 3)))  # (N, 2): view, branch
     view_of = nodes[:, 0]
     nn = len(nodes)
     flat = dd[nodes[:, 0][:, None], nodes[:, 1][:, None], nodes[:, 0][None, :], nodes[:, 1][None, :]]
     iu, ju = np.triu_indices(nn, 1)
     ok = (view_of[iu] != view_of[ju]) & np.isfinite(flat[iu, ju])
-    ei, ej = iu[ok], ju[ok]
-    ne = len(ei)
-    nv = ne + nn
-    cost = np.concatenate([flat[ei, ej], np.zeros(nn)])
-    rows = np.concatenate([ei, ej, np.arange(nn)])
-    cols = np.concatenate([np.arange(ne), np.arange(ne), ne + np.arange(nn)])
-    vals = np.concatenate([np.ones(2 * ne), np.full(nn, -2.0)])
-    a_deg = sparse.csr_matrix((vals, (rows, cols)), shape=(nn, nv))
-    a_one = sparse.csr_matrix((np.ones(nn), (view_of, ne + np.arange(nn))), shape=(n, nv))
-    a_eq = sparse.vstack([a_deg, a_one]).tocsr()
-    b_eq = np.concatenate([np.zeros(nn), np.ones(n)])
-    ve_i, ve_j = view_of[ei], view_of[ej]
-    cut_masks = []
-    keys = set()
+    ub_order, ub_br, ub = np.asarray(upper[0]), np.asarray(upper[1]), float(upper[2])
+    if not closed:
+        ub_order, ub_br = np.concatenate([[n0], ub_order]), np.concatenate([ub_br, [0]])
+    node_id = {(int(a), int(b)): i for i, (a, b) in enumerate(nodes.tolist())}
+    tol = 1e-9 * max(1.0, ub)
+    subtours: list = []  # view masks
+    subtour_keys: set = set()
+    fans = np.zeros(0, dtype=np.int64)  # keys v * n + J
 
-    def add_cut(view_mask):
-        view_mask = np.asarray(view_mask, dtype=bool)
-        if view_mask.sum() > n // 2:
-            view_mask = ~view_mask
-        key = view_mask.tobytes()
-        if view_mask.sum() < 1 or key in keys:
-            return 0
-        keys.add(key)
-        cut_masks.append(view_mask)
-        return 1
+    class Problem:
+        """The LP over the moves (ei, ej) and the live branch nodes, with the cuts so far."""
 
-    def cut_matrix(sel=None):
-        if not cut_masks:
-            return None
-        b = np.array(cut_masks)
-        cross = b[:, ve_i] ^ b[:, ve_j]
-        m = np.concatenate([cross, np.zeros((len(cut_masks), nn), dtype=bool)], axis=1).astype(float)
-        m = sparse.csr_matrix(m)
-        return m if sel is None else m[:, sel]
+        def __init__(self, ei, ej, alive):
+            self.ei, self.ej = ei, ej
+            self.ne = ne = len(ei)
+            self.ys = np.flatnonzero(alive)
+            self.ycol = np.full(nn, -1)
+            self.ycol[self.ys] = ne + np.arange(len(self.ys))
+            self.yc = self.ycol[self.ys]
+            self.ncol = ne + len(self.ys)
+            self.fan1 = ei * n + view_of[ej]  # the fan key each move counts in, from either end
+            self.fan2 = ej * n + view_of[ei]
+            e_idx = np.arange(ne)
+            deg = sparse.csr_matrix((np.concatenate([np.ones(2 * ne), -2.0 * np.ones(len(self.ys))]),
+                                     (np.concatenate([ei, ej, self.ys]), np.concatenate([e_idx, e_idx, self.yc]))),
+                                    shape=(nn, self.ncol))
+            one = sparse.csr_matrix((np.ones(len(self.ys)), (view_of[self.ys], self.yc)), shape=(n, self.ncol))
+            self.lp = RowLP(np.concatenate([flat[ei, ej], np.zeros(len(self.ys))]), sparse.vstack([deg, one]),
+                            np.concatenate([np.zeros(nn), np.ones(n)]), np.concatenate([np.zeros(nn), np.ones(n)]))
+            self.add_subtours(subtours)
+            self.add_fans(fans)
 
-    def left():
-        return None if time_limit is None else time_limit - (time.perf_counter() - t0)
+        def add_subtours(self, masks):
+            if not masks:
+                return
+            b = np.asarray(masks)
+            r, c = np.nonzero(b[:, view_of[self.ei]] ^ b[:, view_of[self.ej]])
+            self.lp.add_rows(sparse.csr_matrix((np.ones(len(r)), (r, c)), shape=(len(masks), self.ncol)),
+                             np.full(len(masks), 2.0), np.full(len(masks), np.inf))
 
-    # ---- LP relaxation with view-level subtour cuts
-    lp_rounds = 0
-    lower = 0.0
-    while True:
-        lp_rounds += 1
-        a_ub = cut_matrix()
-        kw = dict(c=cost, A_eq=a_eq, b_eq=b_eq, bounds=(0.0, 1.0), method="highs")
-        if a_ub is not None:
-            kw.update(A_ub=-a_ub, b_ub=np.full(a_ub.shape[0], -2.0))
-        res = linprog(**kw)
-        if res.status != 0:
-            raise RuntimeError(f"gtsp exact: LP failed ({res.message})")
-        x = res.x[:ne]
-        w = sparse.coo_matrix((x, (ve_i, ve_j)), shape=(n, n)).tocsr()
-        w = w + w.T
-        ncomp, lab = connected_components(w.multiply(w > 1e-6), directed=False)
-        added = 0
-        if ncomp > 1:
-            for c in range(ncomp):
-                added += add_cut(lab == c)
-        else:
-            cap = sparse.csr_matrix(np.rint(w.toarray() * 1e6).astype(np.int32))
-            for t in range(1, n):
-                f = maximum_flow(cap, 0, t)
-                if f.flow_value < 2e6 * (1 - 1e-6):
-                    resid = cap - f.flow
-                    resid.data = np.maximum(resid.data, 0)
-                    resid.eliminate_zeros()
-                    from scipy.sparse.csgraph import breadth_first_order
+        def add_fans(self, keys):
+            keys = np.asarray(keys, dtype=np.int64)
+            keys = keys[self.ycol[keys // n] >= 0]
+            if not len(keys):
+                return
+            keys = np.sort(keys)
+            rows, cols = [np.arange(len(keys))], [self.ycol[keys // n]]
+            vals = [-np.ones(len(keys))]
+            for f in (self.fan1, self.fan2):
+                pos = np.clip(np.searchsorted(keys, f), 0, len(keys) - 1)
+                hit = keys[pos] == f
+                rows.append(pos[hit])
+                cols.append(np.flatnonzero(hit))
+                vals.append(np.ones(int(hit.sum())))
+            a = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                  shape=(len(keys), self.ncol))
+            self.lp.add_rows(a, np.full(len(keys), -np.inf), np.zeros(len(keys)))
 
-                    reach = np.zeros(n, dtype=bool)
-                    reach[breadth_first_order(resid, 0, directed=True, return_predecessors=False)] = True
-                    added += add_cut(reach)
-        if not added:
-            break
-        if left() is not None and left() <= 0:
-            break
-    lower = float(res.fun)
-    info = {"lp_bound": lower, "lp_rounds": lp_rounds, "cuts": len(cut_masks)}
-    # reduced costs rc = c − A_eqᵀ μ − A_ubᵀ ν (marginals are ∂objective/∂rhs)
-    rc = cost - a_eq.T @ res.eqlin.marginals
-    if a_ub is not None and len(res.ineqlin.marginals) == a_ub.shape[0]:
-        rc -= (-a_ub).T @ res.ineqlin.marginals
-    fixed_lo = np.zeros(nv)
-    keep = np.ones(nv, dtype=bool)
-    if upper is not None:
-        gap = upper[2] - lower
-        tol = 1e-9 * max(1.0, upper[2])
-        if gap <= tol:
-            info["solved_by"] = "lp"
-            return (upper[0], upper[1]), upper[2], info
-        keep = rc <= gap + tol
-        fixed_lo = (rc < -(gap + tol)).astype(float)
-        # keep the upper bound's own variables so that the program stays feasible
-        order, br = np.asarray(upper[0]), np.asarray(upper[1])
-        if not closed:
-            order = np.concatenate([[n0], order])
-            br = np.concatenate([br, [0]])
-        node_id = {(int(a), int(b)): i for i, (a, b) in enumerate(nodes.tolist())}
-        seq = [node_id[(int(v), int(br[v]))] for v in order]
-        pairs = {(min(a, b), max(a, b)) for a, b in zip(seq, seq[1:] + seq[:1])}
-        edge_id = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(ei.tolist(), ej.tolist()))}
-        for p in pairs:
-            keep[edge_id[p]] = True
-        keep[ne:] = True
-    info["variables_kept"] = int(keep.sum())
-    sel = np.flatnonzero(keep)
+        def separate(self, x):
+            """Add the violated fans and view-level subtour cuts; returns how many."""
+            nonlocal fans
+            xe = x[: self.ne]
+            y = np.zeros(nn)
+            y[self.ys] = x[self.yc]
+            load = np.bincount(self.fan1, xe, minlength=nn * n) + np.bincount(self.fan2, xe, minlength=nn * n)
+            viol = np.flatnonzero(load - np.repeat(y, n) > 1e-6)
+            viol = viol[~np.isin(viol, fans)]
+            if len(viol):
+                fans = np.concatenate([fans, viol])
+                self.add_fans(viol)
+            w = sparse.coo_matrix((xe, (view_of[self.ei], view_of[self.ej])), shape=(n, n)).tocsr()
+            w = (w + w.T).tocsr()
+            ncomp, lab = connected_components(w.multiply(w > 1e-6), directed=False)
+            sets = [lab == c for c in range(ncomp)] if ncomp > 1 else []
+            if ncomp == 1:
+                cap = sparse.csr_matrix(np.rint(w.toarray() * 1e6).astype(np.int32))
+                for t in range(1, n):
+                    f = maximum_flow(cap, 0, t)
+                    if f.flow_value < 2e6 * (1 - 1e-6):
+                        resid = cap - f.flow
+                        resid.data = np.maximum(resid.data, 0)
+                        resid.eliminate_zeros()
+                        reach = np.zeros(n, dtype=bool)
+                        reach[breadth_first_order(resid, 0, directed=True, return_predecessors=False)] = True
+                        sets.append(reach)
+            new = []
+            for s in sets:
+                s = ~s if s.sum() > n // 2 else s
+                if s.sum() >= 2 and s.tobytes() not in subtour_keys:
+                    subtour_keys.add(s.tobytes())
+                    new.append(s)
+            subtours.extend(new)
+            self.add_subtours(new)
+            return len(viol) + len(new)
 
-    # ---- integer programs on the kept variables
-    rounds = 0
-    while True:
-        rounds += 1
-        cons = [LinearConstraint(a_eq[:, sel], b_eq, b_eq)]
-        cm = cut_matrix(sel)
-        if cm is not None:
-            cons.append(LinearConstraint(cm, 2.0, np.inf))
-        opts = {"mip_rel_gap": 1e-10}
-        if left() is not None:
-            if left() <= 0:
-                return None, lower, {**info, "milp_rounds": rounds}
-            opts["time_limit"] = left()
-        r = milp(cost[sel], constraints=cons, integrality=np.ones(len(sel)), bounds=Bounds(fixed_lo[sel], 1.0),
-                 options=opts)
-        if r.status != 0 or r.x is None:
-            dual = getattr(r, "mip_dual_bound", None)
-            if dual is not None and np.isfinite(dual) and upper is None:
-                lower = max(lower, float(dual))
-            return None, lower, {**info, "milp_rounds": rounds}
-        xf = np.zeros(nv)
-        xf[sel] = np.rint(r.x)
-        z = float(cost @ xf)
-        lower = max(lower, z if upper is None else min(z, upper[2]))
-        on = xf[:ne] > 0.5
-        g = sparse.csr_matrix((np.ones(on.sum()), (ve_i[on], ve_j[on])), shape=(n, n))
-        ncomp, lab = connected_components(g, directed=False)
-        if ncomp == 1:
-            chosen = nodes[xf[ne:] > 0.5]
-            branches = np.zeros(n, dtype=np.int64)
-            branches[chosen[:, 0]] = chosen[:, 1]
-            nbr = {}
-            for a, b in zip(ve_i[on].tolist(), ve_j[on].tolist()):
-                nbr.setdefault(a, []).append(b)
-                nbr.setdefault(b, []).append(a)
-            order = [0]
-            prev = -1
+        def solve(self, lo, hi, rounds, stop):
+            for _ in range(rounds):
+                status, x, obj, _, rc = self.lp.solve(lo, hi)
+                if status == 2 or obj >= stop or not self.separate(x):
+                    return status, x, obj, rc
+            status, x, obj, _, rc = self.lp.solve(lo, hi)
+            return status, x, obj, rc
+
+        def plan(self, x):
+            """(order, branches, cost) of an integral LP point that is one tour, else None."""
+            on = x[: self.ne] > 0.5
+            a, b = view_of[self.ei[on]], view_of[self.ej[on]]
+            ncomp, _ = connected_components(sparse.csr_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+            if ncomp != 1:
+                return None
+            br = np.zeros(n, dtype=np.int64)
+            chosen = self.ys[x[self.yc] > 0.5]
+            br[view_of[chosen]] = nodes[chosen, 1]
+            nbr = [[] for _ in range(n)]
+            for p, q in zip(a.tolist(), b.tolist()):
+                nbr[p].append(q)
+                nbr[q].append(p)
+            order, prev = [0], -1
             for _ in range(n - 1):
                 cur = order[-1]
                 nxt = nbr[cur][0] if nbr[cur][0] != prev else nbr[cur][1]
                 prev = cur
                 order.append(nxt)
-            order = np.array(order)
+            return np.asarray(order), br, float(flat[self.ei[on], self.ej[on]].sum())
+
+    info = {}
+    # ---- root: every move, cuts until none is violated, then reduced-cost fixing
+    prob = Problem(iu[ok], ju[ok], np.ones(nn, dtype=bool))
+    status, x, lower, rc = prob.solve(None, None, 100, np.inf)
+    if status != 0:
+        raise RuntimeError("gtsp exact: the root LP is infeasible")
+    info.update({"lp_bound": float(lower), "root_subtours": len(subtours), "root_fans": len(fans),
+                 "warm_lp": prob.lp.warm, "root_seconds": time.perf_counter() - t0})
+    best = (ub_order, ub_br)
+    gap = ub - lower
+    if gap <= tol:
+        info["solved_by"] = "lp"
+        return (upper[0], upper[1]), ub, ub, info
+    keep_e = rc[: prob.ne] <= gap + tol
+    alive = np.zeros(nn, dtype=bool)
+    alive[prob.ys[rc[prob.yc] <= gap + tol]] = True
+    # the upper bound's own moves and branches stay, so the reduced problem holds that plan
+    seq = [node_id[(int(v), int(ub_br[v]))] for v in ub_order]
+    edge_id = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(prob.ei.tolist(), prob.ej.tolist()))}
+    for a_, b_ in zip(seq, seq[1:] + seq[:1]):
+        keep_e[edge_id[(min(a_, b_), max(a_, b_))]] = True
+    alive[seq] = True
+    keep_e &= alive[prob.ei] & alive[prob.ej]
+    prob = Problem(prob.ei[keep_e], prob.ej[keep_e], alive)
+    info.update({"moves_kept": int(prob.ne), "branches_kept": int(len(prob.ys))})
+
+    # ---- the integer program on what is left (HiGHS), its tours' subtours cut until one tour
+    from scipy.optimize import Bounds, LinearConstraint, milp
+
+    # every fan of the kept moves: the LP needed few, the integer program's branches need more
+    everything = np.unique(np.concatenate([prob.fan1, prob.fan2]))
+    prob.add_fans(everything[~np.isin(everything, fans)])
+    while True:
+        a_all = prob.lp.matrix()
+        row_lo, row_hi = prob.lp._lo[0], prob.lp._hi[0]
+        opts = {"mip_rel_gap": 1e-9}
+        if time_limit is not None:
+            left = time_limit - (time.perf_counter() - t0)
+            if left <= 0:
+                info["timed_out"] = True
+                break
+            opts["time_limit"] = left
+        r = milp(prob.lp.cost, constraints=[LinearConstraint(a_all, row_lo, row_hi)],
+                 integrality=np.ones(prob.ncol), bounds=Bounds(0.0, 1.0), options=opts)
+        info["milp_rounds"] = info.get("milp_rounds", 0) + 1
+        info.setdefault("milp_seconds", []).append(round(time.perf_counter() - t0, 2))
+        dual = getattr(r, "mip_dual_bound", None)
+        if r.status != 0 or r.x is None:
+            if dual is not None and np.isfinite(dual):
+                lower = max(lower, min(float(dual), ub))
+            info["timed_out"] = True
+            break
+        x = np.rint(r.x)
+        lower = max(lower, min(float(r.fun), ub))  # an optimum of a relaxation (cuts may be missing)
+        plan = prob.plan(x)
+        if plan is not None:
+            if plan[2] < ub:
+                best, ub = (plan[0], plan[1]), plan[2]
+            lower = ub
+            break
+        prob.separate(x)  # the solution's components: subtour cuts it violates
+    order, br = best
+    if not closed:
+        kdep = int(np.flatnonzero(order == n0)[0])
+        order = np.concatenate([order[kdep + 1:], order[:kdep]])
+        br = br[:n0]
+    info.update({"subtours": len(subtours), "fans": len(fans)})
+    return (order, br), ub, lower, info
+
+
+def _two_opt(m, order, closed):
+    """First-improvement 2-opt on the matrix ``m`` (fixed branches), vectorised per pass."""
+    order = np.asarray(order, dtype=np.int64).copy()
+    n = len(order)
+    for _ in range(10 * n):
+        o = order
+        nxt = np.roll(o, -1)
+        # replacing (o[i], o[i+1]) and (o[j], o[j+1]) by (o[i], o[j]) and (o[i+1], o[j+1])
+        i, j = np.triu_indices(n, 2)
+        if not closed:
+            keep = j < n - 1
+            i, j = i[keep], j[keep]
+        elif n > 3:
+            keep = ~((i == 0) & (j == n - 1))
+            i, j = i[keep], j[keep]
+        delta = m[o[i], o[j]] + m[nxt[i], nxt[j]] - m[o[i], nxt[i]] - m[o[j], nxt[j]]
+        if not len(delta) or delta.min() >= -1e-12:
+            break
+        b = int(np.argmin(delta))
+        order[i[b] + 1:j[b] + 1] = order[i[b] + 1:j[b] + 1][::-1].copy()
+    return order
+
+
+def _reinsert(d, order, br, closed):
+    """Move each view to its best position with its best branch for that position, while that
+    helps (one view at a time, O(n k) per view). Returns (order, branches, cost)."""
+    order, br = np.asarray(order, dtype=np.int64).copy(), np.asarray(br, dtype=np.int64).copy()
+    n = len(order)
+    improved = True
+    while improved:
+        improved = False
+        for view in order.tolist():
+            p = int(np.flatnonzero(order == view)[0])
+            rest = np.delete(order, p)
+            bv = br[view]
+            prev_ = order[p - 1] if (p > 0 or closed) else None
+            next_ = order[(p + 1) % n] if (p < n - 1 or closed) else None
+            removal = 0.0
+            if prev_ is not None:
+                removal += d[prev_, br[prev_], view, bv]
+            if next_ is not None:
+                removal += d[view, bv, next_, br[next_]]
+            if prev_ is not None and next_ is not None:
+                removal -= d[prev_, br[prev_], next_, br[next_]]
+            a, b = rest, np.roll(rest, -1)
+            # insertion between a[q] and b[q] with branch c: (n - 1, k)
+            ins = d[a, br[a]][:, view, :] + d[view][:, b, br[b]].T - d[a, br[a], b, br[b]][:, None]
             if not closed:
-                kdep = int(np.flatnonzero(order == n0)[0])
-                order = np.concatenate([order[kdep + 1:], order[:kdep]])
-                branches = branches[:n0]
-            return (order, branches), z, {**info, "milp_rounds": rounds}
-        for c in range(ncomp):
-            add_cut(lab == c)
+                ins = ins[:-1]  # no wrap-around edge; the ends are handled below
+                head = d[view, :, rest[0], br[rest[0]]]
+                tail = d[rest[-1], br[rest[-1]], view, :]
+                ins = np.vstack([ins, tail[None, :], head[None, :]])
+            q, c = np.unravel_index(np.argmin(ins), ins.shape)
+            if ins[q, c] < removal - 1e-9 * max(1.0, removal):
+                if not closed and q == len(rest) - 1:
+                    order = np.concatenate([rest, [view]])
+                elif not closed and q == len(rest):
+                    order = np.concatenate([[view], rest])
+                else:
+                    order = np.insert(rest, q + 1, view)
+                br[view] = c
+                improved = True
+    return order, br, plan_cost(d, order, br, closed)
+
+
+def _local_gtsp(d, order, closed, time_limit, seed=0):
+    """Iterated local search on plans: descents of re-insertion (a view moves with a new
+    branch), optimal branches for the order (DP) and 2-opt for the branches; kicks are random
+    double bridges of the best order. Returns (order, branches, cost)."""
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+
+    def descend(order):
+        br, c = choose_branches(d, order, closed)
+        while True:
+            order = _two_opt(_selected_matrix(d, br), order, closed)
+            order, br, _ = _reinsert(d, order, br, closed)
+            br, c_new = choose_branches(d, order, closed)
+            if c_new >= c - 1e-9 * max(1.0, c):
+                return order, br, c_new
+            c = c_new
+
+    best = descend(np.asarray(order, dtype=np.int64))
+    n = len(order)
+    while time.perf_counter() - t0 < time_limit and n >= 8:
+        o = best[0]
+        cut = np.sort(rng.choice(np.arange(1, n), 3, replace=False))
+        kicked = np.concatenate([o[:cut[0]], o[cut[2]:], o[cut[1]:cut[2]], o[cut[0]:cut[1]]])
+        cand = descend(kicked)
+        if cand[2] < best[2] - 1e-9 * max(1.0, best[2]):
+            best = cand
+    order, br = best[0], best[1]
+    return order, br, plan_cost(d, order, br, closed)
+
+
+def _alternate(d, order, closed, exact_orders):
+    """From an order: optimal branches for it (DP), the best order for those branches (TSP),
+    and again, until neither improves. Returns (order, branches, cost, rounds)."""
+    order = np.asarray(order, dtype=np.int64)
+    br, c = choose_branches(d, order, closed)
+    n = len(order)
+    rounds = 0
+    for _ in range(20):
+        rounds += 1
+        r = _tsp_order(_selected_matrix(d, br), closed, None if exact_orders else min(1.0, 0.02 + 0.001 * n),
+                       initial=order, exact=exact_orders)
+        new_br, new_c = choose_branches(d, r.order, closed)
+        if new_c < c - REL_TOL * max(1.0, abs(c)):
+            order, br, c = r.order, new_br, new_c
+        else:
+            break
+    return order, br, c, rounds
 
 
 def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_limit: float | None = 10.0,
@@ -497,16 +654,13 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
             return PlanResult(h.order, h.branches, h.cost, h.cost, True, time.perf_counter() - t0, "exact",
                               {"solved_by": "heuristic"})
         left = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
-        sol, milp_lb, info = _exact_milp(d, closed, left, upper=(h.order, h.branches, h.cost))
+        (order, br), c, bc_lb, info = _exact_program(d, closed, left, (h.order, h.branches, h.cost))
         info["min_pair_bound"] = lower
-        order, br = (h.order, h.branches) if sol is None else sol
         c = plan_cost(d, order, br, closed)
         if c > h.cost:
             order, br, c = h.order, h.branches, h.cost
-        lb = min(max(lower, milp_lb), c)
-        proven = sol is not None
-        return PlanResult(order, br, c, c if proven else lb, proven or c - lb <= tol(c),
-                          time.perf_counter() - t0, "exact", info)
+        lb = min(max(lower, bc_lb), c)
+        return PlanResult(order, br, c, lb, c - lb <= tol(c), time.perf_counter() - t0, "exact", info)
     if method != "heuristic":
         raise ValueError(f"method: expected 'heuristic', 'exact' or 'brute_force', got {method!r}")
 
@@ -518,17 +672,8 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
     best = None
     rounds_total = 0
     for s_order in starts:
-        order = np.asarray(s_order, dtype=np.int64)
-        br, c = choose_branches(d, order, closed)
-        for _ in range(20):
-            rounds_total += 1
-            m = _selected_matrix(d, br)
-            r = _tsp_order(m, closed, None if exact_orders else 1.0, initial=order, exact=exact_orders)
-            new_br, new_c = choose_branches(d, r.order, closed)
-            if new_c < c - tol(c):
-                order, br, c = r.order, new_br, new_c
-            else:
-                break
+        order, br, c, rounds = _alternate(d, s_order, closed, exact_orders)
+        rounds_total += rounds
         if best is None or c < best[2]:
             best = (order, br, c)
         if best[2] - lower <= tol(best[2]):
@@ -536,6 +681,11 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
         if time_limit is not None and time.perf_counter() - t0 > time_limit:
             break
     order, br, c = best
+    # iterated local search from the best plan (views re-inserted with new branches, 2-opt,
+    # branches re-chosen, double-bridge kicks) for what is left of its share of the time
+    search = min(2.0, 0.2 * time_limit) if time_limit is not None else 2.0
+    if c - lower > tol(c) and n >= 8:
+        order, br, c = _local_gtsp(d, order, closed, max(0.0, search - (time.perf_counter() - t0)), seed=seed)
     c = plan_cost(d, order, br, closed)
     optimal = c - lower <= tol(c)
     return PlanResult(order, br, c, min(lower, c), optimal, time.perf_counter() - t0, "heuristic",

@@ -26,8 +26,9 @@ Solvers (:func:`solve` dispatches by name):
 ``local``              iterated Lin–Kernighan search (Warp kernel, alpha-nearness    heuristic
                        candidates) with tour merging; polishes a fast-tsp tour when
                        that optional package is installed
-``exact``              integer program with subtour cuts and reduced-cost edge        exact
-                       fixing (scipy.optimize.milp / HiGHS), proves optimality
+``exact``              branch and cut over the subtour LP (subtour and blossom cuts,  exact
+                       reduced-cost edge fixing; warm-started HiGHS LPs), proves
+                       optimality
 =====================  ===========================================================  =========
 
 Every result's ``cost`` is recomputed from ``order`` on the caller's matrix; ``lower_bound`` is a

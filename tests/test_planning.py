@@ -336,6 +336,30 @@ def test_gtsp_exact_and_heuristic_agree_with_enumeration(closed):
                 assert res.optimal and res.cost == pytest.approx(ref)
 
 
+@pytest.mark.parametrize("closed", [True, False])
+def test_gtsp_integer_program_and_local_search_on_16_branch_views(closed):
+    """7 views x 16 IK-like branches, where the heuristic does not prove itself: the integer
+    program (fans, cuts, reduced-cost fixing) against enumeration of every order; its root LP
+    bound lies between the cheapest-pair bound and the optimum; the local search keeps its
+    tracked cost and never worsens its start."""
+    for seed in (3, 4):
+        d = gtsp._validate_tensor(gtsp.branch_cost_tensor(gtsp.synthetic_branches(7, rng=seed), pc.BOTH_LIMITS))
+        ref_order, ref_br, ref = gtsp._brute_force(d, closed)
+        start = np.random.default_rng(seed).permutation(7)
+        br0, c0 = gtsp.choose_branches(d, start, closed)
+        (order, br), cost, lower, info = gtsp._exact_program(d, closed, None, (start, br0, c0))
+        assert sorted(order.tolist()) == list(range(7))
+        assert cost == pytest.approx(ref, rel=1e-12) == pytest.approx(gtsp.plan_cost(d, order, br, closed))
+        assert lower == pytest.approx(ref, rel=1e-12)
+        min_pair = tsp.solve_exact(gtsp._min_pair_matrix(d), open_path=not closed).cost
+        assert min_pair - 1e-9 <= info["lp_bound"] <= ref + 1e-9
+        o2, b2, c2 = gtsp._reinsert(d, start, br0, closed)
+        assert c2 == pytest.approx(gtsp.plan_cost(d, o2, b2, closed)) and c2 <= c0 + 1e-12
+        o3, b3, c3 = gtsp._local_gtsp(d, start, closed, 0.2, seed=seed)
+        assert sorted(o3.tolist()) == list(range(7))
+        assert c3 == pytest.approx(gtsp.plan_cost(d, o3, b3, closed)) and ref - 1e-9 <= c3 <= c0 + 1e-12
+
+
 def test_branch_dp_is_optimal_for_its_order_and_beats_nearest_branch():
     views = gtsp.synthetic_branches(7, rng=4)
     d = gtsp.branch_cost_tensor(views, pc.BOTH_LIMITS)
