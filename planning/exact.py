@@ -34,7 +34,6 @@ import time
 
 import numpy as np
 from scipy import sparse
-from scipy.optimize import linprog
 from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
 
 __all__ = ["exact_tour", "merge_tours"]
@@ -303,123 +302,35 @@ def _greedy_tour(m, ei, ej, priority):
 
 
 class _LP:
-    """The LP over a fixed edge list: degree equations, the pool's cuts, per-edge bounds."""
+    """The LP over a fixed edge list: degree equations, the pool's cuts (added as rows when
+    they appear), per-edge bounds; warm-started between solves where SciPy's HiGHS bindings
+    exist (:class:`planning._lp.RowLP`), else solved from scratch (``warm=False`` forces that)."""
 
-    def __init__(self, m, n, ei, ej, pool: _CutPool):
+    def __init__(self, m, n, ei, ej, pool: _CutPool, warm: bool = True):
+        from ._lp import RowLP
+
         self.n, self.ei, self.ej, self.pool = n, ei, ej, pool
         self.cost = m[ei, ej]
-        self.a_eq = _degree_matrix(n, ei, ej)
         self.key = (len(ei), hash(ei.tobytes()), hash(ej.tobytes()))
+        self.lp = RowLP(self.cost, _degree_matrix(n, ei, ej), np.full(n, 2.0), np.full(n, 2.0), warm=warm)
+        self.n_cuts = 0
 
     def solve(self, lo=None, hi=None):
         """Returns (status, x, objective, reduced costs on the edges, degree duals, cut duals);
         status 0 solved, 2 infeasible."""
-        m = len(self.ei)
-        lo = np.zeros(m) if lo is None else lo
-        hi = np.ones(m) if hi is None else hi
-        rows = self.pool.rows(self.ei, self.ej, self.key)
-        kw = dict(c=self.cost, A_eq=self.a_eq, b_eq=np.full(self.n, 2.0), bounds=np.column_stack([lo, hi]),
-                  method="highs-ds")
-        if rows.shape[0]:
-            kw.update(A_ub=rows, b_ub=np.asarray(self.pool.rhs))
-        res = linprog(**kw)
-        if res.status == 2:
-            return 2, None, np.inf, None, None, None
-        if res.status != 0:
-            raise RuntimeError(f"exact: LP solve failed ({res.message})")
-        u = np.asarray(res.eqlin.marginals)
-        w = np.asarray(res.ineqlin.marginals) if rows.shape[0] else np.zeros(0)
-        w = np.minimum(w, 0.0)
-        rc = self.cost - u[self.ei] - u[self.ej]
-        if rows.shape[0]:
-            rc -= rows.T @ w
-        return 0, res.x, float(res.fun), rc, u, w
-
-
-def _highs_core():
-    """SciPy's bundled HiGHS bindings (``scipy.optimize._highspy._core``, SciPy >= 1.15), or None.
-
-    A private module, hence the guard: without it every LP is solved from scratch through
-    :func:`scipy.optimize.linprog` (:class:`_LP`), the same numbers, several times slower."""
-    try:
-        from scipy.optimize._highspy import _core
-
-        _core._Highs  # noqa: B018 - the class this module needs
-        return _core
-    except (ImportError, AttributeError):
-        return None
-
-
-class _WarmLP:
-    """:class:`_LP` kept in one HiGHS instance: new cuts are added as rows and each solve starts
-    the dual simplex from the previous basis (a branch-and-cut node changes only bounds, a
-    cutting round only adds rows), which makes a re-solve a few pivots instead of a solve from
-    scratch. Same interface and results as :class:`_LP`."""
-
-    def __init__(self, m, n, ei, ej, pool: _CutPool, core):
-        self.n, self.ei, self.ej, self.pool, self.core = n, ei, ej, pool, core
-        self.cost = m[ei, ej]
-        self.key = (len(ei), hash(ei.tobytes()), hash(ej.tobytes()))
-        ne = len(ei)
-        h = core._Highs()
-        h.setOptionValue("output_flag", False)
-        h.setOptionValue("presolve", "off")  # keeps the basis between solves
-        lp = core.HighsLp()
-        lp.num_col_, lp.num_row_ = ne, n
-        lp.col_cost_ = np.ascontiguousarray(self.cost, dtype=np.float64)
-        lp.col_lower_, lp.col_upper_ = np.zeros(ne), np.ones(ne)
-        lp.row_lower_ = lp.row_upper_ = np.full(n, 2.0)
-        a = _degree_matrix(n, ei, ej).tocsc()
-        lp.a_matrix_.format_ = core.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = a.indptr.astype(np.int32)
-        lp.a_matrix_.index_ = a.indices.astype(np.int32)
-        lp.a_matrix_.value_ = a.data.astype(np.float64)
-        if h.passModel(lp) != core.HighsStatus.kOk:
-            raise RuntimeError("exact: HiGHS rejected the LP")
-        self.h, self.n_cuts = h, 0
-        self.all_cols = np.arange(ne, dtype=np.int32)
-
-    def _sync_cuts(self):
         rows = self.pool.rows(self.ei, self.ej, self.key)
         if rows.shape[0] > self.n_cuts:
-            new = rows[self.n_cuts:].tocsr()
-            k = new.shape[0]
             rhs = np.asarray(self.pool.rhs[self.n_cuts:], dtype=np.float64)
-            self.h.addRows(k, np.full(k, -self.core.kHighsInf), rhs, int(new.nnz), new.indptr[:-1].astype(np.int32),
-                           new.indices.astype(np.int32), new.data.astype(np.float64))
+            self.lp.add_rows(rows[self.n_cuts:], np.full(len(rhs), -np.inf), rhs)
             self.n_cuts = rows.shape[0]
-        return rows
-
-    def solve(self, lo=None, hi=None):
-        core, h, ne = self.core, self.h, len(self.ei)
-        rows = self._sync_cuts()
-        lo = np.zeros(ne) if lo is None else np.asarray(lo, dtype=np.float64)
-        hi = np.ones(ne) if hi is None else np.asarray(hi, dtype=np.float64)
-        h.changeColsBounds(ne, self.all_cols, lo, hi)
-        h.run()
-        status = h.getModelStatus()
-        if status not in (core.HighsModelStatus.kOptimal, core.HighsModelStatus.kInfeasible):
-            h.clearSolver()  # numerical trouble from the old basis: once more from scratch
-            h.run()
-            status = h.getModelStatus()
-        if status == core.HighsModelStatus.kInfeasible:
+        status, x, obj, duals, _ = self.lp.solve(lo, hi)
+        if status == 2:
             return 2, None, np.inf, None, None, None
-        if status != core.HighsModelStatus.kOptimal:
-            raise RuntimeError(f"exact: LP solve failed ({h.modelStatusToString(status)})")
-        sol = h.getSolution()
-        x = np.asarray(sol.col_value)
-        row_dual = np.asarray(sol.row_dual)
-        u, w = row_dual[: self.n], np.minimum(row_dual[self.n:], 0.0)
+        u, w = duals[: self.n], np.minimum(duals[self.n:], 0.0)
         rc = self.cost - u[self.ei] - u[self.ej]
         if rows.shape[0]:
             rc -= rows.T @ w
-        return 0, x, float(self.cost @ x), rc, u, w
-
-
-def _make_lp(m, n, ei, ej, pool: _CutPool):
-    """The LP over an edge list: warm-started HiGHS when SciPy's bindings are there, else linprog."""
-    core = _highs_core()
-    return _LP(m, n, ei, ej, pool) if core is None else _WarmLP(m, n, ei, ej, pool, core)
+        return 0, x, obj, rc, u, w
 
 
 def _separate(n, ei, ej, x, pool: _CutPool, exact_subtours=True, max_flows=None) -> int:
@@ -453,7 +364,7 @@ def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_
     n = m.shape[0]
     tol = 1e-9 * max(1.0, ub)
     out_of_time = lambda: deadline is not None and time.perf_counter() > deadline  # noqa: E731
-    lp = _make_lp(m, n, fi, fj, pool)
+    lp = _LP(m, n, fi, fj, pool)
     counter = 0
     heap = [(lb, counter, lo0, np.ones(len(fi)))]
     nodes = 0
@@ -599,7 +510,7 @@ def exact_tour(m: np.ndarray, time_limit: float | None = None, initial_tour=None
     lp_rounds = 0
     while True:
         ei, ej = np.nonzero(cand)
-        lp = _make_lp(m, n, ei, ej, pool)
+        lp = _LP(m, n, ei, ej, pool)
         while True:
             lp_rounds += 1
             status, x, obj, rc_e, u, w = lp.solve()
@@ -742,7 +653,7 @@ def merge_tours(m: np.ndarray, tours, time_limit: float | None = None, node_roun
         return best, info
     tol = 1e-9 * max(1.0, ub)
     pool = _CutPool(n)
-    lp = _make_lp(m, n, fi, fj, pool)
+    lp = _LP(m, n, fi, fj, pool)
     lo_common = np.zeros(len(fi))
     if fix_common:
         count = np.zeros(len(fi), dtype=np.int64)

@@ -612,17 +612,17 @@ def test_warm_started_lp_equals_the_linprog_lp_and_both_prove_the_same_optimum(m
     """The branch and cut's warm-started HiGHS LP (SciPy's bindings) against linprog from
     scratch: the same optimum value and reduced costs under the same cuts and the random bounds
     of branch-and-cut nodes, infeasible nodes included; then the whole exact solver on both."""
-    from planning import exact
+    from planning import _lp, exact
 
-    if exact._highs_core() is None:
+    if _lp.highs_core() is None:
         pytest.skip("this SciPy has no HiGHS bindings: only the linprog path exists")
     rng = np.random.default_rng(8)
     n = 40
     c = _utr_matrix(n, 21)
     ei, ej = np.triu_indices(n, 1)
     pool = exact._CutPool(n)
-    warm, cold = exact._make_lp(c, n, ei, ej, pool), exact._LP(c, n, ei, ej, pool)
-    assert isinstance(warm, exact._WarmLP)
+    warm, cold = exact._LP(c, n, ei, ej, pool), exact._LP(c, n, ei, ej, pool, warm=False)
+    assert warm.lp.warm and not cold.lp.warm
     for _ in range(8):  # cutting rounds: rows are added to the warm LP between solves
         s_w, x_w, obj_w, rc_w, *_ = warm.solve()
         s_c, x_c, obj_c, rc_c, *_ = cold.solve()
@@ -652,7 +652,7 @@ def test_warm_started_lp_equals_the_linprog_lp_and_both_prove_the_same_optimum(m
                 assert s_f == 2 or obj_f >= obj_w + rc_w[e] - 1e-7 * obj_w
     assert 0 in statuses
     ref = tsp.solve_exact(c)
-    monkeypatch.setattr(exact, "_highs_core", lambda: None)
+    monkeypatch.setattr(_lp, "highs_core", lambda: None)
     slow = tsp.solve_exact(c)
     assert ref.optimal and slow.optimal and ref.cost == pytest.approx(slow.cost, rel=1e-12)
 
