@@ -274,6 +274,11 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append(_row("gtsp", 30, e.seconds, method="exact, 10 s limit (synthetic 2x8 branches)", seed=seed,
                          cost=e.cost, lower_bound=e.lower_bound, optimal=e.optimal,
                          gap_percent=_gap(e.cost, e.lower_bound)))
+        if seed == 0:  # once: how long the proof takes without a limit
+            e = gtsp.solve_gtsp(d, "exact", time_limit=600.0)
+            rows.append(_row("gtsp", 30, e.seconds, method="exact, no limit (synthetic 2x8 branches)", seed=seed,
+                             cost=e.cost, lower_bound=e.lower_bound, optimal=e.optimal,
+                             gap_percent=_gap(e.cost, e.lower_bound)))
     try:
         import cbct
         from planning.views import configurations_from_geometry
