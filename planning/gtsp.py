@@ -683,7 +683,7 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
     order, br, c = best
     # iterated local search from the best plan (views re-inserted with new branches, 2-opt,
     # branches re-chosen, double-bridge kicks) for what is left of its share of the time
-    search = min(2.0, 0.2 * time_limit) if time_limit is not None else 2.0
+    search = min(2.0, 0.5 * time_limit) if time_limit is not None else 2.0
     if c - lower > tol(c) and n >= 8:
         order, br, c = _local_gtsp(d, order, closed, max(0.0, search - (time.perf_counter() - t0)), seed=seed)
     c = plan_cost(d, order, br, closed)
