@@ -30,6 +30,24 @@ def _fmt(value) -> str:
     return str(value)
 
 
+# row keys shown in the note column (planner rows carry their solution's quality), in this order
+DETAILS = [("method", "{}"), ("seed", "seed {}"), ("cost", "cost {:.6g} s"), ("lower_bound", "bound {:.6g} s"),
+           ("gap_percent", "gap {:.3g}%"), ("optimal", None), ("nearest_branch_cost", "nearest-branch {:.5g} s"),
+           ("dissertation_seconds", "dissertation {:.4g} s")]
+
+
+def _details(r: dict) -> str:
+    out = []
+    for key, fmt in DETAILS:
+        if r.get(key) is None:
+            continue
+        if key == "optimal":
+            out.append("proven optimal" if r[key] else "not proven")
+        else:
+            out.append(fmt.format(r[key]))
+    return "; ".join(out)
+
+
 def section(payload: dict, source: str) -> str:
     env = payload.get("environment", {})
     title = f"{env.get('device_name', '?')} ({env.get('device', '?')})"
@@ -40,7 +58,7 @@ def section(payload: dict, source: str) -> str:
     lines += ["", "| area | benchmark | size | seconds | rate | note |", "|---|---|---|---|---|---|"]
     for r in payload.get("rows", []):
         rate = f"{_fmt(r.get('rate'))} {r.get('rate_unit', '')}".strip() if r.get("rate") is not None else ""
-        note = r.get("note") or r.get("error") or ""
+        note = "; ".join(x for x in (_details(r), r.get("note") or r.get("error") or "") if x)
         if r.get("skipped"):
             note = f"skipped: {note}"
         size = r.get("size", r.get("n", ""))
