@@ -89,11 +89,12 @@ class RowLP:
             self.h.addRows(a.shape[0], self._finite(lo), self._finite(hi), int(a.nnz), a.indptr[:-1].astype(np.int32),
                            a.indices.astype(np.int32), a.data.astype(np.float64))
 
-    def matrix(self) -> sparse.csr_matrix:
+    def rows(self):
+        """All rows so far: ``(A as CSR, row_lo, row_hi)``."""
         if len(self._a) > 1:
             self._a = [sparse.vstack(self._a).tocsr()]
             self._lo, self._hi = [np.concatenate(self._lo)], [np.concatenate(self._hi)]
-        return self._a[0]
+        return self._a[0], self._lo[0], self._hi[0]
 
     def solve(self, lo=None, hi=None):
         """Returns ``(status, x, objective, row_duals, reduced_costs)``; status 0 optimal,
@@ -121,8 +122,7 @@ class RowLP:
     def _solve_linprog(self, lo, hi):
         from scipy.optimize import linprog
 
-        a = self.matrix()
-        rlo, rhi = self._lo[0], self._hi[0]
+        a, rlo, rhi = self.rows()
         eq = rlo == rhi
         up, dn = ~eq & np.isfinite(rhi), ~eq & np.isfinite(rlo)
         kw = dict(c=self.cost, bounds=np.column_stack([lo, hi]), method="highs-ds")

@@ -365,6 +365,19 @@ def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_
     tol = 1e-9 * max(1.0, ub)
     out_of_time = lambda: deadline is not None and time.perf_counter() > deadline  # noqa: E731
     lp = _LP(m, n, fi, fj, pool)
+
+    def improve(tour, heap, what):
+        """A cheaper tour becomes the incumbent and prunes the open nodes it beats."""
+        nonlocal best, ub
+        z = float(m[tour, np.roll(tour, -1)].sum())
+        if z >= ub - tol:
+            return heap
+        best, ub = tour, z
+        log(f"node {nodes}: {what} {ub:.6f}")
+        heap = [h for h in heap if h[0] < ub - tol]
+        heapq.heapify(heap)
+        return heap
+
     counter = 0
     heap = [(lb, counter, lo0, np.ones(len(fi)))]
     nodes = 0
@@ -404,13 +417,7 @@ def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_
             ncomp, _ = _components(n, fi, fj, x, 0.5)
             if ncomp == 1:
                 sel = x > 0.5
-                tour = _tour_from_edges(n, fi[sel], fj[sel])
-                z = float(m[tour, np.roll(tour, -1)].sum())
-                if z < ub - tol:
-                    best, ub = tour, z
-                    log(f"node {nodes}: new tour {ub:.6f}")
-                    heap = [h for h in heap if h[0] < ub - tol]
-                    heapq.heapify(heap)
+                heap = improve(_tour_from_edges(n, fi[sel], fj[sel]), heap, "new tour")
                 continue
             # integral but disconnected: the components are cuts (rounds ran out)
             _separate(n, fi, fj, x, pool)
@@ -419,14 +426,9 @@ def _branch_and_cut(m, fi, fj, lo0, pool, lb, best, ub, rc_root, deadline, node_
             continue
         tour = None if primal is None else primal(nodes, x, lp)
         if tour is not None:
-            z = float(m[tour, np.roll(tour, -1)].sum())
-            if z < ub - tol:
-                best, ub = tour, z
-                log(f"node {nodes}: heuristic tour {ub:.6f}")
-                heap = [h for h in heap if h[0] < ub - tol]
-                heapq.heapify(heap)
-                if obj >= ub - tol:
-                    continue
+            heap = improve(tour, heap, "heuristic tour")
+            if obj >= ub - tol:
+                continue
         # local reduced-cost fixing against the incumbent
         node_gap = ub - obj
         lo = lo.copy()

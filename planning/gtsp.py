@@ -462,8 +462,7 @@ def _exact_program(d, closed, time_limit, upper):
     everything = np.unique(np.concatenate([prob.fan1, prob.fan2]))
     prob.add_fans(everything[~np.isin(everything, fans)])
     while True:
-        a_all = prob.lp.matrix()
-        row_lo, row_hi = prob.lp._lo[0], prob.lp._hi[0]
+        a_all, row_lo, row_hi = prob.lp.rows()
         opts = {"mip_rel_gap": 1e-9}
         if time_limit is not None:
             left = time_limit - (time.perf_counter() - t0)
@@ -648,22 +647,35 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
                           "brute_force")
     if method == "exact":
         # a good plan first: its cost lets the LP fix most variables
-        h = solve_gtsp(d, "heuristic", open_path, time_limit=None if time_limit is None else 0.3 * time_limit,
-                       restarts=restarts, seed=seed)
-        if h.optimal:
-            return PlanResult(h.order, h.branches, h.cost, h.cost, True, time.perf_counter() - t0, "exact",
+        h_order, h_br, h_cost, _ = _heuristic(d, closed, lb_res, None if time_limit is None else 0.3 * time_limit,
+                                              restarts, seed)
+        if h_cost - lower <= tol(h_cost):
+            return PlanResult(h_order, h_br, h_cost, h_cost, True, time.perf_counter() - t0, "exact",
                               {"solved_by": "heuristic"})
         left = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
-        (order, br), c, bc_lb, info = _exact_program(d, closed, left, (h.order, h.branches, h.cost))
+        (order, br), c, bc_lb, info = _exact_program(d, closed, left, (h_order, h_br, h_cost))
         info["min_pair_bound"] = lower
         c = plan_cost(d, order, br, closed)
-        if c > h.cost:
-            order, br, c = h.order, h.branches, h.cost
+        if c > h_cost:
+            order, br, c = h_order, h_br, h_cost
         lb = min(max(lower, bc_lb), c)
         return PlanResult(order, br, c, lb, c - lb <= tol(c), time.perf_counter() - t0, "exact", info)
     if method != "heuristic":
         raise ValueError(f"method: expected 'heuristic', 'exact' or 'brute_force', got {method!r}")
 
+    order, br, c, rounds = _heuristic(d, closed, lb_res, time_limit, restarts, seed)
+    optimal = c - lower <= tol(c)
+    return PlanResult(order, br, c, min(lower, c), optimal, time.perf_counter() - t0, "heuristic",
+                      {"rounds": rounds, "min_pair_bound": lower})
+
+
+def _heuristic(d, closed, lb_res, time_limit, restarts, seed):
+    """:func:`solve_gtsp`'s heuristic from the cheapest-pair tour ``lb_res`` (its order is the
+    first start, its bound the stopping test). Returns (order, branches, cost, rounds)."""
+    t0 = time.perf_counter()
+    n = d.shape[0]
+    lower = lb_res.lower_bound
+    tol = lambda c: REL_TOL * max(1.0, abs(c)) + 1e-9 * max(1.0, abs(c))  # noqa: E731
     rng = np.random.default_rng(seed)
     exact_orders = n <= 200
     starts = [lb_res.order]
@@ -686,10 +698,7 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
     search = min(2.0, 0.5 * time_limit) if time_limit is not None else 2.0
     if c - lower > tol(c) and n >= 8:
         order, br, c = _local_gtsp(d, order, closed, max(0.0, search - (time.perf_counter() - t0)), seed=seed)
-    c = plan_cost(d, order, br, closed)
-    optimal = c - lower <= tol(c)
-    return PlanResult(order, br, c, min(lower, c), optimal, time.perf_counter() - t0, "heuristic",
-                      {"rounds": rounds_total, "min_pair_bound": lower})
+    return order, br, plan_cost(d, order, br, closed), rounds_total
 
 
 def _wrap(angle):
