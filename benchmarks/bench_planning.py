@@ -49,6 +49,19 @@ def _row(name, n, seconds, **extra):
     return r
 
 
+def _table_4_2_rows(c, n, device, rows):
+    """Little's branch and bound with the to-the-right variation against the proven optimum on
+    ``c`` (Table 4-2 rows, dissertation times beside); returns the exact result."""
+    ex = tsp.solve_exact(c, device=device)
+    ttr = tsp.solve_branch_and_bound(c, to_the_right=True)
+    rows.append(_row("table-4-2", n, ttr.seconds, method="to-the-right", cost=ttr.cost,
+                     lower_bound=ttr.lower_bound, optimal=ttr.optimal, gap_percent=_gap(ttr.cost, ex.cost),
+                     dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
+    rows.append(_row("table-4-2", n, ex.seconds, method="exact", cost=ex.cost, lower_bound=ex.lower_bound,
+                     optimal=ex.optimal, dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
+    return ex
+
+
 def _peers(c, opt, n, seed, quick, rows):
     """Optional peer solvers on matrix ``c`` with known optimum ``opt``."""
     budget = 2.0
@@ -138,14 +151,7 @@ def _run_quick(device=None) -> list[dict]:
         rows.append(_row("table-4-1", n, r.seconds, method="exact", cost=r.cost, optimal=r.optimal,
                          dissertation_seconds=DISSERTATION_TABLE_4_1[n]))
     for n in (30, 50):
-        c = _instance(n, 1000 + n)
-        ex = tsp.solve_exact(c, device=device)
-        ttr = tsp.solve_branch_and_bound(c, to_the_right=True)
-        rows.append(_row("table-4-2", n, ttr.seconds, method="to-the-right", cost=ttr.cost,
-                         lower_bound=ttr.lower_bound, optimal=ttr.optimal, gap_percent=_gap(ttr.cost, ex.cost),
-                         dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
-        rows.append(_row("table-4-2", n, ex.seconds, method="exact", cost=ex.cost, lower_bound=ex.lower_bound,
-                         optimal=ex.optimal, dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
+        _table_4_2_rows(_instance(n, 1000 + n), n, device, rows)
     c = _instance(100, 0)
     ex = tsp.solve_exact(c, device=device)
     rows.append(_row("exact", 100, ex.seconds, method="exact", seed=0, cost=ex.cost, lower_bound=ex.lower_bound,
@@ -202,14 +208,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
     optima = {}
     for n in (30, 50, 80, 100, 150, 200):
         c = _instance(n, 1000 + n)
-        ex = tsp.solve_exact(c, device=device)
+        ex = _table_4_2_rows(c, n, device, rows)
         optima[(n, 1000 + n)] = ex.cost
-        ttr = tsp.solve_branch_and_bound(c, to_the_right=True)
-        rows.append(_row("table-4-2", n, ttr.seconds, method="to-the-right", cost=ttr.cost,
-                         lower_bound=ttr.lower_bound, optimal=ttr.optimal, gap_percent=_gap(ttr.cost, ex.cost),
-                         dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
-        rows.append(_row("table-4-2", n, ex.seconds, method="exact", cost=ex.cost, lower_bound=ex.lower_bound,
-                         optimal=ex.optimal, dissertation_seconds=DISSERTATION_TABLE_4_2[n]))
         if n <= 30:
             bb = tsp.solve_branch_and_bound(c, time_limit=30.0)
             rows.append(_row("table-4-2", n, bb.seconds, method="bnb (Little, exact)", cost=bb.cost,
