@@ -58,6 +58,10 @@ VARIANTS = {
     "texture": ("texture", None),
     "voxel": ("voxel", None),
 }
+# the quad-stack column kernels (kernels.quad_backprojection): 8 or 16 voxels per thread,
+# float32 or float16 quads; timed on CUDA only (on the CPU the columns-long kernel is the one used)
+QUAD_VARIANTS = {name: (name, None) for name in ("quads", "quads16", "quads-half", "quads16-half")}
+VARIANTS.update(QUAD_VARIANTS)
 
 
 def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, repeat, keep=True):
@@ -82,7 +86,7 @@ def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, 
         kernel, cpu_tuned = VARIANTS[name]
         bp = _Backprojector(grid, device, kernel, cpu_tuned=cpu_tuned)
         is_padded = kernel != "voxel"
-        views = bp._views(padded, padded=True) if is_padded else plain
+        views = bp._views(padded, padded=True) if is_padded else plain  # outside the timing
 
         def once():
             bp.volume.zero_()
@@ -143,7 +147,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     angles = trajectory_angles(geometry)
     filtered = _filter_chunk(projections, geometry, 0, geometry.n_views, angles, "ram-lak", 1.0)
 
-    kernels = list(VARIANTS)
+    kernels = list(VARIANTS) if on_gpu else [k for k in VARIANTS if k not in QUAD_VARIANTS]
     bp_rows, volumes, matrices, weights = _backprojection_rows(geometry, grid, device, filtered, kernels, label, repeat)
     rows += bp_rows
     # accuracy: each kernel against a float64 numpy bilinear reference at random voxels
@@ -153,6 +157,26 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append({"name": f"backprojection accuracy/{name} vs float64", "size": label, "seconds": None,
                      "rate": float(np.abs(got - ref).max() / np.abs(ref).max()), "rate_unit": "max rel. error"})
     del volumes
+    if on_gpu:
+        # arbitrary poses: the same scan tilted by 20 degrees about x and shifted, so no view's
+        # z-columns project to detector columns (the quad kernels' general path)
+        from scipy.spatial.transform import Rotation
+
+        tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
+                                      translation=[3.0, -2.0, 5.0])
+        t_rows, t_vols, t_matrices, t_weights = _backprojection_rows(tilted, grid, device, filtered,
+                                                                     ["columns", "quads", "quads-half"],
+                                                                     label + " tilted", repeat)
+        for row in t_rows:
+            row["name"] += " (tilted poses)"
+        rows += t_rows
+        idx, ref = _reference_sample(filtered, tilted, grid, t_weights, 2000, rng)
+        for name, vol in t_vols.items():
+            got = vol.numpy()[idx[:, 0], idx[:, 1], idx[:, 2]]
+            rows.append({"name": f"backprojection accuracy/{name} vs float64 (tilted poses)", "size": label,
+                         "seconds": None, "rate": float(np.abs(got - ref).max() / np.abs(ref).max()),
+                         "rate_unit": "max rel. error"})
+        del t_vols
 
     # filtering alone and FDK end to end
     proj_dev = wp.array(projections, dtype=wp.float32, device=device)
@@ -180,16 +204,18 @@ def run(quick: bool = False, device=None) -> list[dict]:
     vol_dev = wp.array(volume, dtype=wp.float32, device=device)
     rays = geometry.n_views * geometry.nv * geometry.nu
     fwd = {}
-    for sampler in ("exact", "texture"):
+    for sampler in ("exact", "texture", "texture-half") if on_gpu else ("exact", "texture"):
         def once(sampler=sampler):
             fwd[sampler] = cbct.forward_project(vol_dev, geometry, grid, method="raymarch", n_steps=steps,
                                                 device=device, return_device=True, sampler=sampler)
         t = time_call(once, device=device, repeat=max(2, repeat // 2))
         rows.append({"name": f"forward/raymarch-{sampler} ({steps} steps)", "size": label, "seconds": t["seconds"],
                      "rate": rays * steps / t["seconds"] / 1e9, "rate_unit": "G samples/s"})
-    a, b = fwd["exact"].numpy(), fwd["texture"].numpy()
-    rows.append({"name": "forward accuracy/texture vs exact raymarch", "size": label, "seconds": None,
-                 "rate": float(np.abs(a - b).max() / np.abs(a).max()), "rate_unit": "max rel. error"})
+    a = fwd.pop("exact").numpy()
+    for sampler, out in fwd.items():
+        b = out.numpy()
+        rows.append({"name": f"forward accuracy/{sampler} vs exact raymarch", "size": label, "seconds": None,
+                     "rate": float(np.abs(a - b).max() / np.abs(a).max()), "rate_unit": "max rel. error"})
     del fwd, a, b
     t = time_call(lambda: cbct.forward_project(vol_dev, geometry, grid, method="siddon", device=device,
                                                return_device=True), device=device, repeat=max(2, repeat // 2))
@@ -199,6 +225,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     synchronize(device)
 
     # the size ladder: backprojection of the same views with the data on the device
+    ladder_kernels = ["columns", "columns-long", "texture"] + (["quads", "quads-half"] if on_gpu else [])
     for size in ladder:
         g = cbct.VolumeGrid(size, main["voxel"] * main["size"] / size)
         need = 4 * (g.n_voxels + filtered.size * 1.1) * 1.2
@@ -206,7 +233,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
             rows.append({"name": "backprojection/columns", "size": f"{size}^3", "seconds": None, "skipped": True,
                          "note": f"needs {need / 2**30:.1f} GiB of device memory"})
             continue
-        r, vols, _, _ = _backprojection_rows(geometry, g, device, filtered, ["columns", "columns-long", "texture"],
+        r, vols, _, _ = _backprojection_rows(geometry, g, device, filtered, ladder_kernels,
                                              f"{size}^3 x {main['views']}", max(1, min(repeat, 3)), keep=False)
         if on_gpu:
             r[0]["peak_device_bytes"] = int(4 * (g.n_voxels + filtered.size))

@@ -713,7 +713,7 @@ class _DeviceFilter:
         wp.launch(k.pack_weighted_rows, dim=(pairs, self.n),
                   inputs=[projections, pre, p["r0"], p["u"], p["v"], p["e_c"], packed], device=dev)
         wp.launch_tiled(self.filter_kernel, dim=[pairs], inputs=[packed, self.response],
-                        block_dim=max(1, min(_FFT_BLOCK_DIM, self.n // 4)),
+                        block_dim=_fft_block_dim(self.n),
                         device=dev)
         padded = wp.zeros((n_views, nv + 2, nu + 2), dtype=wp.float32, device=dev)
         wp.launch(k.unpack_scaled_rows, dim=(n_views, nv, nu),
@@ -721,8 +721,12 @@ class _DeviceFilter:
         return padded
 
 
-# Threads per block for the tile FFT (the FFT length must be a multiple of it).
-_FFT_BLOCK_DIM = 64
+def _fft_block_dim(n: int) -> int:
+    """Threads per block for the tile FFT of length ``n`` (a power of two): 64, but at most
+    ``n / 4`` and enough that no thread holds more than 32 elements (cuFFTDx refused a
+    4096-point FFT on 64 threads, 64 elements each, on an H200 with Warp 1.19;
+    ``benchmarks/probe_tile_fft.py`` checks the pairs on a device)."""
+    return max(1, min(64, n // 4), n // 32)
 
 
 # -- backprojection --------------------------------------------------------------------------------
@@ -787,12 +791,19 @@ def _zero_negligible_z_steps(matrices: np.ndarray, shape: tuple[int, int, int]) 
     return m
 
 
+# internal kernel names of _Backprojector (benchmarked against the public ones): the quad-stack
+# column kernels of kernels.quad_backprojection, name -> (voxels per column, half-precision quads)
+_QUAD_KERNELS = {"quads": (8, False), "quads16": (16, False), "quads-half": (8, True), "quads16-half": (16, True)}
+
+
 def _slab_alignment(kernel: str, device: str = "cpu", cpu_tuned: bool | None = None) -> int:
     """Multiple of which a z-slab's first plane must be for ``kernel`` on ``device`` (as
     :class:`_Backprojector` picks it) to compute the slab's voxels exactly as in the whole
     volume (the column kernels step along z from the first voxel of each column)."""
     if kernel == "voxel":
         return 1
+    if kernel in _QUAD_KERNELS:
+        return _QUAD_KERNELS[kernel][0]
     if kernel == "columns" and (device == "cpu" if cpu_tuned is None else bool(cpu_tuned)):
         from kernels import cpu_backprojection
 
@@ -819,7 +830,7 @@ class _Backprojector:
         multiple of :func:`_slab_alignment`, so the slab's voxels are bit-identical to the whole
         volume's); ``volume``: a zeroed float32 ``wp.array`` ``(z1 - z0, ny, nx)`` on ``device``
         to accumulate into (default: a new one)."""
-        if kernel not in BACKPROJECTORS:
+        if kernel not in BACKPROJECTORS and kernel not in _QUAD_KERNELS:
             raise ValueError(f"backprojector: expected one of {', '.join(BACKPROJECTORS)}, got {kernel!r}")
         self.wp = init_warp()
         self.K = _load_kernels(device)
@@ -831,6 +842,13 @@ class _Backprojector:
 
             self.wp.load_module(cpu, device=device)
             self.cpu = cpu
+        if kernel in _QUAD_KERNELS:
+            from kernels import quad_backprojection as quad
+
+            self.wp.load_module(quad, device=device)
+            self.quad = quad
+            self.quad_column, self.quad_half = _QUAD_KERNELS[kernel]
+            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half)
         if kernel != "voxel":
             from kernels import fast_backprojection as fast
 
@@ -864,11 +882,17 @@ class _Backprojector:
         """The chunk in the layout the kernel samples: plain, zero-bordered, or a texture."""
         wp, device = self.wp, self.device
         if padded:
+            if self.kernel in _QUAD_KERNELS and filtered.dtype == wp.float32:
+                n, nv2, nu2 = filtered.shape
+                quads = wp.empty((n, nv2 - 1, nu2 - 1), dtype=wp.vec4h if self.quad_half else wp.vec4, device=device)
+                make = self.quad.half_quads_from_padded if self.quad_half else self.quad.quads_from_padded
+                wp.launch(make, dim=quads.shape, inputs=[filtered, quads], device=device)
+                return quads
             if self.kernel == "texture" and not isinstance(filtered, wp.Texture3D):
                 return wp.Texture3D(filtered, filter_mode=wp.TextureFilterMode.LINEAR,
                                     address_mode=wp.TextureAddressMode.BORDER, normalized_coords=False, device=device)
             return filtered
-        if self.kernel in ("columns", "texture"):
+        if self.kernel in ("columns", "texture") or self.kernel in _QUAD_KERNELS:
             n, nv, nu = filtered.shape
             if _is_warp_array(filtered):
                 padded = wp.zeros((n, nv + 2, nu + 2), dtype=wp.float32, device=device)
@@ -887,9 +911,13 @@ class _Backprojector:
         """Backproject one chunk; ``padded``: ``filtered`` is already a zero-bordered device stack."""
         wp, device = self.wp, self.device
         views = self._views(filtered, padded)
-        if self.cpu_columns:
+        if self.cpu_columns or self.kernel in _QUAD_KERNELS:
             matrices = _zero_negligible_z_steps(matrices, self.grid.shape)
-        mats = wp.array(matrices, dtype=wp.float32, device=device)
+        if self.kernel in _QUAD_KERNELS:
+            mats = wp.array(np.ascontiguousarray(matrices, dtype=np.float32).reshape(-1, 3, 4), dtype=wp.vec4,
+                            device=device)
+        else:
+            mats = wp.array(matrices, dtype=wp.float32, device=device)
         wts = wp.array(np.asarray(weights, dtype=np.float32), dtype=wp.float32, device=device)
         _, ny, nx = self.grid.shape
         if self.cpu_columns:
@@ -902,7 +930,12 @@ class _Backprojector:
 
             cpu_parallel_map(run_block, self.blocks)
             return
-        if self.kernel == "voxel":
+        if self.kernel in _QUAD_KERNELS:
+            def run(zr):
+                dim = self.quad.launch_dim(zr[1] - zr[0], ny, nx, self.quad_column)
+                wp.launch(self.quad_kernel, dim=dim, inputs=[views, mats, wts, zr[0], zr[1], self.z0, self.volume],
+                          device=device)
+        elif self.kernel == "voxel":
             def run(zr):
                 wp.launch(self.K.fdk_backproject, dim=(zr[1] - zr[0], ny, nx),
                           inputs=[views, mats, wts, zr[0], self.z0, self.volume], device=device)

@@ -165,10 +165,11 @@ def forward_project(
         Called after each chunk of views.
     return_device : bool
         Return a ``wp.array`` on ``device`` instead of a numpy array.
-    sampler : ``"exact"`` or ``"texture"``
+    sampler : ``"exact"``, ``"texture"`` or ``"texture-half"``
         For ``"raymarch"``: trilinear interpolation in float32 arithmetic (default), or the
         texture unit's trilinear filter (:mod:`kernels.fast_projection`; on CUDA its weights
-        have 8 fractional bits, so it is faster but approximate).
+        have 8 fractional bits, so it is faster but approximate); ``"texture-half"`` stores the
+        texture's voxels as float16 (a further 2^-11 relative rounding of each voxel).
 
     Returns
     -------
@@ -190,18 +191,22 @@ def forward_project(
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
         n_steps = int(n_steps)
-    if sampler not in ("exact", "texture"):
-        raise ValueError(f"sampler: expected 'exact' or 'texture', got {sampler!r}")
-    if sampler == "texture" and method != "raymarch":
-        raise ValueError("sampler: 'texture' is only for method='raymarch'")
+    if sampler not in ("exact", "texture", "texture-half"):
+        raise ValueError(f"sampler: expected 'exact', 'texture' or 'texture-half', got {sampler!r}")
+    if sampler != "exact" and method != "raymarch":
+        raise ValueError(f"sampler: {sampler!r} is only for method='raymarch'")
     device = resolve_device(device)
     K = _load_kernels(device)
     vol = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
     src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
-    if sampler == "texture":
+    if sampler != "exact":
         from kernels import fast_projection
 
         wp.load_module(fast_projection, device=device)
+        if sampler == "texture-half":
+            half = wp.empty(vol.shape, dtype=wp.float16, device=device)
+            wp.launch(fast_projection.to_half, dim=vol.shape, inputs=[vol, half], device=device)
+            vol = half
         texture = wp.Texture3D(vol, filter_mode=wp.TextureFilterMode.LINEAR,
                                address_mode=wp.TextureAddressMode.BORDER, normalized_coords=False, device=device)
         shape_xyz = wp.vec3(float(grid.nx), float(grid.ny), float(grid.nz))
@@ -217,7 +222,7 @@ def forward_project(
         if method == "siddon":
             args = [vol, voxel_mm, src, pix0, u, v, a, out_offset, *whole, out]
             wp.launch(K.siddon_forward, dim=(b - a, nv, nu), inputs=args, device=device)
-        elif sampler == "texture":
+        elif sampler != "exact":
             args = [texture, shape_xyz, voxel_mm, src, pix0, u, v, n_steps, a, out_offset, out]
             wp.launch(fast_projection.raymarch_forward_texture, dim=(b - a, nv, nu), inputs=args, device=device)
         else:

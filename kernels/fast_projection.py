@@ -6,7 +6,8 @@ is one hardware-filtered fetch from a 3-D texture of the volume: texel ``(ix, iy
 centred at ``(ix + 0.5, iy + 0.5, iz + 0.5)``, exactly the edge-index voxel centre, and BORDER
 addressing gives zero outside the volume.  On CUDA the interpolation weights have 8 fractional
 bits, so the result is approximate (the benchmark reports its error against the exact kernel);
-on the CPU Warp filters in software.
+on the CPU Warp filters in software.  The texture may hold float16 texels (``to_half``): half
+the bytes per fetch and, on CUDA, full-rate filtering, for a storage rounding of 2^-11 relative.
 """
 
 import warp as wp
@@ -47,3 +48,10 @@ def raymarch_forward_texture(
             p = p + dp
         acc = acc * step
     out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+
+
+@wp.kernel
+def to_half(values: wp.array3d(dtype=wp.float32), out: wp.array3d(dtype=wp.float16)):
+    """``out = float16(values)`` (round to nearest), for a half-precision texture."""
+    k, j, i = wp.tid()
+    out[k, j, i] = wp.float16(values[k, j, i])

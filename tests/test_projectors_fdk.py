@@ -526,6 +526,33 @@ def test_cpu_column_kernels_match_the_bilinear_reference_on_both_paths(monkeypat
         assert np.abs(got - ref).max() <= 2e-5 * np.abs(ref).max()
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
+    """The quad-stack column kernels (8 and 16 voxels per thread, float32 and float16 quads)
+    on circular views (constant column and depth along z) and tilted random poses in one
+    call, in two view chunks, with a grid whose planes are not a multiple of the column length
+    and whose x, y are not multiples of the 32 x 8 thread tiles, against the float64 reference."""
+    from cbct.fdk import _QUAD_KERNELS, _Backprojector, _voxel_matrices
+
+    rng = np.random.default_rng(29)
+    g = cbct.concatenate([circular_geometry(rng.uniform(0, 2 * np.pi, 4), 90.0, 150.0, (2.0, 1.6), (21, 25)),
+                          random_geometry(rng, n=4, shape=(21, 25), distance=90.0)])
+    grid = VolumeGrid((37, 11, 35), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -4.0))
+    filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
+    weights = rng.uniform(0.5, 1.5, g.n_views)
+    ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
+    m = _voxel_matrices(g, grid)
+    for name, (column, half) in _QUAD_KERNELS.items():
+        bp = _Backprojector(grid, device, name)
+        bp.add(filtered[:3], m[:3], weights[:3])
+        bp.add(filtered[3:], m[3:], weights[3:])
+        got = bp.result(False)
+        # float16 quads round each filtered value to 11 significant bits
+        tol = 1e-3 if half else 2e-5
+        assert np.abs(got - ref).max() <= tol * np.abs(ref).max(), name
+        assert np.abs(got - ref).max() > 0  # the reference is independent: some rounding differs
+
+
 def test_cpu_blocks_tile_the_volume_in_whole_columns():
     from cbct.fdk import _cpu_blocks
 
@@ -588,7 +615,7 @@ def test_every_cuda_kernel_variant_matches_the_cpu():
     grid = VolumeGrid((20, 22, 18), (1.0, 0.9, 1.1))
     x = rng.random(grid.shape).astype(np.float32)
     ref = forward_project(x, g, grid, method="raymarch", device="cpu")
-    for sampler, tol in (("exact", 1e-4), ("texture", 5e-3)):
+    for sampler, tol in (("exact", 1e-4), ("texture", 5e-3), ("texture-half", 5e-3)):
         got = forward_project(x, g, grid, method="raymarch", sampler=sampler, device="cuda")
         assert np.abs(got - ref).max() <= tol * np.abs(ref).max(), sampler
     c = circle(np.linspace(0, 2 * np.pi, 40, endpoint=False))

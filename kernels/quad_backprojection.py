@@ -1,0 +1,165 @@
+"""Voxel-driven FDK backprojection for CUDA from a stack of pixel quads.
+
+The bilinear sample at detector point ``(col, row)`` needs the four pixels around it.  Here
+they come in one load: ``quads[k, r, c]`` holds pixels ``(r, c), (r, c + 1), (r + 1, c),
+(r + 1, c + 1)`` of view ``k`` of the zero-bordered stack ``(n_views, nv + 2, nu + 2)``
+(:func:`quads_from_padded`), so a sample is one 16-byte load (8 bytes for the half-precision
+stack) instead of four scattered ones, with one address computation.  The interpolation is
+done in float32 arithmetic with exact weights, as in
+:func:`kernels.fast_backprojection.backproject_columns_padded`: this is an exact path (the
+texture unit's 8-bit weights are not used).  ``fast_math``: ``1 / w`` is the hardware
+reciprocal (about 1 ulp), far below the 1e-3 the path must keep.
+
+Per thread: a column of ``column`` voxels along z at one (x, y); per view the column's
+projection is computed once and advanced by the matrix's z column per voxel.  When a view's
+matrix has ``M[0, 2] == M[2, 2] == 0`` (the detector column and depth do not change along z,
+as in every circular scan about the z axis with detector rows along z;
+``cbct.fdk._zero_negligible_z_steps`` sets float noise there to exact zeros), ``1 / w``, the
+column index and its weight, and ``weight / w^2`` are computed once per column and view and
+only the row moves: the same sum, fewer operations.  The branch is on per-view data, the same
+for every thread of a launch, so it never diverges.
+
+Threads are mapped to 32 x 8 tiles of (x, y) so a warp samples a compact patch of the detector
+whatever the view direction (consecutive x alone spread over the detector when the rays run
+along y).
+
+``matrices[k, r]`` is row ``r`` of view ``k``'s 3x4 matrix acting on voxel indices
+``(ix, iy, iz, 1)`` and giving ``(i w, j w, w)`` in pixel indices; ``weights[k]`` the view
+weight; the kernel adds ``weights[k] / w^2 * p(i, j)`` into voxel ``(z, y, x)`` for ``z`` in
+``[z_start, z_stop)``, stored at ``volume[z - volume_z0, y, x]``, continuing each voxel's
+running sum (chunks of views give the numbers of one launch).
+"""
+
+import functools
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+TILE_X = 32
+TILE_Y = 8
+
+
+@wp.kernel
+def quads_from_padded(
+    padded: wp.array3d(dtype=wp.float32),  # (n_views, nv + 2, nu + 2), zero border
+    quads: wp.array3d(dtype=wp.vec4),  # (n_views, nv + 1, nu + 1)
+):
+    k, r, c = wp.tid()
+    quads[k, r, c] = wp.vec4(padded[k, r, c], padded[k, r, c + 1], padded[k, r + 1, c], padded[k, r + 1, c + 1])
+
+
+@wp.kernel
+def half_quads_from_padded(
+    padded: wp.array3d(dtype=wp.float32),
+    quads: wp.array3d(dtype=wp.vec4h),
+):
+    k, r, c = wp.tid()
+    quads[k, r, c] = wp.vec4h(wp.float16(padded[k, r, c]), wp.float16(padded[k, r, c + 1]),
+                              wp.float16(padded[k, r + 1, c]), wp.float16(padded[k, r + 1, c + 1]))
+
+
+@functools.lru_cache(maxsize=None)
+def backproject_quads_kernel(column: int, half: bool = False):
+    """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``.
+
+    Launch with ``dim = n_columns * tiles_y * tiles_x * TILE_X * TILE_Y`` (1-D) where
+    ``n_columns = ceil((z_stop - z_start) / column)``, ``tiles_x = ceil(nx / TILE_X)``,
+    ``tiles_y = ceil(ny / TILE_Y)``."""
+    quad_type = wp.vec4h if half else wp.vec4
+
+    @wp.func
+    def lerp4(q: quad_type, fc: float, fr: float):
+        a = float(q[0])
+        b = float(q[1])
+        c = float(q[2])
+        d = float(q[3])
+        top = a + fc * (b - a)
+        bottom = c + fc * (d - c)
+        return top + fr * (bottom - top)
+
+    @wp.kernel(module="unique", module_options={"fast_math": True, "enable_backward": False})
+    def backproject_quads(
+        quads: wp.array3d(dtype=quad_type),  # (n_views, nv + 1, nu + 1)
+        matrices: wp.array2d(dtype=wp.vec4),  # (n_views, 3): rows of the 3x4 matrix
+        weights: wp.array(dtype=wp.float32),  # (n_views,)
+        z_start: int,
+        z_stop: int,
+        volume_z0: int,
+        volume: wp.array3d(dtype=wp.float32),  # (planes, ny, nx), accumulated into
+    ):
+        tid = wp.tid()
+        nx = volume.shape[2]
+        ny = volume.shape[1]
+        tiles_x = (nx + wp.static(TILE_X - 1)) // wp.static(TILE_X)
+        tiles_y = (ny + wp.static(TILE_Y - 1)) // wp.static(TILE_Y)
+        lane = tid % wp.static(TILE_X * TILE_Y)
+        tile = tid // wp.static(TILE_X * TILE_Y)
+        tx = tile % tiles_x
+        rest = tile // tiles_x
+        ty = rest % tiles_y
+        kz = rest // tiles_y
+        ix = tx * wp.static(TILE_X) + lane % wp.static(TILE_X)
+        iy = ty * wp.static(TILE_Y) + lane // wp.static(TILE_X)
+        z_first = z_start + kz * wp.static(column)
+        if ix >= nx or iy >= ny or z_first >= z_stop:
+            return
+        x = float(ix)
+        y = float(iy)
+        z = float(z_first)
+        # pixel coordinates + 1 index the bordered stack; a sample is kept when it lies in
+        # (0, nu + 1) x (0, nv + 1) there, where int() is the floor
+        cu = float(quads.shape[2])  # nu + 1
+        cv = float(quads.shape[1])  # nv + 1
+
+        acc = wp.vector(dtype=wp.float32, length=column)
+        for k in range(wp.static(column)):
+            if z_first + k < z_stop:
+                acc[k] = volume[z_first + k - volume_z0, iy, ix]
+        for view in range(matrices.shape[0]):
+            m0 = matrices[view, 0]
+            m1 = matrices[view, 1]
+            m2 = matrices[view, 2]
+            weight = weights[view]
+            p0 = m0[0] * x + m0[1] * y + m0[2] * z + m0[3]
+            p1 = m1[0] * x + m1[1] * y + m1[2] * z + m1[3]
+            p2 = m2[0] * x + m2[1] * y + m2[2] * z + m2[3]
+            if m0[2] == 0.0 and m2[2] == 0.0:
+                # constant column and depth along z: only the row moves
+                inv_w = 1.0 / p2
+                cp = p0 * inv_w + 1.0
+                if cp > 0.0 and cp < cu:
+                    ci = int(cp)
+                    fc = cp - float(ci)
+                    scale = weight * inv_w * inv_w
+                    rp = p1 * inv_w + 1.0
+                    drp = m1[2] * inv_w
+                    for k in range(wp.static(column)):
+                        if rp > 0.0 and rp < cv:
+                            ri = int(rp)
+                            acc[k] = acc[k] + scale * lerp4(quads[view, ri, ci], fc, rp - float(ri))
+                        rp = rp + drp
+            else:
+                for k in range(wp.static(column)):
+                    inv_w = 1.0 / p2
+                    cp = p0 * inv_w + 1.0
+                    rp = p1 * inv_w + 1.0
+                    if cp > 0.0 and cp < cu and rp > 0.0 and rp < cv:
+                        ci = int(cp)
+                        ri = int(rp)
+                        value = lerp4(quads[view, ri, ci], cp - float(ci), rp - float(ri))
+                        acc[k] = acc[k] + weight * inv_w * inv_w * value
+                    p0 = p0 + m0[2]
+                    p1 = p1 + m1[2]
+                    p2 = p2 + m2[2]
+        for k in range(wp.static(column)):
+            if z_first + k < z_stop:
+                volume[z_first + k - volume_z0, iy, ix] = acc[k]
+
+    return backproject_quads
+
+
+def launch_dim(n_planes: int, ny: int, nx: int, column: int) -> int:
+    """Threads for :func:`backproject_quads_kernel` over ``n_planes`` planes (1-D launch)."""
+    columns = -(-n_planes // column)
+    return columns * (-(-ny // TILE_Y)) * (-(-nx // TILE_X)) * TILE_X * TILE_Y
