@@ -197,6 +197,12 @@ def run(quick: bool = False, device=None) -> list[dict]:
     t = time_call(lambda: cbct.fdk(projections, geometry, grid, device=device), device=device, repeat=max(2, repeat // 2))
     rows.append({"name": "fdk host->host", "size": label, "seconds": t["seconds"],
                  "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
+    if on_gpu:  # the same with the quad-stack backprojectors
+        for name in ("quads", "quads-half"):
+            t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
+                                           backprojector=name), device=device, repeat=repeat)
+            rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
+                         "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
     del proj_dev
 
     # forward projection

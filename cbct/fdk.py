@@ -1101,7 +1101,7 @@ def fdk(
     c = _check_cutoff(cutoff)
     n_views = geometry.n_views
     shape = (n_views, *geometry.shape)
-    on_device = device != "cpu" and backprojector in ("columns", "texture")
+    on_device = device != "cpu" and (backprojector in ("columns", "texture") or backprojector in _QUAD_KERNELS)
     what = "(n_views, nv, nu) matching the geometry"
     if on_device and _is_warp_array(projections):
         proj = _device_float32("projections", projections, shape, what, device)
