@@ -45,13 +45,13 @@ def probe_one(n, block_dim, device="cuda"):
     return rows[0]
 
 
-def probe(lengths=(1024, 2048, 4096, 8192), block_dims=(32, 64, 128, 256, 512, 1024), device="cuda"):
-    """Every pair with 4 to 64 elements per thread, each in its own process (a failed tile
+def probe(lengths=(2048, 4096, 8192), block_dims=(64, 128, 256, 512, 1024), device="cuda"):
+    """Every pair with 8 to 32 elements per thread, each in its own process (a failed tile
     build is remembered by its module)."""
     rows = []
     for n in lengths:
         for block_dim in block_dims:
-            if not 4 <= n // block_dim <= 64:
+            if not 8 <= n // block_dim <= 32:
                 continue
             done = subprocess.run([sys.executable, "-m", "benchmarks.probe_tile_fft", "--one", str(n), str(block_dim),
                                    "--device", device], capture_output=True, text=True)
