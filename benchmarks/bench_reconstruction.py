@@ -59,8 +59,10 @@ VARIANTS = {
     "voxel": ("voxel", None),
 }
 # the quad-stack column kernels (kernels.quad_backprojection): 8 or 16 voxels per thread,
-# float32 or float16 quads; timed on CUDA only (on the CPU the columns-long kernel is the one used)
-QUAD_VARIANTS = {name: (name, None) for name in ("quads", "quads16", "quads-half", "quads16-half")}
+# float32 or float16 quads, element-wise or wide loads; timed on CUDA only (on the CPU the
+# columns-long kernel is the one used)
+QUAD_VARIANTS = {name: (name, None) for name in ("quads", "quads16", "quads-half", "quads16-half", "quads-wide",
+                                                 "quads16-wide", "quads-half-wide", "quads16-half-wide")}
 VARIANTS.update(QUAD_VARIANTS)
 
 
@@ -165,7 +167,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
         tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
                                       translation=[3.0, -2.0, 5.0])
         t_rows, t_vols, t_matrices, t_weights = _backprojection_rows(tilted, grid, device, filtered,
-                                                                     ["columns", "quads", "quads-half"],
+                                                                     ["columns", "quads-wide", "quads16-wide",
+                                                                      "quads-half-wide", "quads16-half-wide"],
                                                                      label + " tilted", repeat)
         for row in t_rows:
             row["name"] += " (tilted poses)"
@@ -198,7 +201,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     rows.append({"name": "fdk host->host", "size": label, "seconds": t["seconds"],
                  "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
     if on_gpu:  # the same with the quad-stack backprojectors
-        for name in ("quads", "quads-half"):
+        for name in ("quads-wide", "quads16-wide", "quads-half-wide"):
             t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
@@ -231,7 +234,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     synchronize(device)
 
     # the size ladder: backprojection of the same views with the data on the device
-    ladder_kernels = ["columns", "columns-long", "texture"] + (["quads", "quads-half"] if on_gpu else [])
+    ladder_kernels = ["columns", "columns-long", "texture"] + (["quads-wide", "quads16-wide", "quads-half-wide"] if on_gpu else [])
     for size in ladder:
         g = cbct.VolumeGrid(size, main["voxel"] * main["size"] / size)
         need = 4 * (g.n_voxels + filtered.size * 1.1) * 1.2

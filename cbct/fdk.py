@@ -791,9 +791,12 @@ def _zero_negligible_z_steps(matrices: np.ndarray, shape: tuple[int, int, int]) 
     return m
 
 
-# internal kernel names of _Backprojector (benchmarked against the public ones): the quad-stack
-# column kernels of kernels.quad_backprojection, name -> (voxels per column, half-precision quads)
-_QUAD_KERNELS = {"quads": (8, False), "quads16": (16, False), "quads-half": (8, True), "quads16-half": (16, True)}
+# internal kernel names of _Backprojector (benchmarked against the public ones):
+# the quad-stack column kernels of kernels.quad_backprojection, name -> (voxels per column,
+# half-precision quads, wide loads)
+_QUAD_KERNELS = {"quads": (8, False, False), "quads16": (16, False, False), "quads-half": (8, True, False),
+                 "quads16-half": (16, True, False), "quads-wide": (8, False, True), "quads16-wide": (16, False, True),
+                 "quads-half-wide": (8, True, True), "quads16-half-wide": (16, True, True)}
 
 
 def _slab_alignment(kernel: str, device: str = "cpu", cpu_tuned: bool | None = None) -> int:
@@ -847,8 +850,8 @@ class _Backprojector:
 
             self.wp.load_module(quad, device=device)
             self.quad = quad
-            self.quad_column, self.quad_half = _QUAD_KERNELS[kernel]
-            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half)
+            self.quad_column, self.quad_half, wide = _QUAD_KERNELS[kernel]
+            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half, wide)
         if kernel != "voxel":
             from kernels import fast_backprojection as fast
 
@@ -914,7 +917,7 @@ class _Backprojector:
         if self.cpu_columns or self.kernel in _QUAD_KERNELS:
             matrices = _zero_negligible_z_steps(matrices, self.grid.shape)
         if self.kernel in _QUAD_KERNELS:
-            mats = wp.array(np.ascontiguousarray(matrices, dtype=np.float32).reshape(-1, 3, 4), dtype=wp.vec4,
+            mats = wp.array(np.ascontiguousarray(matrices, dtype=np.float32).reshape(-1, 3, 1, 4), dtype=wp.vec4,
                             device=device)
         else:
             mats = wp.array(matrices, dtype=wp.float32, device=device)

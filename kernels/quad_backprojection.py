@@ -39,6 +39,50 @@ wp.set_module_options({"enable_backward": False})
 TILE_X = 32
 TILE_Y = 8
 
+# Warp reads a vec4 element as four 4-byte loads (its vectors are 4-byte aligned); these read it
+# with one 16-byte load (8-byte for vec4h) on CUDA.  Arrays from Warp's allocator start 256-byte
+# aligned and a quad row is (nu + 1) quads, so every element is 16- (8-) byte aligned.
+_WIDE_LOAD = """
+const char* p = reinterpret_cast<const char*>(a.data) + k * a.strides[0] + r * a.strides[1] + c * a.strides[2];
+#if defined(__CUDA_ARCH__)
+const float4 q = __ldg(reinterpret_cast<const float4*>(p));
+return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
+#else
+const float* q = reinterpret_cast<const float*>(p);
+return wp::vec_t<4, wp::float32>(q[0], q[1], q[2], q[3]);
+#endif
+"""
+
+_WIDE_LOAD_HALF = """
+const char* p = reinterpret_cast<const char*>(a.data) + k * a.strides[0] + r * a.strides[1] + c * a.strides[2];
+#if defined(__CUDA_ARCH__)
+const uint2 raw = __ldg(reinterpret_cast<const uint2*>(p));
+const wp::half* q = reinterpret_cast<const wp::half*>(&raw);
+#else
+const wp::half* q = reinterpret_cast<const wp::half*>(p);
+#endif
+return wp::vec_t<4, wp::float32>(wp::half_to_float(q[0]), wp::half_to_float(q[1]), wp::half_to_float(q[2]),
+                                 wp::half_to_float(q[3]));
+"""
+
+
+@wp.func_native(_WIDE_LOAD)
+def load_quad(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
+    """``a[k, r, c]`` by one 16-byte load."""
+    ...
+
+
+@wp.func_native(_WIDE_LOAD_HALF)
+def load_half_quad(a: wp.array3d(dtype=wp.vec4h), k: int, r: int, c: int) -> wp.vec4:
+    """``a[k, r, c]`` as float32 by one 8-byte load."""
+    ...
+
+
+@wp.func_native(_WIDE_LOAD)
+def load_row(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
+    """``a[k, r, c]`` by one 16-byte load (the matrices, as a 3-D array of vec4)."""
+    ...
+
 
 @wp.kernel
 def quads_from_padded(
@@ -60,8 +104,10 @@ def half_quads_from_padded(
 
 
 @functools.lru_cache(maxsize=None)
-def backproject_quads_kernel(column: int, half: bool = False):
-    """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``.
+def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False):
+    """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``;
+    ``wide``: quads and matrix rows are read by one wide load each (``matrices`` then is a
+    ``(n_views, 3, 1)`` array of vec4).
 
     Launch with ``dim = n_columns * tiles_y * tiles_x * TILE_X * TILE_Y`` (1-D) where
     ``n_columns = ceil((z_stop - z_start) / column)``, ``tiles_x = ceil(nx / TILE_X)``,
@@ -69,7 +115,24 @@ def backproject_quads_kernel(column: int, half: bool = False):
     quad_type = wp.vec4h if half else wp.vec4
 
     @wp.func
-    def lerp4(q: quad_type, fc: float, fr: float):
+    def fetch(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
+        if wp.static(wide and half):
+            return load_half_quad(quads, k, r, c)
+        elif wp.static(wide):
+            return load_quad(quads, k, r, c)
+        else:
+            return wp.vec4(float(quads[k, r, c][0]), float(quads[k, r, c][1]), float(quads[k, r, c][2]),
+                           float(quads[k, r, c][3]))
+
+    @wp.func
+    def row_of(matrices: wp.array3d(dtype=wp.vec4), view: int, r: int):
+        if wp.static(wide):
+            return load_row(matrices, view, r, 0)
+        else:
+            return matrices[view, r, 0]
+
+    @wp.func
+    def lerp4(q: wp.vec4, fc: float, fr: float):
         a = float(q[0])
         b = float(q[1])
         c = float(q[2])
@@ -81,7 +144,7 @@ def backproject_quads_kernel(column: int, half: bool = False):
     @wp.kernel(module="unique", module_options={"fast_math": True, "enable_backward": False})
     def backproject_quads(
         quads: wp.array3d(dtype=quad_type),  # (n_views, nv + 1, nu + 1)
-        matrices: wp.array2d(dtype=wp.vec4),  # (n_views, 3): rows of the 3x4 matrix
+        matrices: wp.array3d(dtype=wp.vec4),  # (n_views, 3, 1): rows of the 3x4 matrix
         weights: wp.array(dtype=wp.float32),  # (n_views,)
         z_start: int,
         z_stop: int,
@@ -117,9 +180,9 @@ def backproject_quads_kernel(column: int, half: bool = False):
             if z_first + k < z_stop:
                 acc[k] = volume[z_first + k - volume_z0, iy, ix]
         for view in range(matrices.shape[0]):
-            m0 = matrices[view, 0]
-            m1 = matrices[view, 1]
-            m2 = matrices[view, 2]
+            m0 = row_of(matrices, view, 0)
+            m1 = row_of(matrices, view, 1)
+            m2 = row_of(matrices, view, 2)
             weight = weights[view]
             p0 = m0[0] * x + m0[1] * y + m0[2] * z + m0[3]
             p1 = m1[0] * x + m1[1] * y + m1[2] * z + m1[3]
@@ -137,7 +200,7 @@ def backproject_quads_kernel(column: int, half: bool = False):
                     for k in range(wp.static(column)):
                         if rp > 0.0 and rp < cv:
                             ri = int(rp)
-                            acc[k] = acc[k] + scale * lerp4(quads[view, ri, ci], fc, rp - float(ri))
+                            acc[k] = acc[k] + scale * lerp4(fetch(quads, view, ri, ci), fc, rp - float(ri))
                         rp = rp + drp
             else:
                 for k in range(wp.static(column)):
@@ -147,7 +210,7 @@ def backproject_quads_kernel(column: int, half: bool = False):
                     if cp > 0.0 and cp < cu and rp > 0.0 and rp < cv:
                         ci = int(cp)
                         ri = int(rp)
-                        value = lerp4(quads[view, ri, ci], cp - float(ci), rp - float(ri))
+                        value = lerp4(fetch(quads, view, ri, ci), cp - float(ci), rp - float(ri))
                         acc[k] = acc[k] + weight * inv_w * inv_w * value
                     p0 = p0 + m0[2]
                     p1 = p1 + m1[2]

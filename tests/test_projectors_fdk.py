@@ -528,7 +528,8 @@ def test_cpu_column_kernels_match_the_bilinear_reference_on_both_paths(monkeypat
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
-    """The quad-stack column kernels (8 and 16 voxels per thread, float32 and float16 quads)
+    """The quad-stack column kernels (8 and 16 voxels per thread, float32 and float16 quads,
+    element-wise and wide loads)
     on circular views (constant column and depth along z) and tilted random poses in one
     call, in two view chunks, with a grid whose planes are not a multiple of the column length
     and whose x, y are not multiples of the 32 x 8 thread tiles, against the float64 reference."""
@@ -542,7 +543,7 @@ def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
     weights = rng.uniform(0.5, 1.5, g.n_views)
     ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
     m = _voxel_matrices(g, grid)
-    for name, (column, half) in _QUAD_KERNELS.items():
+    for name, (column, half, wide) in _QUAD_KERNELS.items():
         bp = _Backprojector(grid, device, name)
         bp.add(filtered[:3], m[:3], weights[:3])
         bp.add(filtered[3:], m[3:], weights[3:])
