@@ -121,6 +121,21 @@ def _ladder(default: list[int]) -> list[int]:
         raise ValueError(f"CBCT_BENCH_LADDER: expected comma-separated sizes, got {text!r}") from None
 
 
+def _selection(variable: str, default: list[str]) -> list[str]:
+    """``default``, or the comma-separated subset named by environment variable ``variable``
+    (to fit a short device lease: e.g. ``CBCT_BENCH_KERNELS=columns,quads-wide``)."""
+    import os
+
+    text = os.environ.get(variable)
+    if not text:
+        return default
+    chosen = [v.strip() for v in text.split(",") if v.strip()]
+    unknown = [v for v in chosen if v not in default]
+    if unknown:
+        raise ValueError(f"{variable}: unknown {', '.join(unknown)}; expected some of {', '.join(default)}")
+    return chosen
+
+
 def run(quick: bool = False, device=None) -> list[dict]:
     import warp as wp
 
@@ -149,7 +164,9 @@ def run(quick: bool = False, device=None) -> list[dict]:
     angles = trajectory_angles(geometry)
     filtered = _filter_chunk(projections, geometry, 0, geometry.n_views, angles, "ram-lak", 1.0)
 
-    kernels = list(VARIANTS) if on_gpu else [k for k in VARIANTS if k not in QUAD_VARIANTS]
+    kernels = _selection("CBCT_BENCH_KERNELS",
+                         list(VARIANTS) if on_gpu else [k for k in VARIANTS if k not in QUAD_VARIANTS])
+    parts = _selection("CBCT_BENCH_PARTS", ["tilted", "filtering", "fdk", "forward"])
     bp_rows, volumes, matrices, weights = _backprojection_rows(geometry, grid, device, filtered, kernels, label, repeat)
     rows += bp_rows
     # accuracy: each kernel against a float64 numpy bilinear reference at random voxels
@@ -159,7 +176,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append({"name": f"backprojection accuracy/{name} vs float64", "size": label, "seconds": None,
                      "rate": float(np.abs(got - ref).max() / np.abs(ref).max()), "rate_unit": "max rel. error"})
     del volumes
-    if on_gpu:
+    if on_gpu and "tilted" in parts:
         # arbitrary poses: the same scan tilted by 20 degrees about x and shifted, so no view's
         # z-columns project to detector columns (the quad kernels' general path)
         from scipy.spatial.transform import Rotation
@@ -167,8 +184,9 @@ def run(quick: bool = False, device=None) -> list[dict]:
         tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
                                       translation=[3.0, -2.0, 5.0])
         t_rows, t_vols, t_matrices, t_weights = _backprojection_rows(tilted, grid, device, filtered,
-                                                                     ["columns", "quads-wide", "quads16-wide",
-                                                                      "quads-half-wide", "quads16-half-wide"],
+                                                                     [k for k in ("columns", "quads-wide", "quads16-wide",
+                                                                                  "quads-half-wide", "quads16-half-wide")
+                                                                      if k in kernels],
                                                                      label + " tilted", repeat)
         for row in t_rows:
             row["name"] += " (tilted poses)"
@@ -183,25 +201,28 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
     # filtering alone and FDK end to end
     proj_dev = wp.array(projections, dtype=wp.float32, device=device)
-    if on_gpu:
+    if on_gpu and "filtering" in parts:
         device_filter = _DeviceFilter(geometry, angles, "ram-lak", 1.0, device)
         t = time_call(lambda: device_filter(proj_dev, 0, geometry.n_views), device=device, repeat=repeat)
         rows.append({"name": "filtering (device)", "size": label, "seconds": t["seconds"],
                      "rate": projections.size / t["seconds"] / 1e9, "rate_unit": "Gpixel/s"})
-    t = time_call(lambda: _filter_chunk(projections, geometry, 0, geometry.n_views, angles, "ram-lak", 1.0),
-                  repeat=max(1, repeat // 2))
-    rows.append({"name": "filtering (host, scipy)", "size": label, "seconds": t["seconds"],
-                 "rate": projections.size / t["seconds"] / 1e9, "rate_unit": "Gpixel/s"})
+    if "filtering" in parts:
+        t = time_call(lambda: _filter_chunk(projections, geometry, 0, geometry.n_views, angles, "ram-lak", 1.0),
+                      repeat=max(1, repeat // 2))
+        rows.append({"name": "filtering (host, scipy)", "size": label, "seconds": t["seconds"],
+                     "rate": projections.size / t["seconds"] / 1e9, "rate_unit": "Gpixel/s"})
     updates = grid.n_voxels * geometry.n_views
-    t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True), device=device,
-                  repeat=repeat)
-    rows.append({"name": "fdk device->device", "size": label, "seconds": t["seconds"],
-                 "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-    t = time_call(lambda: cbct.fdk(projections, geometry, grid, device=device), device=device, repeat=max(2, repeat // 2))
-    rows.append({"name": "fdk host->host", "size": label, "seconds": t["seconds"],
-                 "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-    if on_gpu:  # the same with the quad-stack backprojectors
-        for name in ("quads-wide", "quads16-wide", "quads-half-wide"):
+    if "fdk" in parts:
+        t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True), device=device,
+                      repeat=repeat)
+        rows.append({"name": "fdk device->device", "size": label, "seconds": t["seconds"],
+                     "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
+        t = time_call(lambda: cbct.fdk(projections, geometry, grid, device=device), device=device,
+                      repeat=max(2, repeat // 2))
+        rows.append({"name": "fdk host->host", "size": label, "seconds": t["seconds"],
+                     "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
+        # the same with the quad-stack backprojectors
+        for name in [k for k in ("quads-wide", "quads16-wide", "quads-half-wide") if on_gpu and k in kernels]:
             t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
@@ -213,28 +234,32 @@ def run(quick: bool = False, device=None) -> list[dict]:
     vol_dev = wp.array(volume, dtype=wp.float32, device=device)
     rays = geometry.n_views * geometry.nv * geometry.nu
     fwd = {}
-    for sampler in ("exact", "texture", "texture-half") if on_gpu else ("exact", "texture"):
+    for sampler in (("exact", "texture", "texture-half") if on_gpu else ("exact", "texture")) if "forward" in parts else ():
         def once(sampler=sampler):
             fwd[sampler] = cbct.forward_project(vol_dev, geometry, grid, method="raymarch", n_steps=steps,
                                                 device=device, return_device=True, sampler=sampler)
         t = time_call(once, device=device, repeat=max(2, repeat // 2))
         rows.append({"name": f"forward/raymarch-{sampler} ({steps} steps)", "size": label, "seconds": t["seconds"],
                      "rate": rays * steps / t["seconds"] / 1e9, "rate_unit": "G samples/s"})
-    a = fwd.pop("exact").numpy()
-    for sampler, out in fwd.items():
-        b = out.numpy()
-        rows.append({"name": f"forward accuracy/{sampler} vs exact raymarch", "size": label, "seconds": None,
-                     "rate": float(np.abs(a - b).max() / np.abs(a).max()), "rate_unit": "max rel. error"})
-    del fwd, a, b
-    t = time_call(lambda: cbct.forward_project(vol_dev, geometry, grid, method="siddon", device=device,
-                                               return_device=True), device=device, repeat=max(2, repeat // 2))
-    rows.append({"name": "forward/siddon", "size": label, "seconds": t["seconds"],
-                 "rate": rays / t["seconds"] / 1e9, "rate_unit": "G rays/s"})
+    if fwd:
+        a = fwd.pop("exact").numpy()
+        for sampler, out in fwd.items():
+            b = out.numpy()
+            rows.append({"name": f"forward accuracy/{sampler} vs exact raymarch", "size": label, "seconds": None,
+                         "rate": float(np.abs(a - b).max() / np.abs(a).max()), "rate_unit": "max rel. error"})
+        del a
+    del fwd
+    if "forward" in parts:
+        t = time_call(lambda: cbct.forward_project(vol_dev, geometry, grid, method="siddon", device=device,
+                                                   return_device=True), device=device, repeat=max(2, repeat // 2))
+        rows.append({"name": "forward/siddon", "size": label, "seconds": t["seconds"],
+                     "rate": rays / t["seconds"] / 1e9, "rate_unit": "G rays/s"})
     del vol_dev
     synchronize(device)
 
     # the size ladder: backprojection of the same views with the data on the device
-    ladder_kernels = ["columns", "columns-long", "texture"] + (["quads-wide", "quads16-wide", "quads-half-wide"] if on_gpu else [])
+    ladder_kernels = [k for k in ["columns", "columns-long", "texture"]
+                      + (["quads-wide", "quads16-wide", "quads-half-wide"] if on_gpu else []) if k in kernels]
     for size in ladder:
         g = cbct.VolumeGrid(size, main["voxel"] * main["size"] / size)
         need = 4 * (g.n_voxels + filtered.size * 1.1) * 1.2
@@ -244,7 +269,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
             continue
         r, vols, _, _ = _backprojection_rows(geometry, g, device, filtered, ladder_kernels,
                                              f"{size}^3 x {main['views']}", max(1, min(repeat, 3)), keep=False)
-        if on_gpu:
+        if on_gpu and r:
             r[0]["peak_device_bytes"] = int(4 * (g.n_voxels + filtered.size))
         rows += r
         del vols
