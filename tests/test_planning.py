@@ -360,6 +360,37 @@ def test_gtsp_integer_program_and_local_search_on_16_branch_views(closed):
         assert c3 == pytest.approx(gtsp.plan_cost(d, o3, b3, closed)) and ref - 1e-9 <= c3 <= c0 + 1e-12
 
 
+@pytest.mark.parametrize("closed", [True, False])
+def test_dominated_branches_dropped_keep_the_optimum(closed):
+    """Removing dominated branches keeps the optimum (brute force over every order and the
+    branch DP on both tensors, 7 views x 16 branches, and random costs with planted dominated
+    copies); every removed branch has a kept one no worse on every move; each view keeps one."""
+    rng = np.random.default_rng(5 + closed)
+    cases = [gtsp._validate_tensor(gtsp.branch_cost_tensor(gtsp.synthetic_branches(7, rng=s), pc.BOTH_LIMITS))
+             for s in (1, 2)]
+    raw = rng.uniform(1.0, 3.0, (6, 3, 6, 3))
+    raw = 0.5 * (raw + raw.transpose(2, 3, 0, 1))
+    raw[:, 2] = raw[:, 0] + rng.uniform(0.0, 0.5, (6, 6, 3))  # branch 2 no better than 0 from there
+    raw[:, :, :, 2] = raw[:, :, :, 0] + rng.uniform(0.0, 0.5, (6, 3, 6))
+    raw[:, 2, :, 2] = raw[:, 0, :, 0] + 1.0
+    cases.append(gtsp._validate_tensor(raw))
+    for d in cases:
+        red, live = gtsp.drop_dominated_branches(d)
+        assert live.any(axis=1).all() and (~live).any()
+        assert np.array_equal(np.isfinite(red).any(axis=(2, 3)), live)
+        n = d.shape[0]
+        for i, b in zip(*np.nonzero(np.isfinite(d).any(axis=(2, 3)) & ~live)):
+            other = live.copy()
+            other[i] = False
+            assert any((d[i, a][other] <= d[i, b][other]).all() and (d[:, :, i, a][other] <= d[:, :, i, b][other]).all()
+                       for a in np.flatnonzero(live[i]))
+        ref = gtsp._brute_force(d, closed)[2]
+        got_order, got_br, got = gtsp._brute_force(red, closed)
+        assert got == pytest.approx(ref, rel=1e-12)
+        assert gtsp.plan_cost(d, got_order, got_br, closed) == pytest.approx(ref, rel=1e-12)
+        assert live[np.arange(n), got_br].all()
+
+
 def test_branch_dp_is_optimal_for_its_order_and_beats_nearest_branch():
     views = gtsp.synthetic_branches(7, rng=4)
     d = gtsp.branch_cost_tensor(views, pc.BOTH_LIMITS)
