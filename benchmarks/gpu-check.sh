@@ -8,6 +8,13 @@
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
 #   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
 # STEP_TIMEOUT (seconds, default 580) bounds each step, so one failure does not eat the call.
+# The CUDA tests compare with the CPU, so the GPU host's Warp needs its CPU back end too: the
+# staged Warp (../shared/device/prepare-warp) leaves out warp-clang.so (70 MB, 20 MB as xz), so
+# stage it beside part 1 and unpack it after install.sh:
+#   here:      mkdir -p .device/warp-clang && xz -c "$(python3 -c 'import warp, os; print(os.path.dirname(warp.__file__))')/bin/warp-clang.so" > .device/warp-clang/warp-clang.so.xz
+#   call 1:    carry .device/warp1 and .device/warp-clang; cp both into $HOME/warp-stage/
+#   call 2:    bash .device/warp2/install.sh && xz -d -c $HOME/warp-stage/warp-clang.so.xz > /tmp/site/warp/bin/warp-clang.so
+# CBCT_BENCH_KERNELS / CBCT_BENCH_PARTS (benchmarks/bench_reconstruction.py) shorten the recon step.
 set -u
 out=${OUT:-.}
 limit=${STEP_TIMEOUT:-580}
