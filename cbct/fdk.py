@@ -688,6 +688,9 @@ class _DeviceFilter:
             except Exception as exc:  # noqa: BLE001 - any compile/launch failure of the device path
                 warnings.warn(f"FDK filtering on {self.device} failed ({type(exc).__name__}: {exc}); "
                               "filtering on the host instead", RuntimeWarning, stacklevel=2)
+                # Warp keeps a failed build's exception on its module: the traceback would keep
+                # this call's device buffers (the uploaded views, the packed rows: GBs) alive
+                exc.__traceback__ = None
                 self.fallback = True
         wp = self.wp
         host = projections.numpy() if _is_warp_array(projections) else np.asarray(projections, dtype=np.float32)

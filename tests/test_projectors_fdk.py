@@ -554,6 +554,42 @@ def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
         assert np.abs(got - ref).max() > 0  # the reference is independent: some rounding differs
 
 
+def test_device_filter_fallback_releases_the_failed_attempts_buffers(monkeypatch):
+    """When the device filter fails (e.g. a tile FFT that does not compile) and Warp keeps the
+    exception, the buffers the failed attempt allocated must not stay alive through its
+    traceback (on an H200 that held 10 GB through an out-of-core run); the host fallback gives
+    the host filter's numbers."""
+    import gc
+    import warnings
+    import weakref
+
+    from cbct.fdk import _DeviceFilter, _filter_chunk, trajectory_angles
+
+    g = circle(np.linspace(0, 2 * np.pi, 6, endpoint=False))
+    p = np.random.default_rng(3).random((6, *g.shape)).astype(np.float32)
+    angles = trajectory_angles(g)
+    kept, refs = [], []
+
+    def failing(self, projections, a, b, pre_weight=None):
+        buffer = np.ones(1 << 16)  # stands for the uploaded views and packed rows
+        refs.append(weakref.ref(buffer))
+        error = RuntimeError("Failed to compile LTO 'fft_4096_64_90_forward_5'")
+        kept.append(error)  # as Warp records a module's build error
+        raise error
+
+    monkeypatch.setattr(_DeviceFilter, "_on_device", failing)
+    f = _DeviceFilter(g, angles, "ram-lak", 1.0, "cpu")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = f(p, 0, 6).numpy()
+    assert f.fallback and any("filtering on the host instead" in str(w.message) for w in caught)
+    gc.collect()
+    assert refs and refs[0]() is None
+    np.testing.assert_allclose(out[:, 1:-1, 1:-1], _filter_chunk(p, g, 0, 6, angles, "ram-lak", 1.0), rtol=1e-6,
+                               atol=1e-6)
+    assert np.all(out[:, 0] == 0) and np.all(out[:, :, -1] == 0)
+
+
 def test_cpu_blocks_tile_the_volume_in_whole_columns():
     from cbct.fdk import _cpu_blocks
 
