@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-__all__ = ["highs_core", "RowLP"]
+__all__ = ["highs_core", "RowLP", "solve_binary_program"]
 
 
 def highs_core():
@@ -145,3 +145,83 @@ class RowLP:
             duals[dn] -= m[nu:]
         rc = self.cost - a.T @ duals
         return 0, res.x, float(res.fun), duals, rc
+
+
+def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_limit=None, rel_gap=1e-9):
+    """``min c·x`` over binary ``x`` with ``row_lo <= A x <= row_hi`` (HiGHS branch and cut).
+
+    Parameters
+    ----------
+    cutoff : float, optional
+        Only solutions cheaper than this count (HiGHS's ``objective_bound``): "infeasible" then
+        means no solution costs less than ``cutoff``, up to HiGHS's tolerances.
+    start : (n_cols,) array, optional
+        A feasible 0/1 point to start from (its cost prunes the search at once).
+    time_limit : float, optional
+
+    Returns
+    -------
+    (status, x, objective, dual_bound)
+        status ``"optimal"``, ``"infeasible"`` (nothing below ``cutoff``) or ``"stopped"`` (time
+        limit: ``x`` the best point found or None, ``dual_bound`` the proven bound).
+    """
+    cost = np.ascontiguousarray(cost, dtype=np.float64)
+    n = len(cost)
+    core = highs_core()
+    if core is None:  # scipy's public interface: no cutoff, no start
+        from scipy.optimize import Bounds, LinearConstraint, milp
+
+        opts = {"mip_rel_gap": rel_gap}
+        if time_limit is not None:
+            opts["time_limit"] = max(1e-3, float(time_limit))
+        r = milp(cost, constraints=[LinearConstraint(a, row_lo, row_hi)], integrality=np.ones(n),
+                 bounds=Bounds(0.0, 1.0), options=opts)
+        dual = getattr(r, "mip_dual_bound", None)
+        dual = -np.inf if dual is None else float(dual)
+        if r.status == 0:
+            if cutoff is not None and r.fun >= cutoff:
+                return "infeasible", None, np.inf, float(r.fun)
+            return "optimal", r.x, float(r.fun), float(r.fun)
+        if r.status == 2:
+            return "infeasible", None, np.inf, np.inf
+        return "stopped", r.x, np.inf if r.x is None else float(r.fun), dual
+    h = core._Highs()
+    h.setOptionValue("output_flag", False)
+    h.setOptionValue("mip_rel_gap", float(rel_gap))
+    # restarts (re-presolve once many columns are fixed) cost several times the whole solve on
+    # the GTSP programs, mostly in the heuristics they repeat
+    h.setOptionValue("mip_allow_restart", False)
+    if time_limit is not None:
+        h.setOptionValue("time_limit", max(1e-3, float(time_limit)))
+    if cutoff is not None:
+        h.setOptionValue("objective_bound", float(cutoff))
+    fin = lambda v: np.clip(v, -core.kHighsInf, core.kHighsInf).astype(np.float64)  # noqa: E731
+    lp = core.HighsLp()
+    csc = sparse.csc_matrix(a)
+    lp.num_col_, lp.num_row_ = n, csc.shape[0]
+    lp.col_cost_ = cost
+    lp.col_lower_, lp.col_upper_ = np.zeros(n), np.ones(n)
+    lp.row_lower_, lp.row_upper_ = fin(np.asarray(row_lo, dtype=float)), fin(np.asarray(row_hi, dtype=float))
+    lp.a_matrix_.format_ = core.MatrixFormat.kColwise
+    lp.a_matrix_.start_ = csc.indptr.astype(np.int32)
+    lp.a_matrix_.index_ = csc.indices.astype(np.int32)
+    lp.a_matrix_.value_ = csc.data.astype(np.float64)
+    lp.integrality_ = [core.HighsVarType.kInteger] * n
+    if h.passModel(lp) != core.HighsStatus.kOk:
+        raise RuntimeError("MIP: HiGHS rejected the model")
+    if start is not None:
+        sol = core.HighsSolution()
+        sol.col_value = np.asarray(start, dtype=np.float64)
+        h.setSolution(sol)
+    h.run()
+    status = h.getModelStatus()
+    info = h.getInfo()
+    ms = core.HighsModelStatus
+    has_x = info.primal_solution_status == core.kSolutionStatusFeasible
+    x = np.asarray(h.getSolution().col_value) if has_x else None
+    obj = float(info.objective_function_value) if has_x else np.inf
+    if status == ms.kOptimal and has_x and (cutoff is None or obj < cutoff):
+        return "optimal", x, obj, obj
+    if status in (ms.kInfeasible, ms.kOptimal):
+        return "infeasible", None, np.inf, np.inf if cutoff is None else float(cutoff)
+    return "stopped", x, obj, float(info.mip_dual_bound)

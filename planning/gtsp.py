@@ -308,7 +308,7 @@ def _brute_force(d, closed):
     return best
 
 
-def _exact_program(d, closed, time_limit, upper):
+def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5)):
     """Proven-optimal plan: Fischetti, Salazar-González and Toth's GTSP model, cut at the root,
     fixed by reduced costs, then solved as an integer program (HiGHS).
 
@@ -484,53 +484,90 @@ def _exact_program(d, closed, time_limit, upper):
     if gap <= tol:
         info["solved_by"] = "lp"
         return (upper[0], upper[1]), ub, ub, info
-    keep_e = rc[: prob.ne] <= gap + tol
-    alive = np.zeros(nn, dtype=bool)
-    alive[prob.ys[rc[prob.yc] <= gap + tol]] = True
-    # the upper bound's own moves and branches stay, so the reduced problem holds that plan
+    root, root_lower, rc = prob, lower, rc
     seq = [node_id[(int(v), int(ub_br[v]))] for v in ub_order]
-    edge_id = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(prob.ei.tolist(), prob.ej.tolist()))}
-    for a_, b_ in zip(seq, seq[1:] + seq[:1]):
-        keep_e[edge_id[(min(a_, b_), max(a_, b_))]] = True
-    alive[seq] = True
-    keep_e &= alive[prob.ei] & alive[prob.ej]
-    prob = Problem(prob.ei[keep_e], prob.ej[keep_e], alive)
-    info.update({"moves_kept": int(prob.ne), "branches_kept": int(len(prob.ys))})
+    edge_id = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(root.ei.tolist(), root.ej.tolist()))}
+    ub_edges = [edge_id[(min(a_, b_), max(a_, b_))] for a_, b_ in zip(seq, seq[1:] + seq[:1])]
 
-    # ---- the integer program on what is left (HiGHS), its tours' subtours cut until one tour
-    from scipy.optimize import Bounds, LinearConstraint, milp
+    def reduced(g, with_ub):
+        """The moves and branches whose root reduced cost is at most ``g``: every plan costing
+        at most ``root_lower + g`` uses only those (with_ub: and the upper bound's plan)."""
+        keep_e = rc[: root.ne] <= g + tol
+        alive = np.zeros(nn, dtype=bool)
+        alive[root.ys[rc[root.yc] <= g + tol]] = True
+        if with_ub:
+            keep_e[ub_edges] = True
+            alive[seq] = True
+        keep_e &= alive[root.ei] & alive[root.ej]
+        p = Problem(root.ei[keep_e], root.ej[keep_e], alive)
+        # every fan of the kept moves: the LP needed few, the integer program's branches need more
+        everything = np.unique(np.concatenate([p.fan1, p.fan2]))
+        p.add_fans(everything[~np.isin(everything, fans)])
+        return p
 
-    # every fan of the kept moves: the LP needed few, the integer program's branches need more
-    everything = np.unique(np.concatenate([prob.fan1, prob.fan2]))
-    prob.add_fans(everything[~np.isin(everything, fans)])
-    while True:
-        a_all, row_lo, row_hi = prob.lp.rows()
-        opts = {"mip_rel_gap": 1e-9}
-        if time_limit is not None:
-            left = time_limit - (time.perf_counter() - t0)
-            if left <= 0:
-                info["timed_out"] = True
+    # ---- integer programs (HiGHS), their solutions' subtours cut until one tour. First with a
+    # guessed gap g < ub - lower: only moves of reduced cost <= g, only plans cheaper than
+    # root_lower + g (the cutoff). A tour found there is optimal (every cheaper plan is in the
+    # reduced problem); none found proves lower >= cutoff, and g grows. The last round keeps
+    # every move that can beat ub and starts from the upper bound's plan.
+    from ._lp import solve_binary_program
+
+    guesses = [f * gap for f in guess_fractions if f * gap < gap - tol] + [gap]
+    done = False
+    for g in guesses:
+        final = g >= gap - tol
+        if not final and root_lower + g <= lower + tol:
+            continue
+        prob = reduced(g, final)
+        info.setdefault("moves_kept", []).append(int(prob.ne))
+        info.setdefault("branches_kept", []).append(int(len(prob.ys)))
+        cutoff = ub - tol if final else root_lower + g
+        start = None
+        if final:
+            start = np.zeros(prob.ncol)
+            pos = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(prob.ei.tolist(), prob.ej.tolist()))}
+            for a_, b_ in zip(seq, seq[1:] + seq[:1]):
+                start[pos[(min(a_, b_), max(a_, b_))]] = 1.0
+            start[prob.ycol[seq]] = 1.0
+        while True:
+            left = None
+            if time_limit is not None:
+                left = time_limit - (time.perf_counter() - t0)
+                if left <= 0:
+                    info["timed_out"] = True
+                    done = True
+                    break
+            a_all, row_lo, row_hi = prob.lp.rows()
+            status, xr, obj, dual = solve_binary_program(prob.lp.cost, a_all, row_lo, row_hi, cutoff=cutoff,
+                                                         start=start, time_limit=left)
+            start = None  # a plan violates no cut; after the first round HiGHS keeps no incumbent
+            info["milp_rounds"] = info.get("milp_rounds", 0) + 1
+            info.setdefault("milp_seconds", []).append(round(time.perf_counter() - t0, 2))
+            if status == "infeasible":
+                # nothing in the reduced problem below the cutoff, and every plan outside costs more
+                lower = max(lower, min(cutoff, ub))
+                if final:
+                    lower = ub
+                    done = True
                 break
-            opts["time_limit"] = left
-        r = milp(prob.lp.cost, constraints=[LinearConstraint(a_all, row_lo, row_hi)],
-                 integrality=np.ones(prob.ncol), bounds=Bounds(0.0, 1.0), options=opts)
-        info["milp_rounds"] = info.get("milp_rounds", 0) + 1
-        info.setdefault("milp_seconds", []).append(round(time.perf_counter() - t0, 2))
-        dual = getattr(r, "mip_dual_bound", None)
-        if r.status != 0 or r.x is None:
-            if dual is not None and np.isfinite(dual):
-                lower = max(lower, min(float(dual), ub))
-            info["timed_out"] = True
+            if status == "stopped" or xr is None:
+                if np.isfinite(dual):
+                    lower = max(lower, min(float(dual), cutoff, ub))
+                info["timed_out"] = True
+                done = True
+                break
+            x = np.rint(xr)
+            lower = max(lower, min(float(obj), cutoff, ub))  # a relaxation's optimum (cuts may be missing)
+            plan = prob.plan(x)
+            if plan is not None:
+                if plan[2] < ub:
+                    best, ub = (plan[0], plan[1]), plan[2]
+                lower = ub
+                done = True
+                break
+            prob.separate(x)  # the solution's components: subtour cuts it violates
+        if done:
             break
-        x = np.rint(r.x)
-        lower = max(lower, min(float(r.fun), ub))  # an optimum of a relaxation (cuts may be missing)
-        plan = prob.plan(x)
-        if plan is not None:
-            if plan[2] < ub:
-                best, ub = (plan[0], plan[1]), plan[2]
-            lower = ub
-            break
-        prob.separate(x)  # the solution's components: subtour cuts it violates
     order, br = best
     if not closed:
         kdep = int(np.flatnonzero(order == n0)[0])
