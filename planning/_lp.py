@@ -147,7 +147,8 @@ class RowLP:
         return 0, res.x, float(res.fun), duals, rc
 
 
-def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_limit=None, rel_gap=1e-9):
+def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_limit=None, rel_gap=1e-9,
+                         n_continuous=0, continuous_upper=None):
     """``min c·x`` over binary ``x`` with ``row_lo <= A x <= row_hi`` (HiGHS branch and cut).
 
     Parameters
@@ -158,6 +159,8 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     start : (n_cols,) array, optional
         A feasible 0/1 point to start from (its cost prunes the search at once).
     time_limit : float, optional
+    n_continuous : int
+        The last ``n_continuous`` columns are continuous in ``[0, continuous_upper]`` instead.
 
     Returns
     -------
@@ -167,6 +170,11 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     """
     cost = np.ascontiguousarray(cost, dtype=np.float64)
     n = len(cost)
+    upper = np.ones(n)
+    integer = np.ones(n)
+    if n_continuous:
+        upper[n - n_continuous:] = continuous_upper
+        integer[n - n_continuous:] = 0
     core = highs_core()
     if core is None:  # scipy's public interface: no cutoff, no start
         from scipy.optimize import Bounds, LinearConstraint, milp
@@ -174,8 +182,8 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
         opts = {"mip_rel_gap": rel_gap}
         if time_limit is not None:
             opts["time_limit"] = max(1e-3, float(time_limit))
-        r = milp(cost, constraints=[LinearConstraint(a, row_lo, row_hi)], integrality=np.ones(n),
-                 bounds=Bounds(0.0, 1.0), options=opts)
+        r = milp(cost, constraints=[LinearConstraint(a, row_lo, row_hi)], integrality=integer,
+                 bounds=Bounds(0.0, upper), options=opts)
         dual = getattr(r, "mip_dual_bound", None)
         dual = -np.inf if dual is None else float(dual)
         if r.status == 0:
@@ -200,13 +208,13 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     csc = sparse.csc_matrix(a)
     lp.num_col_, lp.num_row_ = n, csc.shape[0]
     lp.col_cost_ = cost
-    lp.col_lower_, lp.col_upper_ = np.zeros(n), np.ones(n)
+    lp.col_lower_, lp.col_upper_ = np.zeros(n), upper
     lp.row_lower_, lp.row_upper_ = fin(np.asarray(row_lo, dtype=float)), fin(np.asarray(row_hi, dtype=float))
     lp.a_matrix_.format_ = core.MatrixFormat.kColwise
     lp.a_matrix_.start_ = csc.indptr.astype(np.int32)
     lp.a_matrix_.index_ = csc.indices.astype(np.int32)
     lp.a_matrix_.value_ = csc.data.astype(np.float64)
-    lp.integrality_ = [core.HighsVarType.kInteger] * n
+    lp.integrality_ = [core.HighsVarType.kInteger if t else core.HighsVarType.kContinuous for t in integer]
     if h.passModel(lp) != core.HighsStatus.kOk:
         raise RuntimeError("MIP: HiGHS rejected the model")
     if start is not None:

@@ -308,7 +308,7 @@ def _brute_force(d, closed):
     return best
 
 
-def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5)):
+def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), flow=True):
     """Proven-optimal plan: Fischetti, Salazar-González and Toth's GTSP model, cut at the root,
     fixed by reduced costs, then solved as an integer program (HiGHS).
 
@@ -512,6 +512,53 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5)):
     # every move that can beat ub and starts from the upper bound's plan.
     from ._lp import solve_binary_program
 
+    def flow_model(p, a_all, row_lo, row_hi, start):
+        """The program with a single-commodity flow over the views (view 0 sends one unit to
+        every other view, only along chosen moves): no subtour survives, one solve suffices."""
+        vi, vj = view_of[p.ei], view_of[p.ej]
+        lo_v, hi_v = np.minimum(vi, vj), np.maximum(vi, vj)
+        pair_key, pair_of = np.unique(lo_v * n + hi_v, return_inverse=True)
+        pu, pv = pair_key // n, pair_key % n
+        au = np.concatenate([pu, pv])  # arcs u -> v, both directions of every pair
+        av = np.concatenate([pv, pu])
+        apair = np.concatenate([np.arange(len(pair_key))] * 2)
+        keep = av != 0
+        au, av, apair = au[keep], av[keep], apair[keep]
+        na = len(au)
+        ncol = p.ncol + na
+        # capacity rows: f_uv - cap_u * sum(x over the pair's moves) <= 0
+        arcs_of_pair = [[] for _ in range(len(pair_key))]
+        for t, q in enumerate(apair.tolist()):
+            arcs_of_pair[q].append(t)
+        rr, cc, vv = [np.arange(na)], [p.ncol + np.arange(na)], [np.ones(na)]
+        cap = np.where(au == 0, n - 1.0, n - 2.0)
+        m_e = np.arange(p.ne)
+        for slot in (0, 1):
+            has = np.array([len(arcs_of_pair[q]) > slot for q in pair_of.tolist()])
+            arc = np.array([arcs_of_pair[q][slot] if len(arcs_of_pair[q]) > slot else 0 for q in pair_of.tolist()])
+            rr.append(arc[has])
+            cc.append(m_e[has])
+            vv.append(-cap[arc[has]])
+        capm = sparse.csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(na, ncol))
+        # conservation at every view but 0: inflow - outflow = 1
+        cons = sparse.csr_matrix((np.concatenate([np.ones(na), -np.ones(na)]),
+                                  (np.concatenate([av, au]), p.ncol + np.concatenate([np.arange(na)] * 2))),
+                                 shape=(n, ncol))[1:]
+        a2 = sparse.vstack([sparse.hstack([a_all, sparse.csr_matrix((a_all.shape[0], na))]), capm, cons]).tocsr()
+        lo2 = np.concatenate([row_lo, np.full(na, -np.inf), np.ones(n - 1)])
+        hi2 = np.concatenate([row_hi, np.zeros(na), np.ones(n - 1)])
+        cost2 = np.concatenate([p.lp.cost, np.zeros(na)])
+        start2 = None
+        if start is not None:
+            start2 = np.concatenate([start, np.zeros(na)])
+            o = np.asarray(ub_order)
+            r0 = int(np.flatnonzero(o == 0)[0])
+            o = np.concatenate([o[r0:], o[:r0]])
+            arc_id = {(int(u), int(v)): t for t, (u, v) in enumerate(zip(au.tolist(), av.tolist()))}
+            for t in range(n - 1):
+                start2[p.ncol + arc_id[(int(o[t]), int(o[t + 1]))]] = n - 1 - t
+        return a2, lo2, hi2, cost2, na, start2
+
     guesses = [f * gap for f in guess_fractions if f * gap < gap - tol] + [gap]
     done = False
     for g in guesses:
@@ -538,8 +585,15 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5)):
                     done = True
                     break
             a_all, row_lo, row_hi = prob.lp.rows()
-            status, xr, obj, dual = solve_binary_program(prob.lp.cost, a_all, row_lo, row_hi, cutoff=cutoff,
-                                                         start=start, time_limit=left)
+            cost_all, nf = prob.lp.cost, 0
+            if flow:
+                a_all, row_lo, row_hi, cost_all, nf, start_f = flow_model(prob, a_all, row_lo, row_hi, start)
+                start = start_f
+            status, xr, obj, dual = solve_binary_program(cost_all, a_all, row_lo, row_hi, cutoff=cutoff,
+                                                         start=start, time_limit=left, n_continuous=nf,
+                                                         continuous_upper=n - 1)
+            if xr is not None:
+                xr = xr[: prob.ncol]
             start = None  # a plan violates no cut; after the first round HiGHS keeps no incumbent
             info["milp_rounds"] = info.get("milp_rounds", 0) + 1
             info.setdefault("milp_seconds", []).append(round(time.perf_counter() - t0, 2))

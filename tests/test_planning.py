@@ -804,3 +804,52 @@ def test_alpha_values_are_the_forced_one_tree_increase_and_the_bound_is_valid():
     assert bound <= _held_karp_cost(c) + 1e-9
     assert lists.shape == (13, 5) and np.all(lists != np.arange(13)[:, None])
     assert all(len(set(row)) == 5 for row in lists.tolist())
+
+
+@pytest.mark.parametrize("closed", [True, False])
+@pytest.mark.parametrize("flow", [True, False])
+def test_gtsp_integer_program_guessed_gaps_and_flow_match_enumeration(closed, flow):
+    """The integer program's guessed-gap rounds (reduced-cost fixing at fractions of the gap,
+    a cutoff, then the full gap) with and without the view-level flow rows: the optimum of
+    every order enumerated with the branch DP, from a poor start plan, on synthetic IK branches
+    and on random costs (many cheap subtours)."""
+    rng = np.random.default_rng(11 + 2 * closed + flow)
+    cases = [gtsp._validate_tensor(gtsp.branch_cost_tensor(gtsp.synthetic_branches(7, rng=s), pc.BOTH_LIMITS))
+             for s in (6, 7)]
+    for _ in range(2):
+        d = rng.uniform(1.0, 10.0, (8, 3, 8, 3))
+        cases.append(gtsp._validate_tensor(np.minimum(d, d.transpose(2, 3, 0, 1))))
+    for d in cases:
+        n = d.shape[0]
+        ref = gtsp._brute_force(d, closed)[2]
+        start = rng.permutation(n)
+        br0, c0 = gtsp.choose_branches(d, start, closed)
+        for fractions in ((0.25, 0.5), (0.05, 0.1, 0.2, 0.4, 0.8), ()):
+            (order, br), cost, lower, info = gtsp._exact_program(d, closed, None, (start, br0, c0),
+                                                                 guess_fractions=fractions, flow=flow)
+            assert sorted(order.tolist()) == list(range(n))
+            assert cost == pytest.approx(ref, rel=1e-12) == pytest.approx(gtsp.plan_cost(d, order, br, closed))
+            assert lower == pytest.approx(ref, rel=1e-12)
+
+
+def test_binary_program_cutoff_and_start():
+    """solve_binary_program against enumeration of every 0/1 point: the optimum, "infeasible"
+    below a cutoff under the optimum, the optimum again with a cutoff above it or a start."""
+    import itertools
+
+    from planning._lp import solve_binary_program
+
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-5.0, 5.0, 8)
+    a = rng.integers(0, 3, (3, 8)).astype(float)
+    hi = np.array([6.0, 5.0, 7.0])
+    pts = np.array(list(itertools.product([0, 1], repeat=8)), dtype=float)
+    ok = (pts @ a.T <= hi).all(axis=1)
+    best = float((pts[ok] @ c).min())
+    lo = np.full(3, -np.inf)
+    st, x, obj, _ = solve_binary_program(c, a, lo, hi)
+    assert st == "optimal" and obj == pytest.approx(best) and (a @ x <= hi + 1e-9).all()
+    assert solve_binary_program(c, a, lo, hi, cutoff=best - 0.1)[0] == "infeasible"
+    assert solve_binary_program(c, a, lo, hi, cutoff=best + 0.1)[2] == pytest.approx(best)
+    feasible = pts[ok][np.argmax(pts[ok] @ c)]
+    assert solve_binary_program(c, a, lo, hi, start=feasible)[2] == pytest.approx(best)
