@@ -320,8 +320,15 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     optimum) and view-level subtour cuts ``x(δ(∪S)) >= 2``, both separated exactly (fans by
     summing, subtours by components, then max-flow over the views), the LP re-solved warm
     (:class:`planning._lp.RowLP`). With the upper bound ``upper = (order, branches, cost)`` every
-    variable whose root reduced cost exceeds the gap is dropped; the integer program on the rest
-    is re-solved with its solution's subtours cut until it is one tour.
+    variable whose root reduced cost exceeds the gap is dropped. The integer programs (HiGHS
+    through :func:`planning._lp.solve_binary_program`: restarts off, a cutoff, the upper bound's
+    plan as start) first guess a smaller gap ``g = f * gap`` for each ``f`` in
+    ``guess_fractions``: only moves of reduced cost <= ``g`` and only plans cheaper than
+    ``lower + g``; a tour found there is optimal, none found raises the lower bound to
+    ``lower + g``. The last program keeps every move that can beat the upper bound. With ``flow``
+    a single-commodity flow over the views (view 0 sends a unit to every other view along the
+    chosen moves) excludes subtours, so each program is solved once; without it a solution's
+    subtours are cut and the program re-solved until it is one tour.
 
     Returns ((order, branches) of the best plan, its cost, lower bound, info)."""
     from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
