@@ -42,11 +42,14 @@ TILE_Y = 8
 # Warp reads a vec4 element as four 4-byte loads (its vectors are 4-byte aligned); these read it
 # with one 16-byte load (8-byte for vec4h) on CUDA.  Arrays from Warp's allocator start 256-byte
 # aligned and a quad row is (nu + 1) quads, so every element is 16- (8-) byte aligned.
-_WIDE_LOAD = """
+_ADDRESS = """
 // the view's offset in 64 bits (a 360-view stack of 1015 x 375 quads is 2.2 GB, past int32),
 // the offset within one view (a few MB) in 32 bits: cheaper, and the same in every sample
 const char* p = reinterpret_cast<const char*>(a.data) + static_cast<long long>(k) * a.strides[0]
                 + (r * a.strides[1] + c * a.strides[2]);
+"""
+
+_WIDE_LOAD = _ADDRESS + """
 #if defined(__CUDA_ARCH__)
 const float4 q = __ldg(reinterpret_cast<const float4*>(p));
 return wp::vec_t<4, wp::float32>(q.x, q.y, q.z, q.w);
@@ -56,11 +59,7 @@ return wp::vec_t<4, wp::float32>(q[0], q[1], q[2], q[3]);
 #endif
 """
 
-_WIDE_LOAD_HALF = """
-// the view's offset in 64 bits (a 360-view stack of 1015 x 375 quads is 2.2 GB, past int32),
-// the offset within one view (a few MB) in 32 bits: cheaper, and the same in every sample
-const char* p = reinterpret_cast<const char*>(a.data) + static_cast<long long>(k) * a.strides[0]
-                + (r * a.strides[1] + c * a.strides[2]);
+_WIDE_LOAD_HALF = _ADDRESS + """
 #if defined(__CUDA_ARCH__)
 const uint2 raw = __ldg(reinterpret_cast<const uint2*>(p));
 const wp::half* q = reinterpret_cast<const wp::half*>(&raw);
