@@ -678,8 +678,10 @@ class _DeviceFilter:
         """Filtered views ``a:b`` as a zero-bordered ``(b - a, nv + 2, nu + 2)`` device array.
 
         Should the device kernels fail to compile or launch (a Warp or driver limitation, not
-        bad input), this warns once and filters on the host instead (:func:`_filter_chunk`),
-        with the same result up to float rounding."""
+        bad input), this warns once per process and row length and filters on the host instead
+        (:func:`_filter_chunk`), with the same result up to float rounding."""
+        if not self.fallback and (str(self.device), self.n) in _FAILED_DEVICE_FILTERS:
+            self.fallback = True  # failed before in this process (Warp keeps build errors): no retry
         if not self.fallback:
             try:
                 return self._on_device(projections, a, b, pre_weight)
@@ -691,6 +693,7 @@ class _DeviceFilter:
                 # Warp keeps a failed build's exception on its module: the traceback would keep
                 # this call's device buffers (the uploaded views, the packed rows: GBs) alive
                 exc.__traceback__ = None
+                _FAILED_DEVICE_FILTERS.add((str(self.device), self.n))
                 self.fallback = True
         wp = self.wp
         host = projections.numpy() if _is_warp_array(projections) else np.asarray(projections, dtype=np.float32)
@@ -722,6 +725,11 @@ class _DeviceFilter:
         wp.launch(k.unpack_scaled_rows, dim=(n_views, nv, nu),
                   inputs=[packed, p["r0"], p["u"], p["v"], p["e_c"], p["e_t"], p["scalars"], padded], device=dev)
         return padded
+
+
+# (device, padded row length) pairs whose device filter failed to compile or launch in this
+# process: later filters go straight to the host (one warning, no repeated GB-sized attempts)
+_FAILED_DEVICE_FILTERS: set[tuple[str, int]] = set()
 
 
 def _fft_block_dim(n: int) -> int:

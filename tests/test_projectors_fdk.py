@@ -577,7 +577,11 @@ def test_device_filter_fallback_releases_the_failed_attempts_buffers(monkeypatch
         kept.append(error)  # as Warp records a module's build error
         raise error
 
+    import importlib
+
+    fdk_module = importlib.import_module("cbct.fdk")  # the module (cbct.fdk is also the function)
     monkeypatch.setattr(_DeviceFilter, "_on_device", failing)
+    monkeypatch.setattr(fdk_module, "_FAILED_DEVICE_FILTERS", set())
     f = _DeviceFilter(g, angles, "ram-lak", 1.0, "cpu")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -588,6 +592,12 @@ def test_device_filter_fallback_releases_the_failed_attempts_buffers(monkeypatch
     np.testing.assert_allclose(out[:, 1:-1, 1:-1], _filter_chunk(p, g, 0, 6, angles, "ram-lak", 1.0), rtol=1e-6,
                                atol=1e-6)
     assert np.all(out[:, 0] == 0) and np.all(out[:, :, -1] == 0)
+    # a second filter of the same row length in this process goes to the host at once, silently
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        again = _DeviceFilter(g, angles, "ram-lak", 1.0, "cpu")(p, 0, 6).numpy()
+    assert len(refs) == 1 and not caught
+    np.testing.assert_array_equal(again, out)
 
 
 def test_cpu_blocks_tile_the_volume_in_whole_columns():
