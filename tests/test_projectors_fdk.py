@@ -764,6 +764,10 @@ def test_texture_raymarch_matches_the_exact_raymarch(device):
     # software filtering on the CPU is exact; CUDA's 8-bit weights cost up to ~1/256 per sample
     tol = 1e-2 if device != "cpu" else 1e-5
     assert np.abs(tex - exact).max() <= tol * np.abs(exact).max()
+    # float16 texels: each voxel rounded to 11 significant bits (2^-12 relative at most)
+    half = forward_project(x, g, grid, method="raymarch", n_steps=64, device=device, sampler="texture-half")
+    assert np.abs(half - exact).max() <= (1e-2 if device != "cpu" else 5e-4) * np.abs(exact).max()
+    assert np.abs(half - tex).max() > 0  # the rounding is really there
 
 
 def test_device_filter_falls_back_to_the_host_when_its_kernels_fail(monkeypatch):
@@ -779,7 +783,11 @@ def test_device_filter_falls_back_to_the_host_when_its_kernels_fail(monkeypatch)
     def broken(*args, **kwargs):
         raise RuntimeError("simulated compile failure")
 
+    import importlib
+
     monkeypatch.setattr(dev, "_on_device", broken)
+    # the failure is remembered per process: keep it out of the other tests
+    monkeypatch.setattr(importlib.import_module("cbct.fdk"), "_FAILED_DEVICE_FILTERS", set())
     with pytest.warns(RuntimeWarning, match="filtering on the host"):
         out = dev(proj, 0, g.n_views).numpy()
     np.testing.assert_allclose(out[:, 1:-1, 1:-1], _filter_chunk(proj, g, 0, g.n_views, angles, "ram-lak", 1.0),
