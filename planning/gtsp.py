@@ -703,7 +703,7 @@ def _reinsert(d, order, br, closed):
     return order, br, plan_cost(d, order, br, closed)
 
 
-def _local_gtsp(d, order, closed, time_limit, seed=0):
+def _local_gtsp(d, order, closed, time_limit, seed=0, lower=-np.inf):
     """Iterated local search on plans: descents of re-insertion (a view moves with a new
     branch), optimal branches for the order (DP) and 2-opt for the branches; kicks are random
     double bridges of the best order. Returns (order, branches, cost)."""
@@ -722,7 +722,7 @@ def _local_gtsp(d, order, closed, time_limit, seed=0):
 
     best = descend(np.asarray(order, dtype=np.int64))
     n = len(order)
-    while time.perf_counter() - t0 < time_limit and n >= 8:
+    while time.perf_counter() - t0 < time_limit and n >= 8 and best[2] > lower:
         o = best[0]
         cut = np.sort(rng.choice(np.arange(1, n), 3, replace=False))
         kicked = np.concatenate([o[:cut[0]], o[cut[2]:], o[cut[1]:cut[2]], o[cut[0]:cut[1]]])
@@ -826,23 +826,40 @@ def _heuristic(d, closed, lb_res, time_limit, restarts, seed):
     starts = [lb_res.order]
     for _ in range(max(0, restarts - 1)):
         starts.append(rng.permutation(n))
-    best = None
+    full = d
+    # same optimum on fewer branches: the DP and re-insertion scan only live branches' costs
+    d, _ = drop_dominated_branches(d)
+    found = []
     rounds_total = 0
     for s_order in starts:
         order, br, c, rounds = _alternate(d, s_order, closed, exact_orders)
         rounds_total += rounds
-        if best is None or c < best[2]:
-            best = (order, br, c)
-        if best[2] - lower <= tol(best[2]):
+        found.append((order, br, c))
+        if min(f[2] for f in found) - lower <= tol(min(f[2] for f in found)):
             break
         if time_limit is not None and time.perf_counter() - t0 > time_limit:
             break
-    order, br, c = best
-    # iterated local search from the best plan (views re-inserted with new branches, 2-opt,
-    # branches re-chosen, double-bridge kicks) for what is left of its share of the time
+    found.sort(key=lambda f: f[2])
+    order, br, c = found[0]
+    # iterated local search (views re-inserted with new branches, 2-opt, branches re-chosen,
+    # double-bridge kicks): one chain from each start's plan, best first, sharing its own time
+    # budget (separate chains escape each other's local optima better than one long chain)
     search = min(2.0, 0.5 * time_limit) if time_limit is not None else 2.0
+    if time_limit is not None:
+        search = max(0.0, min(search, time_limit - (time.perf_counter() - t0)))
     if c - lower > tol(c) and n >= 8:
-        order, br, c = _local_gtsp(d, order, closed, max(0.0, search - (time.perf_counter() - t0)), seed=seed)
+        t_ils = time.perf_counter()
+        for i, (o_i, _, _) in enumerate(found):
+            left = search - (time.perf_counter() - t_ils)
+            if left <= 0:
+                break
+            cand = _local_gtsp(d, o_i, closed, left / (len(found) - i), seed=seed + i,
+                               lower=lower + tol(lower))
+            if cand[2] < c:
+                order, br, c = cand
+            if c - lower <= tol(c):
+                break
+    d = full
     return order, br, plan_cost(d, order, br, closed), rounds_total
 
 

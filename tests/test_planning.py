@@ -853,3 +853,17 @@ def test_binary_program_cutoff_and_start():
     assert solve_binary_program(c, a, lo, hi, cutoff=best + 0.1)[2] == pytest.approx(best)
     feasible = pts[ok][np.argmax(pts[ok] @ c)]
     assert solve_binary_program(c, a, lo, hi, start=feasible)[2] == pytest.approx(best)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gtsp_heuristic_reaches_brute_force_optimum(seed):
+    # 8 views x 6 branches: the iterated local search runs (n >= 8) on the dominance-reduced
+    # tensor; its plan must cost what it reports on the full tensor and match every order x DP
+    views = [v[:6] for v in gtsp.synthetic_branches(8, rng=seed)]
+    d = gtsp.branch_cost_tensor(views, pc.BOTH_LIMITS)
+    h = gtsp.solve_gtsp(d, "heuristic", time_limit=2.0, seed=seed)
+    bf = gtsp.solve_gtsp(d, "brute_force")
+    assert sorted(h.order.tolist()) == list(range(8))
+    assert h.cost == pytest.approx(gtsp.plan_cost(d, h.order, h.branches), rel=1e-12)
+    assert h.cost == pytest.approx(bf.cost, rel=1e-9)
+    assert h.lower_bound <= h.cost + 1e-9
