@@ -844,9 +844,10 @@ def _heuristic(d, closed, lb_res, time_limit, restarts, seed):
     # iterated local search (views re-inserted with new branches, 2-opt, branches re-chosen,
     # double-bridge kicks): one chain from each start's plan, best first, sharing its own time
     # budget (separate chains escape each other's local optima better than one long chain)
+    # the search's share counts from the heuristic's start, as the starts' time (the exact
+    # solver calls this for its first upper bound and gains little from a longer search)
     search = min(2.0, 0.5 * time_limit) if time_limit is not None else 2.0
-    if time_limit is not None:
-        search = max(0.0, min(search, time_limit - (time.perf_counter() - t0)))
+    search = max(0.0, search - (time.perf_counter() - t0))
     if c - lower > tol(c) and n >= 8:
         t_ils = time.perf_counter()
         for i, (o_i, _, _) in enumerate(found):
