@@ -106,6 +106,17 @@ def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, 
     return rows, volumes, matrices, weights
 
 
+def _accuracy_rows(filtered, geometry, grid, weights, volumes, label, suffix, rng) -> list[dict]:
+    """Each kernel's volume against the float64 numpy bilinear reference at 2000 random voxels."""
+    idx, ref = _reference_sample(filtered, geometry, grid, weights, 2000, rng)
+    rows = []
+    for name, vol in volumes.items():
+        got = vol.numpy()[idx[:, 0], idx[:, 1], idx[:, 2]]
+        rows.append({"name": f"backprojection accuracy/{name} vs float64{suffix}", "size": label, "seconds": None,
+                     "rate": float(np.abs(got - ref).max() / np.abs(ref).max()), "rate_unit": "max rel. error"})
+    return rows
+
+
 def _ladder(default: list[int]) -> list[int]:
     """Sizes of the ladder: ``CBCT_BENCH_LADDER="128,256,1024"`` (or ``none``) overrides the default."""
     import os
@@ -169,12 +180,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     parts = _selection("CBCT_BENCH_PARTS", ["tilted", "filtering", "fdk", "forward"])
     bp_rows, volumes, matrices, weights = _backprojection_rows(geometry, grid, device, filtered, kernels, label, repeat)
     rows += bp_rows
-    # accuracy: each kernel against a float64 numpy bilinear reference at random voxels
-    idx, ref = _reference_sample(filtered, geometry, grid, weights, 2000, rng)
-    for name, vol in volumes.items():
-        got = vol.numpy()[idx[:, 0], idx[:, 1], idx[:, 2]]
-        rows.append({"name": f"backprojection accuracy/{name} vs float64", "size": label, "seconds": None,
-                     "rate": float(np.abs(got - ref).max() / np.abs(ref).max()), "rate_unit": "max rel. error"})
+    rows += _accuracy_rows(filtered, geometry, grid, weights, volumes, label, "", rng)
     del volumes
     if on_gpu and "tilted" in parts:
         # arbitrary poses: the same scan tilted by 20 degrees about x and shifted, so no view's
@@ -183,20 +189,14 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
         tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
                                       translation=[3.0, -2.0, 5.0])
-        t_rows, t_vols, t_matrices, t_weights = _backprojection_rows(tilted, grid, device, filtered,
-                                                                     [k for k in ("columns", "quads-wide", "quads16-wide",
-                                                                                  "quads-half-wide", "quads16-half-wide")
-                                                                      if k in kernels],
-                                                                     label + " tilted", repeat)
+        tilted_kernels = [k for k in ("columns", "quads-wide", "quads16-wide", "quads-half-wide", "quads16-half-wide")
+                          if k in kernels]
+        t_rows, t_vols, _, t_weights = _backprojection_rows(tilted, grid, device, filtered, tilted_kernels,
+                                                            label + " tilted", repeat)
         for row in t_rows:
             row["name"] += " (tilted poses)"
         rows += t_rows
-        idx, ref = _reference_sample(filtered, tilted, grid, t_weights, 2000, rng)
-        for name, vol in t_vols.items():
-            got = vol.numpy()[idx[:, 0], idx[:, 1], idx[:, 2]]
-            rows.append({"name": f"backprojection accuracy/{name} vs float64 (tilted poses)", "size": label,
-                         "seconds": None, "rate": float(np.abs(got - ref).max() / np.abs(ref).max()),
-                         "rate_unit": "max rel. error"})
+        rows += _accuracy_rows(filtered, tilted, grid, t_weights, t_vols, label, " (tilted poses)", rng)
         del t_vols
 
     # filtering alone and FDK end to end
@@ -234,7 +234,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
     vol_dev = wp.array(volume, dtype=wp.float32, device=device)
     rays = geometry.n_views * geometry.nv * geometry.nu
     fwd = {}
-    for sampler in (("exact", "texture", "texture-half") if on_gpu else ("exact", "texture")) if "forward" in parts else ():
+    samplers = ("exact", "texture", "texture-half") if on_gpu else ("exact", "texture")
+    for sampler in samplers if "forward" in parts else ():
         def once(sampler=sampler):
             fwd[sampler] = cbct.forward_project(vol_dev, geometry, grid, method="raymarch", n_steps=steps,
                                                 device=device, return_device=True, sampler=sampler)

@@ -7,7 +7,8 @@ centred at ``(ix + 0.5, iy + 0.5, iz + 0.5)``, exactly the edge-index voxel cent
 addressing gives zero outside the volume.  On CUDA the interpolation weights have 8 fractional
 bits, so the result is approximate (the benchmark reports its error against the exact kernel);
 on the CPU Warp filters in software.  The texture may hold float16 texels (``to_half``): half
-the bytes per fetch and, on CUDA, full-rate filtering, for a storage rounding of 2^-11 relative.
+the bytes per fetch (whether that is faster on a card is for the benchmark to show), for a
+storage rounding of up to 2^-11 relative.
 """
 
 import warp as wp

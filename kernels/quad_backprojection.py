@@ -3,8 +3,9 @@
 The bilinear sample at detector point ``(col, row)`` needs the four pixels around it.  Here
 they come in one load: ``quads[k, r, c]`` holds pixels ``(r, c), (r, c + 1), (r + 1, c),
 (r + 1, c + 1)`` of view ``k`` of the zero-bordered stack ``(n_views, nv + 2, nu + 2)``
-(:func:`quads_from_padded`), so a sample is one 16-byte load (8 bytes for the half-precision
-stack) instead of four scattered ones, with one address computation.  The interpolation is
+(:func:`quads_from_padded`), so a sample needs one address computation instead of four and,
+in the ``wide`` variants, one 16-byte load (8 bytes for the half-precision stack) instead of
+four 4-byte ones.  The interpolation is
 done in float32 arithmetic with exact weights, as in
 :func:`kernels.fast_backprojection.backproject_columns_padded`: this is an exact path (the
 texture unit's 8-bit weights are not used).  ``fast_math``: ``1 / w`` is the hardware
@@ -73,19 +74,13 @@ return wp::vec_t<4, wp::float32>(wp::half_to_float(q[0]), wp::half_to_float(q[1]
 
 @wp.func_native(_WIDE_LOAD)
 def load_quad(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
-    """``a[k, r, c]`` by one 16-byte load."""
+    """``a[k, r, c]`` by one 16-byte load (quads, and the matrix rows as a 3-D array of vec4)."""
     ...
 
 
 @wp.func_native(_WIDE_LOAD_HALF)
 def load_half_quad(a: wp.array3d(dtype=wp.vec4h), k: int, r: int, c: int) -> wp.vec4:
     """``a[k, r, c]`` as float32 by one 8-byte load."""
-    ...
-
-
-@wp.func_native(_WIDE_LOAD)
-def load_row(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
-    """``a[k, r, c]`` by one 16-byte load (the matrices, as a 3-D array of vec4)."""
     ...
 
 
@@ -126,24 +121,20 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
         elif wp.static(wide):
             return load_quad(quads, k, r, c)
         else:
-            return wp.vec4(float(quads[k, r, c][0]), float(quads[k, r, c][1]), float(quads[k, r, c][2]),
-                           float(quads[k, r, c][3]))
+            q = quads[k, r, c]
+            return wp.vec4(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
     @wp.func
     def row_of(matrices: wp.array3d(dtype=wp.vec4), view: int, r: int):
         if wp.static(wide):
-            return load_row(matrices, view, r, 0)
+            return load_quad(matrices, view, r, 0)
         else:
             return matrices[view, r, 0]
 
     @wp.func
     def lerp4(q: wp.vec4, fc: float, fr: float):
-        a = float(q[0])
-        b = float(q[1])
-        c = float(q[2])
-        d = float(q[3])
-        top = a + fc * (b - a)
-        bottom = c + fc * (d - c)
+        top = q[0] + fc * (q[1] - q[0])
+        bottom = q[2] + fc * (q[3] - q[2])
         return top + fr * (bottom - top)
 
     @wp.kernel(module="unique", module_options={"fast_math": True, "enable_backward": False})

@@ -764,7 +764,7 @@ def test_texture_raymarch_matches_the_exact_raymarch(device):
     # software filtering on the CPU is exact; CUDA's 8-bit weights cost up to ~1/256 per sample
     tol = 1e-2 if device != "cpu" else 1e-5
     assert np.abs(tex - exact).max() <= tol * np.abs(exact).max()
-    # float16 texels: each voxel rounded to 11 significant bits (2^-12 relative at most)
+    # float16 texels: each voxel rounded to 11 significant bits (2^-11 relative at most)
     half = forward_project(x, g, grid, method="raymarch", n_steps=64, device=device, sampler="texture-half")
     assert np.abs(half - exact).max() <= (1e-2 if device != "cpu" else 5e-4) * np.abs(exact).max()
     assert np.abs(half - tex).max() > 0  # the rounding is really there
