@@ -171,6 +171,7 @@ class StudyConfig:
     mtf_frequencies: tuple[float, ...] | None = None
     mtf_half_band: int = 1
     phantom_volume: str | None = None  # a head volume file standing in for the gold-standard scan
+    phantom_blur_mm: float = 0.0  # Gaussian sigma (mm) band-limiting the phantom like a scanner's PSF
     device: str | None = None
     detector_margin_px: int = 4
     trajectory: str = "circle"  # or "arc": a short scan over arc_deg (Parker-weighted)
@@ -200,6 +201,13 @@ class StudyConfig:
             raise ValueError(f"pixel_pitch_mm: expected two positive numbers (x, y) in mm, got {self.pixel_pitch_mm!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        if not (isinstance(self.phantom_blur_mm, (int, float)) and not isinstance(self.phantom_blur_mm, bool)
+                and math.isfinite(self.phantom_blur_mm) and self.phantom_blur_mm >= 0):
+            raise ValueError(f"phantom_blur_mm: expected a non-negative number (Gaussian sigma in mm), "
+                             f"got {self.phantom_blur_mm!r}")
+        if self.phantom_blur_mm > 0 and self.projector == "analytic":
+            raise ValueError("phantom_blur_mm: a blurred phantom has no analytic line integrals; "
+                             "use projector='raymarch'")
         if self.ray_steps is not None and not _positive_int(self.ray_steps):
             raise ValueError(f"ray_steps: expected a positive integer, got {self.ray_steps!r}")
         if not isinstance(self.mtf, bool):
@@ -597,7 +605,19 @@ def _profile_offset(grid: VolumeGrid) -> int:
 
 
 def _phantom(config: StudyConfig, grid: VolumeGrid, device):
-    """The analytic phantom (None for a loaded volume) and its voxel volume on ``grid``."""
+    """The analytic phantom (None for a loaded or blurred volume) and its voxel volume on ``grid``."""
+    phantom, volume = _unblurred_phantom(config, grid, device)
+    if config.phantom_blur_mm > 0:
+        from scipy.ndimage import gaussian_filter
+
+        # a clinical CT volume is band-limited by its scanner's point-spread function (FWHM about
+        # 1 mm, sigma about 0.4-0.5 mm); the error-free gold standard and every case see the same one
+        sigma_voxels = [config.phantom_blur_mm / h for h in grid.voxel_size_mm[::-1]]  # (z, y, x)
+        return None, gaussian_filter(volume, sigma_voxels, mode="constant").astype(np.float32)
+    return phantom, volume
+
+
+def _unblurred_phantom(config: StudyConfig, grid: VolumeGrid, device):
     if config.phantom_volume:
         from .io import read_volume
 
@@ -825,7 +845,9 @@ def report_markdown(results: dict, figures: dict) -> str:
     lines = ["# Positioning-error sensitivity study", ""]
     lines.append(
         f"FDK ({cfg['filter']} filter) of a {'x'.join(map(str, scan['volume_shape'][::-1]))} "
-        f"Shepp-Logan volume of {scan['voxel_size_mm'][0]:g} mm voxels from {scan['views']} views on a circle, "
+        f"{'Shepp-Logan' if not cfg.get('phantom_volume') else 'loaded'} volume of {scan['voxel_size_mm'][0]:g} mm voxels"
+        + (f" (band-limited by a Gaussian of sigma {cfg['phantom_blur_mm']:g} mm)" if cfg.get("phantom_blur_mm") else "")
+        + f" from {scan['views']} views on a circle, "
         f"detector {scan['detector'][0]} x {scan['detector'][1]} of {scan['pixel_pitch_mm'][0]:g} x "
         f"{scan['pixel_pitch_mm'][1]:g} mm, SID {cfg['source_to_isocentre_mm']:g} mm, isocentre to detector "
         f"{cfg['isocentre_to_detector_mm']:g} mm. Projections: "
@@ -945,7 +967,9 @@ def _comparison(results: dict) -> list[str]:
              "than a detector pixel), which blurs and streaks sharp edges. The modified Shepp-Logan phantom has "
              "ideal step edges of contrast 0.8-1.0 (its exact line integrals are not band-limited), so the error "
              "concentrates on the skull; a clinical head CT volume, forward-projected through its voxels as in the "
-             "dissertation, has softer edges and much air around the head, which both lower e and raise r."]
+             "dissertation, has softer edges and much air around the head, which both lower e and raise r. "
+             "To see the effect, band-limit the phantom like a clinical CT volume: `--projector raymarch "
+             "--phantom-blur 0.5` (a Gaussian of sigma 0.5 mm, FWHM 1.2 mm)."]
     freqs = results.get("mtf_frequencies_lp_per_mm") or []
     for n in (2, 3):
         c = by_case.get(n)

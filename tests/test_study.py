@@ -137,6 +137,25 @@ def test_mtf_loss_matches_the_error_distribution(default_study):
         assert predicted[-1] < 0.95  # the check has teeth: a real loss is predicted and measured
 
 
+def test_band_limited_head_keeps_calibrated_r_above_0_99(tmp_path, default_study):
+    """Table 5-2's r >= 0.998 came from a clinical head CT volume, band-limited by its scanner and
+    ray-marched through its voxels.  Band-limiting the phantom the same way (a Gaussian of
+    sigma 1 mm: a head CT's in-plane PSF with 2-5 mm slices) brings the calibrated cases 2-5 to
+    r >= 0.99, while the ideal step edges of the default study stay below it."""
+    results = run_study(StudyConfig(size=64, seeds=1, cases=(1, 2, 3, 4, 5), projector="raymarch",
+                                    phantom_blur_mm=1.0, mtf=False), str(tmp_path))
+    r = {c["case"]: c["vs_gold"]["r"]["mean"] for c in results["cases"]}
+    e = {c["case"]: c["vs_gold"]["relative_error_percent"]["mean"] for c in results["cases"]}
+    sharp = {c["case"]: c["vs_gold"]["r"]["mean"] for c in default_study["cases"]}
+    assert all(r[n] >= 0.99 for n in (2, 3, 4, 5)), r
+    assert all(r[n] > sharp[n] for n in (2, 3, 4, 5)) and sharp[3] < 0.99, (r, sharp)
+    assert e[2] < e[3] and e[4] < e[5] and 0 < e[2]
+    with pytest.raises(ValueError, match="phantom_blur_mm: .*raymarch"):
+        StudyConfig(phantom_blur_mm=0.5)
+    with pytest.raises(ValueError, match="phantom_blur_mm: expected a non-negative"):
+        StudyConfig(projector="raymarch", phantom_blur_mm=-1.0)
+
+
 def test_robot_derived_case_on_the_reachable_arc(tmp_path):
     robot = StudyCase(7, "robots", kind="robot", robot={"dh_residual_mm": 0.05, "dh_residual_deg": 0.005})
     table = (StudyCase(1, "no error"), StudyCase(2, "500 um", position_mm=0.5), robot)

@@ -32,6 +32,9 @@ def add_arguments(p) -> None:
     p.add_argument("--cases", type=str, help="comma-separated case numbers (default: all of Table 5-1)")
     p.add_argument("--projector", choices=["analytic", "raymarch"], help="exact line integrals (default) or voxel ray-marching")
     p.add_argument("--ray-steps", type=int, dest="ray_steps", help="ray-marching steps per ray (--full: 2048)")
+    p.add_argument("--phantom-blur", type=float, dest="phantom_blur_mm", metavar="MM",
+                   help="band-limit the phantom by a Gaussian of this sigma in mm, like a clinical CT volume "
+                        "(needs --projector raymarch)")
     p.add_argument("--filter", choices=["ram-lak", "shepp-logan", "cosine", "hamming", "hann"], help="FDK window")
     p.add_argument("--no-mtf", action="store_true", help="skip the sine-phantom MTF measurement")
     p.add_argument("--trajectory", choices=["circle", "arc"],
@@ -51,7 +54,7 @@ def run(args) -> int:
         "size": args.size, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
         "detector": tuple(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
         "cases": _cases(args.cases) if args.cases else None, "projector": args.projector,
-        "ray_steps": args.ray_steps, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
+        "ray_steps": args.ray_steps, "phantom_blur_mm": args.phantom_blur_mm, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
     }
     if args.no_mtf:
         overrides["mtf"] = False
