@@ -27,6 +27,7 @@ figures, and ``partial/`` (one file per finished case x seed, used by ``resume=T
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -502,6 +503,10 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     out_dir = os.path.abspath(out_dir)
     partial_dir = os.path.join(out_dir, "partial")
     os.makedirs(partial_dir, exist_ok=True)
+    for name in os.listdir(partial_dir):  # temporary files a killed run left (atomic_write's ".NAME.*.tmp.npz")
+        if name.startswith(".") and name.endswith(".tmp.npz"):
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(partial_dir, name))
     fingerprint = _fingerprint(config)
 
     nominal, grid = nominal_scan(config)

@@ -557,7 +557,9 @@ def _partials(out):
     folder = out / "partial"
     if not folder.is_dir():
         return {}
-    return {f: (folder / f).stat().st_mtime_ns for f in os.listdir(folder) if f.endswith(".npz")}
+    # finished results only: a kill mid-write leaves atomic_write's hidden ".NAME.*.tmp.npz"
+    return {f: (folder / f).stat().st_mtime_ns for f in os.listdir(folder)
+            if f.endswith(".npz") and not f.startswith(".")}
 
 
 def test_killed_study_keeps_previous_results_and_resumes_from_finished_cases(tmp_path):
@@ -595,6 +597,7 @@ def test_killed_study_keeps_previous_results_and_resumes_from_finished_cases(tmp
     resumed = subprocess.run(_study(out, resume=True), capture_output=True, text=True, env=env, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     after = _partials(out)
+    assert not [f for f in os.listdir(out / "partial") if f.startswith(".")], "a killed run's temporary file was left"
     for f, mtime in finished.items():
         assert after[f] == mtime, f"{f} was recomputed"
     assert len(after) == 1 + 1 + 5 * 2  # gold, case 1 once, cases 2..6 x 2 seeds
