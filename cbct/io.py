@@ -192,6 +192,17 @@ def atomic_path(path) -> Iterator[str]:
         raise
 
 
+def remove_leftover_temporaries(folder, ext: str) -> None:
+    """Delete the hidden ``.NAME.*.tmpEXT`` files :func:`atomic_path` leaves in ``folder`` when a
+    process is killed mid-write.  Only for folders the caller owns: a concurrent writer's
+    temporary file would go too."""
+    suffix = f".tmp{ext}"
+    for name in os.listdir(folder):
+        if name.startswith(".") and name.endswith(suffix):
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(folder, name))
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb"):
     """Context manager yielding an open file whose contents replace ``path`` on success.

@@ -27,7 +27,6 @@ figures, and ``partial/`` (one file per finished case x seed, used by ``resume=T
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import io
@@ -503,10 +502,9 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     out_dir = os.path.abspath(out_dir)
     partial_dir = os.path.join(out_dir, "partial")
     os.makedirs(partial_dir, exist_ok=True)
-    for name in os.listdir(partial_dir):  # temporary files a killed run left (atomic_write's ".NAME.*.tmp.npz")
-        if name.startswith(".") and name.endswith(".tmp.npz"):
-            with contextlib.suppress(OSError):
-                os.unlink(os.path.join(partial_dir, name))
+    from .io import remove_leftover_temporaries
+
+    remove_leftover_temporaries(partial_dir, ".npz")  # what a killed run's partial writes left
     fingerprint = _fingerprint(config)
 
     nominal, grid = nominal_scan(config)
@@ -615,8 +613,8 @@ def _phantom(config: StudyConfig, grid: VolumeGrid, device):
     if config.phantom_blur_mm > 0:
         from scipy.ndimage import gaussian_filter
 
-        # a clinical CT volume is band-limited by its scanner's point-spread function (FWHM about
-        # 1 mm, sigma about 0.4-0.5 mm); the error-free gold standard and every case see the same one
+        # a clinical head CT volume is band-limited by its scanner (in-plane PSF FWHM about 1 mm,
+        # slices 1-5 mm): sigma 0.5-1 mm; the gold standard and every case see the same volume
         sigma_voxels = [config.phantom_blur_mm / h for h in grid.voxel_size_mm[::-1]]  # (z, y, x)
         return None, gaussian_filter(volume, sigma_voxels, mode="constant").astype(np.float32)
     return phantom, volume
