@@ -148,7 +148,7 @@ class RowLP:
 
 
 def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_limit=None, rel_gap=1e-9,
-                         n_continuous=0, continuous_upper=None):
+                         integer=None, upper=None):
     """``min c·x`` over binary ``x`` with ``row_lo <= A x <= row_hi`` (HiGHS branch and cut).
 
     Parameters
@@ -159,8 +159,10 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     start : (n_cols,) array, optional
         A feasible 0/1 point to start from (its cost prunes the search at once).
     time_limit : float, optional
-    n_continuous : int
-        The last ``n_continuous`` columns are continuous in ``[0, continuous_upper]`` instead.
+    integer : (n_cols,) bool array, optional
+        Which columns are integer (default: all); the others are continuous.
+    upper : (n_cols,) array, optional
+        Column upper bounds (default 1: binary integer columns).
 
     Returns
     -------
@@ -170,11 +172,8 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     """
     cost = np.ascontiguousarray(cost, dtype=np.float64)
     n = len(cost)
-    upper = np.ones(n)
-    integer = np.ones(n)
-    if n_continuous:
-        upper[n - n_continuous:] = continuous_upper
-        integer[n - n_continuous:] = 0
+    upper = np.ones(n) if upper is None else np.asarray(upper, dtype=np.float64)
+    integer = np.ones(n, dtype=bool) if integer is None else np.asarray(integer, dtype=bool)
     core = highs_core()
     if core is None:  # scipy's public interface: no cutoff, no start
         from scipy.optimize import Bounds, LinearConstraint, milp
@@ -182,7 +181,7 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
         opts = {"mip_rel_gap": rel_gap}
         if time_limit is not None:
             opts["time_limit"] = max(1e-3, float(time_limit))
-        r = milp(cost, constraints=[LinearConstraint(a, row_lo, row_hi)], integrality=integer,
+        r = milp(cost, constraints=[LinearConstraint(a, row_lo, row_hi)], integrality=integer.astype(int),
                  bounds=Bounds(0.0, upper), options=opts)
         dual = getattr(r, "mip_dual_bound", None)
         dual = -np.inf if dual is None else float(dual)
@@ -199,6 +198,9 @@ def solve_binary_program(cost, a, row_lo, row_hi, cutoff=None, start=None, time_
     # restarts (re-presolve once many columns are fixed) cost several times the whole solve on
     # the GTSP programs, mostly in the heuristics they repeat
     h.setOptionValue("mip_allow_restart", False)
+    # branching from pseudo-costs at once instead of strong branching each variable first:
+    # on the GTSP programs strong branching took most of the LP iterations for little gain
+    h.setOptionValue("mip_pscost_minreliable", 0)
     if time_limit is not None:
         h.setOptionValue("time_limit", max(1e-3, float(time_limit)))
     if cutoff is not None:

@@ -326,9 +326,11 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     ``guess_fractions``: only moves of reduced cost <= ``g`` and only plans cheaper than
     ``lower + g``; a tour found there is optimal, none found raises the lower bound to
     ``lower + g``. The last program keeps every move that can beat the upper bound. With ``flow``
-    a single-commodity flow over the views (view 0 sends a unit to every other view along the
-    chosen moves) excludes subtours, so each program is solved once; without it a solution's
-    subtours are cut and the program re-solved until it is one tour.
+    each program also has a binary ``z`` per pair of views (the sum of its moves) and a
+    single-commodity flow over the views (view 0 sends a unit to every other view along the
+    joined pairs) that excludes subtours, so each program is solved once; only ``y`` and ``z``
+    are integer there (see ``flow_model``). Without ``flow`` every column is binary and a
+    solution's subtours are cut and the program re-solved until it is one tour.
 
     Returns ((order, branches) of the best plan, its cost, lower bound, info)."""
     from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
@@ -520,51 +522,68 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     from ._lp import solve_binary_program
 
     def flow_model(p, a_all, row_lo, row_hi, start):
-        """The program with a single-commodity flow over the views (view 0 sends one unit to
-        every other view, only along chosen moves): no subtour survives, one solve suffices."""
+        """The program with one binary per pair of views (``z_q``: the tour joins them, the
+        sum of the pair's moves) and a single-commodity flow over the views (view 0 sends one
+        unit to every other view, only along joined pairs): no subtour survives, one solve
+        suffices. Only the branches ``y`` and the pairs ``z`` are integer: with those integral
+        the fans leave each joined pair exactly one move (between its chosen branches), so the
+        moves ``x`` are integral too, and HiGHS branches on far fewer variables (on 30 views x
+        16 branches the proofs take about half the time). The view-level subtour cuts are
+        written on the pairs (same cuts, far fewer nonzeros), with each view's degree."""
         vi, vj = view_of[p.ei], view_of[p.ej]
-        lo_v, hi_v = np.minimum(vi, vj), np.maximum(vi, vj)
-        pair_key, pair_of = np.unique(lo_v * n + hi_v, return_inverse=True)
+        pair_key, pair_of = np.unique(np.minimum(vi, vj) * n + np.maximum(vi, vj), return_inverse=True)
+        npair = len(pair_key)
         pu, pv = pair_key // n, pair_key % n
         au = np.concatenate([pu, pv])  # arcs u -> v, both directions of every pair
         av = np.concatenate([pv, pu])
-        apair = np.concatenate([np.arange(len(pair_key))] * 2)
+        apair = np.concatenate([np.arange(npair)] * 2)
         keep = av != 0
         au, av, apair = au[keep], av[keep], apair[keep]
         na = len(au)
-        ncol = p.ncol + na
-        # capacity rows: f_uv - cap_u * sum(x over the pair's moves) <= 0
-        arcs_of_pair = [[] for _ in range(len(pair_key))]
-        for t, q in enumerate(apair.tolist()):
-            arcs_of_pair[q].append(t)
-        rr, cc, vv = [np.arange(na)], [p.ncol + np.arange(na)], [np.ones(na)]
+        zc, fc = p.ncol, p.ncol + npair  # first pair column, first arc column
+        ncol = fc + na
+        # z_q - (the pair's moves) = 0
+        link = sparse.csr_matrix((np.concatenate([np.ones(npair), -np.ones(p.ne)]),
+                                  (np.concatenate([np.arange(npair), pair_of]),
+                                   np.concatenate([zc + np.arange(npair), np.arange(p.ne)]))), shape=(npair, ncol))
+        # capacity: f_uv - cap_u * z_q <= 0
         cap = np.where(au == 0, n - 1.0, n - 2.0)
-        m_e = np.arange(p.ne)
-        for slot in (0, 1):
-            has = np.array([len(arcs_of_pair[q]) > slot for q in pair_of.tolist()])
-            arc = np.array([arcs_of_pair[q][slot] if len(arcs_of_pair[q]) > slot else 0 for q in pair_of.tolist()])
-            rr.append(arc[has])
-            cc.append(m_e[has])
-            vv.append(-cap[arc[has]])
-        capm = sparse.csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(na, ncol))
+        capm = sparse.csr_matrix((np.concatenate([np.ones(na), -cap]),
+                                  (np.concatenate([np.arange(na)] * 2), np.concatenate([fc + np.arange(na), zc + apair]))),
+                                 shape=(na, ncol))
         # conservation at every view but 0: inflow - outflow = 1
         cons = sparse.csr_matrix((np.concatenate([np.ones(na), -np.ones(na)]),
-                                  (np.concatenate([av, au]), p.ncol + np.concatenate([np.arange(na)] * 2))),
+                                  (np.concatenate([av, au]), fc + np.concatenate([np.arange(na)] * 2))),
                                  shape=(n, ncol))[1:]
-        a2 = sparse.vstack([sparse.hstack([a_all, sparse.csr_matrix((a_all.shape[0], na))]), capm, cons]).tocsr()
-        lo2 = np.concatenate([row_lo, np.full(na, -np.inf), np.ones(n - 1)])
-        hi2 = np.concatenate([row_hi, np.zeros(na), np.ones(n - 1)])
-        cost2 = np.concatenate([p.lp.cost, np.zeros(na)])
+        # the subtour rows (lower bound 2, the only such rows) again on the pairs; view degrees
+        is_sub = (row_lo == 2.0) & (row_hi == np.inf)
+        a_all, row_lo, row_hi = a_all[~is_sub], row_lo[~is_sub], row_hi[~is_sub]
+        masks = np.asarray(subtours, dtype=bool).reshape(-1, n)
+        r, q = np.nonzero(masks[:, pu] ^ masks[:, pv])
+        subz = sparse.csr_matrix((np.ones(len(r)), (r, zc + q)), shape=(len(masks), ncol))
+        degz = sparse.csr_matrix((np.ones(2 * npair), (np.concatenate([pu, pv]),
+                                                        zc + np.concatenate([np.arange(npair)] * 2))), shape=(n, ncol))
+        a2 = sparse.vstack([sparse.hstack([a_all, sparse.csr_matrix((a_all.shape[0], npair + na))]),
+                            link, capm, cons, subz, degz]).tocsr()
+        lo2 = np.concatenate([row_lo, np.zeros(npair), np.full(na, -np.inf), np.ones(n - 1),
+                              np.full(len(masks), 2.0), np.full(n, 2.0)])
+        hi2 = np.concatenate([row_hi, np.zeros(npair), np.zeros(na), np.ones(n - 1),
+                              np.full(len(masks), np.inf), np.full(n, 2.0)])
+        cost2 = np.concatenate([p.lp.cost, np.zeros(npair + na)])
+        integer = np.zeros(ncol, dtype=bool)
+        integer[p.ne:fc] = True  # branches and pairs
+        upper_col = np.concatenate([np.ones(fc), np.full(na, n - 1.0)])
         start2 = None
         if start is not None:
-            start2 = np.concatenate([start, np.zeros(na)])
+            start2 = np.concatenate([start, np.zeros(npair + na)])
+            start2[zc + np.unique(pair_of[start[: p.ne] > 0.5])] = 1.0
             o = np.asarray(ub_order)
             r0 = int(np.flatnonzero(o == 0)[0])
             o = np.concatenate([o[r0:], o[:r0]])
             arc_id = {(int(u), int(v)): t for t, (u, v) in enumerate(zip(au.tolist(), av.tolist()))}
             for t in range(n - 1):
-                start2[p.ncol + arc_id[(int(o[t]), int(o[t + 1]))]] = n - 1 - t
-        return a2, lo2, hi2, cost2, na, start2
+                start2[fc + arc_id[(int(o[t]), int(o[t + 1]))]] = n - 1 - t
+        return a2, lo2, hi2, cost2, integer, upper_col, start2
 
     guesses = [f * gap for f in guess_fractions if f * gap < gap - tol] + [gap]
     done = False
@@ -592,13 +611,13 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
                     done = True
                     break
             a_all, row_lo, row_hi = prob.lp.rows()
-            cost_all, nf = prob.lp.cost, 0
+            cost_all, integer, upper_col = prob.lp.cost, None, None
             if flow:
-                a_all, row_lo, row_hi, cost_all, nf, start_f = flow_model(prob, a_all, row_lo, row_hi, start)
-                start = start_f
+                a_all, row_lo, row_hi, cost_all, integer, upper_col, start = flow_model(prob, a_all, row_lo,
+                                                                                        row_hi, start)
             status, xr, obj, dual = solve_binary_program(cost_all, a_all, row_lo, row_hi, cutoff=cutoff,
-                                                         start=start, time_limit=left, n_continuous=nf,
-                                                         continuous_upper=n - 1)
+                                                         start=start, time_limit=left, integer=integer,
+                                                         upper=upper_col)
             if xr is not None:
                 xr = xr[: prob.ncol]
             start = None  # a plan violates no cut; after the first round HiGHS keeps no incumbent

@@ -853,6 +853,22 @@ def test_binary_program_cutoff_and_start():
     assert solve_binary_program(c, a, lo, hi, cutoff=best + 0.1)[2] == pytest.approx(best)
     feasible = pts[ok][np.argmax(pts[ok] @ c)]
     assert solve_binary_program(c, a, lo, hi, start=feasible)[2] == pytest.approx(best)
+    # continuous columns: all continuous is the LP (scipy's linprog), half continuous lies between
+    from scipy.optimize import linprog
+
+    hi_f = hi - 0.5  # fractional right-hand sides: the LP optimum is fractional
+    best_f = float((pts[(pts @ a.T <= hi_f).all(axis=1)] @ c).min())
+    lp = linprog(c, A_ub=a, b_ub=hi_f, bounds=(0, 1), method="highs").fun
+    st, x, obj, _ = solve_binary_program(c, a, lo, hi_f, integer=np.zeros(8, dtype=bool))
+    assert st == "optimal" and obj == pytest.approx(lp) and lp < best_f - 1e-6
+    half = np.arange(8) < 4
+    st, x, obj, _ = solve_binary_program(c, a, lo, hi_f, integer=half)
+    assert lp - 1e-9 <= obj <= best_f + 1e-9 and np.allclose(x[half], np.rint(x[half]))
+    # integer columns with upper bounds above one: enumeration over {0, 1, 2}
+    pts2 = np.array(list(itertools.product([0, 1, 2], repeat=8)), dtype=float)
+    ok2 = (pts2 @ a.T <= hi).all(axis=1)
+    st, x, obj, _ = solve_binary_program(c, a, lo, hi, upper=np.full(8, 2.0))
+    assert obj == pytest.approx(float((pts2[ok2] @ c).min()))
 
 
 @pytest.mark.parametrize("seed", [0, 1])
