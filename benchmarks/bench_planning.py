@@ -279,6 +279,13 @@ def run(quick: bool = False, device=None) -> list[dict]:
             rows.append(_row("gtsp", 30, e.seconds, method="exact, no limit (synthetic 2x8 branches)", seed=seed,
                              cost=e.cost, lower_bound=e.lower_bound, optimal=e.optimal,
                              gap_percent=_gap(e.cost, e.lower_bound)))
+    if not quick:  # more synthetic families, exact only: how often the 10 s proof succeeds
+        for seed in range(3, 10):
+            d = gtsp.branch_cost_tensor(gtsp.synthetic_branches(30, rng=seed), pc.BOTH_LIMITS)
+            e = gtsp.solve_gtsp(d, "exact", time_limit=10.0)
+            rows.append(_row("gtsp", 30, e.seconds, method="exact, 10 s limit (synthetic 2x8 branches)", seed=seed,
+                             cost=e.cost, lower_bound=e.lower_bound, optimal=e.optimal,
+                             gap_percent=_gap(e.cost, e.lower_bound)))
     try:
         import cbct
         from planning.views import configurations_from_geometry
@@ -295,6 +302,11 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append(_row("gtsp", 30, e.seconds, method="exact (robot IK views on a 200° arc)", cost=e.cost,
                          lower_bound=e.lower_bound, optimal=e.optimal, pairs=int(sum(len(x) for x in qs)),
                          nearest_branch_cost=nb.cost))
+        if not quick:
+            e = gtsp.solve_gtsp(d, "exact", time_limit=600.0)
+            rows.append(_row("gtsp", 30, e.seconds, method="exact, no limit (robot IK views on a 200° arc)",
+                             cost=e.cost, lower_bound=e.lower_bound, optimal=e.optimal,
+                             gap_percent=_gap(e.cost, e.lower_bound)))
     except (ImportError, ValueError) as exc:  # robots not available or a view unreachable
         rows.append(_row("gtsp", 30, 0.0, method="robot IK views", note=str(exc)))
     return rows
