@@ -603,8 +603,12 @@ def solve_nearest_neighbour(costs, open_path: bool = False, start=None) -> TourR
 
 def solve_local_search(costs, open_path: bool = False, start=None, time_limit: float | None = 1.0,
                        initial_order=None, seed: int = 0, kicks: int | None = None,
-                       use_fast_tsp: bool = True, device=None) -> TourResult:
-    """Iterated Lin–Kernighan search with tour merging (see :mod:`planning.local_search`)."""
+                       use_fast_tsp: bool = False, device=None) -> TourResult:
+    """Iterated Lin–Kernighan search with tour merging (see :mod:`planning.local_search`).
+
+    ``use_fast_tsp`` seeds it with the optional fast-tsp package's tour (half of the time): off
+    by default, as the pure search from nearest neighbour came closer to the optimum in the same
+    2 s at n = 1000 in every benchmarked run (``benchmarks/RESULTS.md``, ``heuristic`` rows)."""
     from .local_search import local_search_tour
 
     t0 = time.perf_counter()
