@@ -527,9 +527,9 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
         unit to every other view, only along joined pairs): no subtour survives, one solve
         suffices. Only the branches ``y`` and the pairs ``z`` are integer: with those integral
         the fans leave each joined pair exactly one move (between its chosen branches), so the
-        moves ``x`` are integral too, and HiGHS branches on far fewer variables (on 30 views x
-        16 branches the proofs take about half the time). The view-level subtour cuts are
-        written on the pairs (same cuts, far fewer nonzeros), with each view's degree."""
+        moves ``x`` are integral too, and HiGHS branches on far fewer variables. The view-level
+        subtour cuts are written on the pairs (same cuts, far fewer nonzeros), with each view's
+        degree."""
         vi, vj = view_of[p.ei], view_of[p.ej]
         pair_key, pair_of = np.unique(np.minimum(vi, vj) * n + np.maximum(vi, vj), return_inverse=True)
         npair = len(pair_key)
