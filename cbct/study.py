@@ -64,6 +64,10 @@ class StudyCase:
 
     ``kind="uniform"``: Table 5-1 style independent uniform errors bounded by ``position_mm`` on
     each coordinate and ``orientation_rad`` on each angle, for source and detector, per view.
+    ``source_lever_mm`` / ``detector_lever_mm`` (default 0: Table 5-1's model) put the centre the
+    orientation error turns about that far behind the focal spot / the detector face on the
+    central ray (the tube's mount, the arm's flange), so orientation errors also move them
+    (``robots.errors.apply_uniform_errors``).
     ``kind="robot"``: robot-derived errors (``robots.errors.robot_derived_geometry``) with the
     options in ``robot`` (e.g. ``{"dh_residual_mm": 0.05, "encoder": True}``).
     """
@@ -74,11 +78,13 @@ class StudyCase:
     position_mm: float = 0.0
     orientation_rad: float = 0.0
     robot: dict = field(default_factory=dict)
+    source_lever_mm: float = 0.0
+    detector_lever_mm: float = 0.0
 
     def __post_init__(self):
         if self.kind not in ("uniform", "robot"):
             raise ValueError(f"case {self.number}: kind: expected 'uniform' or 'robot', got {self.kind!r}")
-        for name in ("position_mm", "orientation_rad"):
+        for name in ("position_mm", "orientation_rad", "source_lever_mm", "detector_lever_mm"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"case {self.number}: {name}: expected a non-negative number, got {value!r}")
@@ -95,7 +101,9 @@ class StudyCase:
         if self.kind == "robot":
             opts = ", ".join(f"{k}={v}" for k, v in sorted(self.robot.items()))
             return f"robot-derived errors ({opts})" if opts else "robot-derived errors"
-        return f"{self.position_mm * 1000:g} um, {math.degrees(self.orientation_rad):g} deg"
+        text = f"{self.position_mm * 1000:g} um, {math.degrees(self.orientation_rad):g} deg"
+        levers = [f"{name} lever {mm:g} mm" for name, mm in (("source", self.source_lever_mm), ("detector", self.detector_lever_mm)) if mm]
+        return text + (f" ({', '.join(levers)})" if levers else "")
 
 
 # robots.errors.robot_derived_geometry options a case may set, and what each must be
@@ -336,10 +344,11 @@ def _case_from_toml(path: str, k: int, entry: dict) -> StudyCase:
             raise ValueError(f"{where}: give position_um or position_mm, not both")
         position = float(entry.pop("position_um")) / 1000.0 if "position_um" in entry else float(entry.pop("position_mm", 0.0))
         orientation = math.radians(float(entry.pop("orientation_deg", 0.0)))
+        levers = {key: float(entry.pop(key)) for key in ("source_lever_mm", "detector_lever_mm") if key in entry}
         if entry:
-            raise ValueError(f"{where}: unknown key {sorted(entry)[0]!r} for a uniform case "
-                             "(expected number, name, kind, position_um/position_mm, orientation_deg)")
-        return StudyCase(number, name, "uniform", position, orientation)
+            raise ValueError(f"{where}: unknown key {sorted(entry)[0]!r} for a uniform case (expected number, name, "
+                             "kind, position_um/position_mm, orientation_deg, source_lever_mm, detector_lever_mm)")
+        return StudyCase(number, name, "uniform", position, orientation, **levers)
     if kind == "robot":
         return StudyCase(number, name, "robot", robot=entry)
     raise ValueError(f"{where}: kind: expected 'uniform' or 'robot', got {kind!r}")
@@ -417,7 +426,8 @@ def actual_geometry(case: StudyCase, nominal: Geometry, seed: int) -> tuple[Geom
         from robots.errors import apply_uniform_errors, draw_unit_errors
 
         unit = draw_unit_errors(nominal.n_views, seed)
-        return apply_uniform_errors(nominal, unit, case.position_mm, case.orientation_rad), {}
+        return apply_uniform_errors(nominal, unit, case.position_mm, case.orientation_rad,
+                                    source_lever_mm=case.source_lever_mm, detector_lever_mm=case.detector_lever_mm), {}
     from robots.errors import robot_derived_geometry
 
     try:
@@ -453,17 +463,23 @@ def predicted_jitter_mtf(case: StudyCase, nominal: Geometry, frequencies_lp_per_
     reconstructed from the views whose detector rows run along x, where that component is one
     world coordinate, uniform on ``[-b, b]``; averaging ``cos(2 pi f shift)`` over the two
     independent uniform shifts gives ``j0(2 pi f b c_s) j0(2 pi f b c_d)`` with
-    ``j0(x) = sin(x)/x``.  Orientation errors rotate the detector about its centre and barely move
-    the central rays, so they are left out.  None for robot-derived cases.
+    ``j0(x) = sin(x)/x``.  Orientation errors that turn the detector about its centre barely move
+    the central rays, so they are left out.  With lever arms (``source_lever_mm`` ``L_s``,
+    ``detector_lever_mm`` ``L_d``) the turn about the world z axis, uniform on ``[-o, o]`` and
+    drawn independently, also moves the focal spot and the detector centre sideways by
+    ``L o`` at most (small angles), which adds the factors ``j0(2 pi f o L_s c_s)`` and
+    ``j0(2 pi f o L_d c_d)``.  None for robot-derived cases.
     """
     if case.kind != "uniform":
         return None
     sid = float(np.mean(nominal.source_to_isocentre_mm))
     sdd = float(np.mean(nominal.source_to_detector_mm))
     f = np.asarray(frequencies_lp_per_mm, dtype=np.float64)
-    b = case.position_mm
+    c_s, c_d = (sdd - sid) / sdd, sid / sdd
+    b, o = case.position_mm, case.orientation_rad
     # np.sinc(x) = sin(pi x) / (pi x), so j0(2 pi f a) = np.sinc(2 f a)
-    return np.sinc(2 * f * b * (sdd - sid) / sdd) * np.sinc(2 * f * b * sid / sdd)
+    return (np.sinc(2 * f * b * c_s) * np.sinc(2 * f * b * c_d)
+            * np.sinc(2 * f * o * case.source_lever_mm * c_s) * np.sinc(2 * f * o * case.detector_lever_mm * c_d))
 
 
 class _Progress:
@@ -691,6 +707,8 @@ def _summarise(config, cases, records, gold, grid, nominal, device, seconds) -> 
             "description": case.describe(),
             "position_mm": case.position_mm,
             "orientation_deg": math.degrees(case.orientation_rad),
+            "source_lever_mm": case.source_lever_mm,
+            "detector_lever_mm": case.detector_lever_mm,
             "seeds": [r["seed"] for r in mine],
             "vs_gold": {k: _stats([r["vs_gold"][k] for r in mine]) for k in METRIC_NAMES},
             "vs_phantom": {k: _stats([r["vs_phantom"][k] for r in mine]) for k in METRIC_NAMES},
@@ -813,7 +831,7 @@ def _figures(out_dir, results, centre_slices, gold_volume, phantom_volume, grid)
             if "mtf" in c:
                 line = ax.errorbar(freqs, c["mtf"]["mean"], yerr=c["mtf"]["std"], marker="o", ms=3, capsize=2,
                                    label=f"case {c['case']}: {c['description']}")
-                if c["mtf"].get("predicted_from_errors") and c["position_mm"] > 0:
+                if c["mtf"].get("predicted_from_errors") and min(c["mtf"]["predicted_from_errors"]) < 1:
                     ax.plot(freqs, c["mtf"]["predicted_from_errors"], ls="--", lw=0.8, color=line[0].get_color())
         ax.set_xlabel("spatial frequency (lp/mm)")
         ax.set_ylabel("MTF (eq. 5.1, normalised by the phantom)")
@@ -881,9 +899,9 @@ def report_markdown(results: dict, figures: dict) -> str:
             if "mtf" in c:
                 lines.append(f"| {c['case']} | " + " | ".join(f"{v:.3f}" for v in c["mtf"]["mean"]) + " |")
         predicted = [c for c in results["cases"] if "mtf" in c and "predicted_from_errors" in c["mtf"]
-                     and c["position_mm"] > 0]
+                     and min(c["mtf"]["predicted_from_errors"]) < 1]
         if predicted:
-            lines += ["", "Predicted from the position errors alone (rays jittered at the isocentre by "
+            lines += ["", "Predicted from the position errors (and lever arms) alone (rays jittered at the isocentre by "
                       "`c_s ds + c_d dd`, uniform; see `cbct.study.predicted_jitter_mtf`):", ""]
             lines.append("| case | " + " | ".join(f"{f:g}" for f in freqs) + " |")
             lines.append("|---|" + "---|" * len(freqs))

@@ -119,7 +119,7 @@ def _magnitude(name: str, value) -> float:
 
 
 def apply_uniform_errors(geometry, unit_errors: UnitPoseErrors, position_mm: float, orientation_rad: float, *,
-                         source_lever_mm: float = 0.0):
+                         source_lever_mm: float = 0.0, detector_lever_mm: float = 0.0):
     """The actual (perturbed) geometry for Table 5-1-type errors.
 
     Parameters
@@ -138,12 +138,20 @@ def apply_uniform_errors(geometry, unit_errors: UnitPoseErrors, position_mm: flo
         A point source's orientation does not change the projection, so with the default 0 the
         source orientation draws have no effect; with a lever arm, rotating the tube about its
         centre moves the focal spot by ``(R - I) . lever * ray``.
+    detector_lever_mm : float
+        Distance (mm) from the detector's rotation centre to its face centre; the centre lies on
+        the central ray, ``detector_lever_mm`` behind the face (away from the source), as the
+        flange of the arm holding it does.  With the default 0 the detector turns about its own
+        centre; with a lever arm the face centre also moves by ``(R - I) . (-lever * ray)``,
+        about ``lever * angle`` sideways, which moves the central ray too (the turn about the
+        centre does not).
 
     Returns
     -------
-    cbct.Geometry with: detector centre ``d + position_mm * e_d``; detector axes ``u, v`` rotated
-    about the detector centre by ``R = Rz Ry Rx`` of ``orientation_rad * e_o`` (world axes);
-    source ``s + position_mm * e_s`` (+ the lever-arm term).
+    cbct.Geometry with: detector centre ``d + position_mm * e_d`` (+ its lever-arm term); detector
+    axes ``u, v`` rotated by ``R = Rz Ry Rx`` of ``orientation_rad * e_o`` (world axes); source
+    ``s + position_mm * e_s`` (+ its lever-arm term).  The ray direction of the lever arms is the
+    nominal central ray's.
     """
     from cbct.geometry import Geometry
 
@@ -155,17 +163,21 @@ def apply_uniform_errors(geometry, unit_errors: UnitPoseErrors, position_mm: flo
         raise ValueError(f"unit_errors: drawn for {unit_errors.n_views} views, the geometry has {geometry.n_views}")
     pos = _magnitude("position_mm", position_mm)
     ori = _magnitude("orientation_rad", orientation_rad)
-    lever = _magnitude("source_lever_mm", source_lever_mm)
+    source_lever = _magnitude("source_lever_mm", source_lever_mm)
+    detector_lever = _magnitude("detector_lever_mm", detector_lever_mm)
+    ray = geometry.detector - geometry.source
+    ray /= np.linalg.norm(ray, axis=1)[:, None]
     R_det = small_rotations(ori * unit_errors.detector_orientation)
     detector = geometry.detector + pos * unit_errors.detector_position
+    if detector_lever > 0 and ori > 0:
+        arm = -detector_lever * ray  # from the rotation centre (behind the face) to the face centre
+        detector = detector + np.einsum("nij,nj->ni", R_det, arm) - arm
     u = np.einsum("nij,nj->ni", R_det, geometry.u)
     v = np.einsum("nij,nj->ni", R_det, geometry.v)
     source = geometry.source + pos * unit_errors.source_position
-    if lever > 0 and ori > 0:
-        ray = geometry.detector - geometry.source
-        ray /= np.linalg.norm(ray, axis=1)[:, None]
+    if source_lever > 0 and ori > 0:
         R_src = small_rotations(ori * unit_errors.source_orientation)
-        arm = lever * ray  # from the rotation centre to the focal spot
+        arm = source_lever * ray  # from the rotation centre to the focal spot
         source = source + np.einsum("nij,nj->ni", R_src, arm) - arm
     return geometry.with_poses(source=source, detector=detector, u=u, v=v)
 

@@ -412,6 +412,16 @@ def test_uniform_errors_follow_table_5_1():
     ray = (g.detector - g.source) / np.linalg.norm(g.detector - g.source, axis=1)[:, None]
     along = np.einsum("ij,ij->i", moved, ray)  # a rotation about a point on the ray moves the spot sideways
     assert np.all(along <= 0) and np.all(-along <= 100.0 * max_angle**2 / 2)
+    # a detector turned about a flange 300 mm behind its face: the face centre swings on a sphere
+    # about the flange, and the detector's frame turns by the same rotation as without the lever
+    flange = apply_uniform_errors(g, e, 0.0, c6.orientation_rad, detector_lever_mm=300.0)
+    centre = g.detector + 300.0 * ray
+    np.testing.assert_allclose(np.linalg.norm(flange.detector - centre, axis=1), 300.0, rtol=1e-12)
+    np.testing.assert_allclose(frame(flange), frame(g6), atol=1e-12)
+    np.testing.assert_allclose((flange.detector - centre) / 300.0, -flange.normal, atol=1e-12)  # the arm stays normal to the face
+    swing = np.linalg.norm(flange.detector - g.detector, axis=1)
+    assert swing.max() > 0.5 * 300.0 * c6.orientation_rad and swing.max() <= 300.0 * max_angle
+    np.testing.assert_array_equal(flange.source, g.source)
     with pytest.raises(ValueError, match="unit_errors"):
         apply_uniform_errors(g[:10], e, 0.5, 0.0)
     with pytest.raises(ValueError, match="position_mm"):

@@ -84,6 +84,14 @@ def test_study_config_file_and_bad_input(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(ValueError, match="position_mm"):
         StudyCase(9, "bad", position_mm=-1.0)
+    levers = tmp_path / "levers.toml"
+    levers.write_text('[[case]]\nnumber = 9\nposition_um = 500\norientation_deg = 0.1\n'
+                      'source_lever_mm = 150\ndetector_lever_mm = 300\n')
+    nine = [c for c in load_config(str(levers)).case_table if c.number == 9][0]
+    assert (nine.source_lever_mm, nine.detector_lever_mm) == (150.0, 300.0)
+    assert nine.describe() == "500 um, 0.1 deg (source lever 150 mm, detector lever 300 mm)"
+    with pytest.raises(ValueError, match="detector_lever_mm"):
+        StudyCase(9, "bad", detector_lever_mm=-5.0)
 
 
 def test_jitter_prediction_is_a_product_of_sincs():
@@ -97,6 +105,32 @@ def test_jitter_prediction_is_a_product_of_sincs():
     expected = [1.0] + [math.sin(2 * math.pi * x * 0.5 * c_s) / (2 * math.pi * x * 0.5 * c_s)
                         * math.sin(2 * math.pi * x * 0.5 * c_d) / (2 * math.pi * x * 0.5 * c_d) for x in f[1:]]
     np.testing.assert_allclose(pred, expected, rtol=1e-9)
+
+
+def test_jitter_prediction_matches_the_perturbed_rays():
+    """Independent of the formula: perturb one pose (rows along x) many times, intersect each
+    actual ray through the detector centre with the plane through the isocentre across the
+    nominal ray, and average cos(2 pi f shift) over the draws."""
+    from cbct.geometry import circular_geometry
+    from robots.errors import apply_uniform_errors, draw_unit_errors
+
+    n = 40000
+    nominal = circular_geometry(np.full(n, np.pi / 2), 647.7, 1168.4, 0.776, (8, 8))  # ray along -y, u along -x
+    case = StudyCase(9, "levers", position_mm=0.5, orientation_rad=math.radians(0.1),
+                     source_lever_mm=200.0, detector_lever_mm=300.0)
+    actual = apply_uniform_errors(nominal, draw_unit_errors(n, seed=3), case.position_mm, case.orientation_rad,
+                                  source_lever_mm=case.source_lever_mm, detector_lever_mm=case.detector_lever_mm)
+    ray = nominal.detector[0] - nominal.source[0]
+    ray /= np.linalg.norm(ray)
+    d = actual.detector - actual.source
+    lam = -(actual.source @ ray) / (d @ ray)
+    shift = (actual.source + lam[:, None] * d)[:, 0]  # across the ray, in the scan plane
+    f = np.array([0.25, 0.5, 0.75, 1.0])
+    measured = np.cos(2 * np.pi * f[None, :] * shift[:, None]).mean(axis=0)
+    predicted = predicted_jitter_mtf(case, nominal, f)
+    without_levers = predicted_jitter_mtf(StudyCase(9, "x", position_mm=0.5, orientation_rad=case.orientation_rad), nominal, f)
+    np.testing.assert_allclose(measured, predicted, atol=0.01)
+    assert np.all(without_levers - predicted > 0.03)  # the levers' part is well above the sampling noise
 
 
 @pytest.fixture(scope="module")
