@@ -25,6 +25,8 @@ _LAZY = {
     "ProgressBar": "cbct.progress",
     "fdk_streaming": "cbct.streaming",
     "forward_project_streaming": "cbct.streaming",
+    "sirt": "cbct.iterative",
+    "cgls": "cbct.iterative",
 }
 
 # The submodule cbct.fdk shares its name with the function: import the function now, so that

@@ -793,3 +793,104 @@ def test_device_filter_falls_back_to_the_host_when_its_kernels_fail(monkeypatch)
     np.testing.assert_allclose(out[:, 1:-1, 1:-1], _filter_chunk(proj, g, 0, g.n_views, angles, "ram-lak", 1.0),
                                rtol=0, atol=1e-7)
     assert dev.fallback and np.all(out[:, 0] == 0)
+
+
+# -- iterative reconstruction ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def explicit_system():
+    """A tiny tilted-pose problem and its system matrix, column by column from unit volumes."""
+    rng = np.random.default_rng(23)
+    grid = VolumeGrid((5, 6, 4), (1.0, 0.9, 1.2))
+    geometry = random_geometry(rng, n=6, shape=(7, 8), distance=30.0)
+    n_vox = int(np.prod(grid.shape))
+    columns = []
+    for j in range(n_vox):
+        unit = np.zeros(n_vox, dtype=np.float32)
+        unit[j] = 1.0
+        columns.append(forward_project(unit.reshape(grid.shape), geometry, grid, device="cpu").ravel())
+    A = np.array(columns, dtype=np.float64).T
+    truth = rng.uniform(0.0, 0.05, size=grid.shape)
+    return grid, geometry, A, truth
+
+
+def _reference_cgls(A, b, iterations):
+    x = np.zeros(A.shape[1])
+    r = b.copy()
+    s = A.T @ r
+    p, gamma = s.copy(), s @ s
+    for _ in range(iterations):
+        q = A @ p
+        alpha = gamma / (q @ q)
+        x += alpha * p
+        r -= alpha * q
+        s = A.T @ r
+        gamma, old = s @ s, gamma
+        p = s + gamma / old * p
+    return x
+
+
+def _reference_sirt(A, b, iterations, relaxation, lower=-np.inf):
+    rows, cols = A.sum(axis=1), A.sum(axis=0)
+    R = np.where(rows > 1e-6, 1.0 / np.where(rows > 1e-6, rows, 1.0), 0.0)
+    C = np.where(cols > 1e-12, 1.0 / np.where(cols > 1e-12, cols, 1.0), 0.0)
+    x = np.zeros(A.shape[1])
+    for _ in range(iterations):
+        x = np.maximum(x + relaxation * C * (A.T @ (R * (b - A @ x))), lower)
+    return x
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_cgls_and_sirt_match_textbook_iterations_on_the_explicit_matrix(explicit_system, device):
+    from cbct.iterative import cgls, sirt
+
+    grid, geometry, A, truth = explicit_system
+    assert A.shape[0] > A.shape[1] and np.linalg.matrix_rank(A) < A.shape[1]  # some voxels unseen: min-norm matters
+    rng = np.random.default_rng(5)
+    b = A @ truth.ravel() + 0.01 * rng.normal(size=A.shape[0])  # noisy: no exact solution
+    proj = b.reshape(geometry.n_views, *geometry.shape).astype(np.float32)
+    for k in (1, 4, 12):
+        x, norms = cgls(proj, geometry, grid, iterations=k, device=device)
+        ref = _reference_cgls(A, b, k)
+        np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=2e-4 * np.abs(ref).max())
+        assert len(norms) == k + 1 and np.isclose(norms[-1], np.linalg.norm(b - A @ ref), rtol=1e-3)
+    # run to convergence: the minimum-norm least-squares solution
+    x, norms = cgls(proj, geometry, grid, iterations=400, tolerance=1e-5, device=device)
+    best = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.testing.assert_allclose(x.ravel(), best, rtol=0, atol=1e-4 * np.abs(best).max())
+    assert np.all(np.diff(norms) <= 1e-6 * norms[0]) and len(norms) < 401  # CGLS residuals never grow; stopped early
+    for relaxation, lower in ((1.0, None), (1.7, 0.0)):
+        x, norms = sirt(proj, geometry, grid, iterations=15, relaxation=relaxation, lower=lower, device=device)
+        ref = _reference_sirt(A, b, 15, relaxation, -np.inf if lower is None else lower)
+        np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+        assert np.isclose(norms[-1], np.linalg.norm(b - A @ ref), rtol=1e-3)
+        if lower is not None:
+            assert x.min() >= 0.0
+
+
+def test_iterative_reconstruction_of_few_views_and_bad_input():
+    """Consistent data from 30 views: SIRT with non-negativity and CGLS both approach the
+    phantom (FDK's streaks need many more views), and bad arguments name themselves."""
+    from cbct.iterative import cgls, sirt
+
+    grid = VolumeGrid(16, 1.0)
+    geometry = circular_geometry(np.linspace(0, 2 * np.pi, 30, endpoint=False), 100.0, 150.0, 1.5, (16, 20))
+    z, y, x = np.meshgrid(*grid.axes_mm()[::-1], indexing="ij")
+    phantom = np.where(x**2 + y**2 + z**2 < 6**2, 0.02, 0.0).astype(np.float32)
+    phantom[(x - 2) ** 2 + y**2 + z**2 < 2**2] = 0.04
+    b = forward_project(phantom, geometry, grid, device="cpu")
+    seen = []
+    vol, norms = sirt(b, geometry, grid, iterations=60, lower=0.0, device="cpu", callback=lambda k, v, r: seen.append((k, r)))
+    assert [k for k, _ in seen] == list(range(1, 61)) and np.allclose([r for _, r in seen], norms[1:])
+    assert norms[-1] < 0.02 * norms[0] and vol.min() >= 0
+    assert np.abs(vol - phantom).mean() < 0.1 * np.abs(phantom).mean()
+    vol2, norms2 = cgls(b, geometry, grid, iterations=30, x0=vol, device="cpu")
+    assert norms2[-1] < norms[-1] and np.abs(vol2 - phantom).mean() < np.abs(vol - phantom).mean()
+    assert cbct.sirt is sirt and cbct.cgls is cgls
+    for kwargs, name in (({"iterations": -1}, "iterations"), ({"relaxation": 2.0}, "relaxation"),
+                         ({"lower": 1.0, "upper": 0.0}, "lower, upper"), ({"x0": np.zeros((3, 3, 3))}, "x0")):
+        with pytest.raises(ValueError, match=name):
+            sirt(b, geometry, grid, device="cpu", **kwargs)
+    with pytest.raises(ValueError, match="projections"):
+        cgls(b[:5], geometry, grid, device="cpu")
+    with pytest.raises(ValueError, match="tolerance"):
+        cgls(b, geometry, grid, tolerance=-1.0, device="cpu")

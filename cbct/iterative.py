@@ -1,0 +1,287 @@
+"""Iterative reconstruction with the matched projector pair: SIRT and CGLS.
+
+Both solve ``A x ~ b`` with ``A = forward_project(., method="siddon")`` (exact intersection
+lengths, mm) and its exact transpose :func:`cbct.backproject`, for any per-view poses.  They are
+what FDK cannot be: usable on few, unevenly spread or truncated-arc views, as a robotic C-arm
+that dodges the table often gets them.
+
+* :func:`sirt` -- Simultaneous Iterative Reconstruction Technique in the form ASTRA, TIGRE and
+  tomosipo use: ``x <- x + lambda C A^T R (b - A x)`` with ``R = 1 / (A 1)`` (inverse ray
+  lengths) and ``C = 1 / (A^T 1)`` (inverse voxel sensitivities); optional box constraints
+  (e.g. non-negative attenuation) applied after every update.  For ``0 < lambda < 2`` it
+  converges to a minimiser of the ``R``-weighted residual ``||b - A x||_R``.
+* :func:`cgls` -- conjugate gradients on the normal equations ``A^T A x = A^T b`` (Hestenes and
+  Stiefel's CGLS, as in Bjorck's *Numerical Methods for Least Squares Problems*, alg. 7.4.1):
+  from ``x0 = 0`` its iterates are the least-squares solutions on growing Krylov spaces, so the
+  iteration count is the regularisation parameter; it converges to the minimum-norm
+  least-squares solution.
+
+Everything stays on ``device``: the projectors take and return ``wp.array``\\ s, and the vector
+algebra runs as small Warp kernels (:mod:`kernels.iterative`) with dot products accumulated in
+float64.  Units: the volume in the projections' units per mm (line integrals of 1/mm give 1/mm).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional
+
+import numpy as np
+
+from .device import init_warp, resolve_device
+from .geometry import Geometry, VolumeGrid
+from .projectors import _check_geometry, _check_grid, _device_float32, backproject, forward_project
+
+__all__ = ["sirt", "cgls", "IterativeResult"]
+
+# threads of the float64 dot product (its partial sums are added on the host)
+_DOT_THREADS = 1 << 14
+
+Callback = Optional[Callable[[int, np.ndarray, float], None]]
+
+
+class IterativeResult(NamedTuple):
+    """What :func:`sirt` and :func:`cgls` return (unpacks as ``volume, residual_norms``)."""
+
+    #: (nz, ny, nx) float32, numpy (or ``wp.array`` with ``return_device=True``)
+    volume: object
+    #: ``||b - A x_k||_2`` for ``k = 0 .. iterations`` (projection units x mm); ``x_0`` is the start
+    residual_norms: np.ndarray
+
+
+class _Algebra:
+    """The flat-array operations of both methods on one Warp device."""
+
+    def __init__(self, device: str):
+        self.wp = init_warp()
+        from kernels import iterative
+
+        self.K = iterative
+        self.device = device
+        self.wp.load_module(iterative, device=device)
+        self.partials = self.wp.zeros(_DOT_THREADS, dtype=self.wp.float64, device=device)
+
+    def launch(self, kernel, n: int, *inputs):
+        self.wp.launch(kernel, dim=n, inputs=list(inputs), device=self.device)
+
+    def dot(self, a, b) -> float:
+        n = a.shape[0]
+        self.launch(self.K.dot_partials, _DOT_THREADS, a, b, n, self.partials)
+        return float(self.partials.numpy().sum())
+
+
+def _check_inputs(projections, geometry, grid, iterations, device):
+    geometry = _check_geometry(geometry)
+    grid = _check_grid(grid)
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise ValueError(f"iterations: expected a non-negative integer, got {iterations!r}")
+    device = resolve_device(device)
+    shape = (geometry.n_views, *geometry.shape)
+    b = _device_float32("projections", projections, shape, "(n_views, nv, nu) matching the geometry", device)
+    return geometry, grid, int(iterations), device, b
+
+
+def _start(x0, grid: VolumeGrid, device: str):
+    wp = init_warp()
+    if x0 is None:
+        return wp.zeros(grid.shape, dtype=wp.float32, device=device)
+    x = _device_float32("x0", x0, grid.shape, "(nz, ny, nx) matching the grid", device)
+    return wp.clone(x)  # never update the caller's array in place
+
+
+def _bound(name: str, value, default: float) -> float:
+    if value is None:
+        return default
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number or None, got {value!r}") from None
+    if np.isnan(x):
+        raise ValueError(f"{name}: expected a number or None, got NaN")
+    return x
+
+
+def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
+    return IterativeResult(x if return_device else x.numpy(), np.asarray(residual_norms, dtype=np.float64))
+
+
+def sirt(
+    projections,
+    geometry: Geometry,
+    grid: VolumeGrid,
+    *,
+    iterations: int = 100,
+    relaxation: float = 1.0,
+    x0=None,
+    lower: float | None = None,
+    upper: float | None = None,
+    device=None,
+    callback: Callback = None,
+    return_device: bool = False,
+) -> IterativeResult:
+    """SIRT reconstruction: ``x <- clip(x + relaxation * C A^T R (b - A x), lower, upper)``.
+
+    Parameters
+    ----------
+    projections : array (n_views, nv, nu)
+        Line integrals ``b`` (e.g. of attenuation in 1/mm, so unitless), numpy or float32
+        ``wp.array``.
+    geometry, grid : Geometry, VolumeGrid
+        Per-view poses (mm) and the volume's voxels, as for :func:`cbct.forward_project`.
+    iterations : int
+        Number of updates (0 returns ``x0``).
+    relaxation : float
+        ``lambda`` in ``(0, 2)``; 1 is the classical SIRT.
+    x0 : array (nz, ny, nx), optional
+        Start (default zeros); not modified.
+    lower, upper : float, optional
+        Box constraints applied after every update (e.g. ``lower=0`` for attenuation); ``x0``
+        is clipped to them first.
+    device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
+        Where everything runs (None: CUDA if present, else CPU).
+    callback : callable ``callback(k, volume, residual_norm)``, optional
+        Called after update ``k`` (1-based) with the volume as a numpy array (a device-to-host
+        copy on CUDA: leave it out for speed) and its residual ``||b - A x_k||``.
+    return_device : bool
+        Return the volume as a ``wp.array`` on ``device``.
+
+    Returns
+    -------
+    IterativeResult ``(volume, residual_norms)``: the volume (nz, ny, nx) in the projections'
+    units per mm, and ``||b - A x_k||_2`` for ``k = 0 .. iterations``.
+    """
+    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device)
+    try:
+        relaxation = float(relaxation)
+    except (TypeError, ValueError):
+        raise ValueError(f"relaxation: expected a number in (0, 2), got {relaxation!r}") from None
+    if not 0 < relaxation < 2:
+        raise ValueError(f"relaxation: expected a number in (0, 2), got {relaxation!r}")
+    lo, hi = _bound("lower", lower, -np.inf), _bound("upper", upper, np.inf)
+    if lo > hi:
+        raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
+    wp = init_warp()
+    alg = _Algebra(device)
+    x = _start(x0, grid, device)
+    xf, bf = x.flatten(), b.flatten()
+    n_vox, n_pix = xf.shape[0], bf.shape[0]
+    f32 = np.finfo(np.float32)
+    lo32, hi32 = float(max(lo, -f32.max)), float(min(hi, f32.max))
+    if lower is not None or upper is not None:
+        alg.launch(alg.K.clip, n_vox, lo32, hi32, xf)
+
+    def A(vol):
+        return forward_project(vol, geometry, grid, device=device, return_device=True)
+
+    def At(proj):
+        return backproject(proj, geometry, grid, device=device, return_device=True)
+
+    # R = 1 / (A 1): inverse ray lengths through the volume; C = 1 / (A^T 1): inverse sensitivities.
+    # A ray (or voxel) shorter than 1e-6 of a voxel's size counts as missing it.
+    tiny = 1e-6 * float(min(grid.voxel_size_mm))
+    row = A(wp.full(grid.shape, 1.0, dtype=wp.float32, device=device)).flatten()
+    alg.launch(alg.K.safe_reciprocal, n_pix, tiny, row)
+    col = At(wp.full(b.shape, 1.0, dtype=wp.float32, device=device)).flatten()
+    alg.launch(alg.K.safe_reciprocal, n_vox, tiny * tiny, col)
+
+    def residual():
+        r = A(x).flatten()
+        alg.launch(alg.K.residual, n_pix, bf, r, r)  # r = b - A x
+        return r, np.sqrt(max(alg.dot(r, r), 0.0))
+
+    r, norm = residual()
+    norms = [norm]
+    for k in range(1, iterations + 1):
+        alg.launch(alg.K.multiply, n_pix, row, r)
+        g = At(r.reshape(b.shape)).flatten()
+        alg.launch(alg.K.weighted_update, n_vox, relaxation, col, g, lo32, hi32, xf)
+        r, norm = residual()
+        norms.append(norm)
+        if callback is not None:
+            callback(k, x.numpy(), norm)
+    return _finish(x, norms, return_device)
+
+
+def cgls(
+    projections,
+    geometry: Geometry,
+    grid: VolumeGrid,
+    *,
+    iterations: int = 20,
+    x0=None,
+    tolerance: float = 0.0,
+    device=None,
+    callback: Callback = None,
+    return_device: bool = False,
+) -> IterativeResult:
+    """CGLS: conjugate gradients on ``A^T A x = A^T b`` (least squares, no constraints).
+
+    Parameters
+    ----------
+    projections : array (n_views, nv, nu)
+        Line integrals ``b``, numpy or float32 ``wp.array``.
+    geometry, grid : Geometry, VolumeGrid
+        Per-view poses (mm) and the volume's voxels.
+    iterations : int
+        Maximum number of iterations (early stopping is CGLS's regulariser: on noisy data the
+        error falls, then rises again).
+    x0 : array (nz, ny, nx), optional
+        Start (default zeros: the iterates then tend to the minimum-norm solution); not modified.
+    tolerance : float
+        Stop early when ``||A^T (b - A x)|| <= tolerance * ||A^T b||`` (0: run every iteration).
+    device, callback, return_device
+        As for :func:`sirt` (``callback(k, volume, residual_norm)`` after iteration ``k`` with
+        ``||b - A x_k||``).
+
+    Returns
+    -------
+    IterativeResult ``(volume, residual_norms)``; ``residual_norms`` has one entry per iteration
+    run plus the start's.
+    """
+    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device)
+    try:
+        tolerance = float(tolerance)
+    except (TypeError, ValueError):
+        raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}") from None
+    if not (np.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
+    wp = init_warp()
+    alg = _Algebra(device)
+    x = _start(x0, grid, device)
+    xf, bf = x.flatten(), b.flatten()
+    n_vox, n_pix = xf.shape[0], bf.shape[0]
+
+    def A(vol):
+        return forward_project(vol, geometry, grid, device=device, return_device=True)
+
+    def At(proj):
+        return backproject(proj, geometry, grid, device=device, return_device=True)
+
+    r = A(x).flatten()
+    alg.launch(alg.K.residual, n_pix, bf, r, r)  # r = b - A x0
+    s = At(r.reshape(b.shape)).flatten()  # s = A^T r
+    p = wp.clone(s)
+    gamma = alg.dot(s, s)
+    if x0 is None:
+        stop = tolerance**2 * gamma  # s = A^T b
+    else:
+        atb = At(b).flatten()
+        stop = tolerance**2 * alg.dot(atb, atb)
+    norms = [np.sqrt(max(alg.dot(r, r), 0.0))]
+    for k in range(1, iterations + 1):
+        if gamma <= stop or gamma == 0.0:
+            break
+        q = A(p.reshape(x.shape)).flatten()
+        qq = alg.dot(q, q)
+        if qq <= 0.0:  # p lies in the null space (no ray sees it): nothing left to fit
+            break
+        alpha = gamma / qq
+        alg.launch(alg.K.axpy, n_vox, alpha, p, xf)
+        alg.launch(alg.K.axpy, n_pix, -alpha, q, r)
+        s = At(r.reshape(b.shape)).flatten()
+        gamma_new = alg.dot(s, s)
+        alg.launch(alg.K.xpby, n_vox, s, gamma_new / gamma, p)
+        gamma = gamma_new
+        norms.append(np.sqrt(max(alg.dot(r, r), 0.0)))
+        if callback is not None:
+            callback(k, x.numpy(), norms[-1])
+    return _finish(x, norms, return_device)
