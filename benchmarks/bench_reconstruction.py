@@ -177,7 +177,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
     kernels = _selection("CBCT_BENCH_KERNELS",
                          list(VARIANTS) if on_gpu else [k for k in VARIANTS if k not in QUAD_VARIANTS])
-    parts = _selection("CBCT_BENCH_PARTS", ["tilted", "filtering", "fdk", "forward"])
+    parts = _selection("CBCT_BENCH_PARTS", ["tilted", "filtering", "fdk", "forward", "iterative"])
     bp_rows, volumes, matrices, weights = _backprojection_rows(geometry, grid, device, filtered, kernels, label, repeat)
     rows += bp_rows
     rows += _accuracy_rows(filtered, geometry, grid, weights, volumes, label, "", rng)
@@ -255,6 +255,21 @@ def run(quick: bool = False, device=None) -> list[dict]:
                                                    return_device=True), device=device, repeat=max(2, repeat // 2))
         rows.append({"name": "forward/siddon", "size": label, "seconds": t["seconds"],
                      "rate": rays / t["seconds"] / 1e9, "rate_unit": "G rays/s"})
+    if "iterative" in parts:
+        # seconds per iteration: the difference of 3 and 1 iterations over 2 leaves the set-up
+        # (SIRT's weights, CGLS's first residual) out; one iteration is one Siddon forward
+        # projection and one matched backprojection
+        b_dev = wp.array(projections, dtype=wp.float32, device=device)
+        for method, fn in (("sirt", cbct.sirt), ("cgls", cbct.cgls)):
+            times = {}
+            for k in (1, 3):
+                times[k] = time_call(lambda fn=fn, k=k: fn(b_dev, geometry, grid, iterations=k,
+                                                            device=device, return_device=True),
+                                     device=device, repeat=max(1, repeat // 2))["seconds"]
+            per = max(times[3] - times[1], 0.0) / 2
+            rows.append({"name": f"iterative/{method} per iteration", "size": label, "seconds": per,
+                         "rate": 2 * updates / per / 1e9 if per > 0 else None, "rate_unit": "GUPS (A and A^T)"})
+        del b_dev
     del vol_dev
     synchronize(device)
 
