@@ -1033,6 +1033,16 @@ def forward_project_streaming(
     return result
 
 
+def _check_finite_planes(block: np.ndarray, z_start: int, name: str) -> None:
+    """Raise ``ValueError`` naming ``name`` and the first z-plane of ``block`` (planes from
+    ``z_start`` on) that holds NaN or Inf: line integrals through such a volume are NaN."""
+    finite = np.isfinite(block)
+    if finite.all():
+        return
+    plane = z_start + int(np.flatnonzero(~finite.reshape(len(block), -1).all(axis=1))[0])
+    raise ValueError(f"{name}: contains NaN or Inf values (first in z-plane {plane}); its line integrals would be NaN")
+
+
 class _ForwardRun:
     """The launches of :func:`forward_project_streaming`."""
 
@@ -1109,10 +1119,12 @@ class _ForwardRun:
         nz = grid.nz
         plane = grid.ny * grid.nx * 4
         if in_place is not None:
+            _check_finite_planes(in_place, 0, reader.name)
             volume = _wrap_host(wp, in_place)
         elif not self.staged:
             volume_host = reader.read(0, nz)
             ledger.take("volume", volume_host.nbytes, "host")
+            _check_finite_planes(volume_host, 0, reader.name)
             volume = _wrap_host(wp, volume_host)
         else:
             volume = wp.zeros(grid.shape, dtype=wp.float32, device=self.device)
@@ -1120,8 +1132,11 @@ class _ForwardRun:
             for z in range(0, nz, plan.upload_planes):
                 q = min(z + plan.upload_planes, nz)
                 with ledger.hold("volume upload", (q - z) * plane, "host"):
-                    wp.copy(volume[z:q], _wrap_host(wp, reader.read(z, q)))
+                    block = reader.read(z, q)
+                    _check_finite_planes(block, z, reader.name)
+                    wp.copy(volume[z:q], _wrap_host(wp, block))
                     wp.synchronize_device(self.device)
+                    del block
         buffer, staging = self.views_buffer(writer, result)
         chunk = plan.view_chunk
         for a in range(0, n, chunk):
@@ -1139,6 +1154,7 @@ class _ForwardRun:
         nbytes = (z_end - z_lo) * self.grid.ny * self.grid.nx * 4
         self.ledger.take("volume slab", nbytes, "host")
         block = reader.read(z_lo, z_end)
+        _check_finite_planes(block, z_lo, reader.name)
         if not self.staged:
             return _wrap_host(self.wp, block), block, nbytes  # the kernels read the block in place
         self.wp.copy(device_slab[: z_end - z_lo], _wrap_host(self.wp, block))

@@ -457,6 +457,43 @@ def test_voxels_behind_the_source_are_one_line_errors(tmp_path):
     assert not os.path.exists(tmp_path / "recon.raw")
 
 
+def test_non_finite_volumes_are_refused_by_the_streaming_projector(tmp_path):
+    """``cbct project`` of a volume holding NaN/Inf used to write all-NaN projections (exit 0);
+    the in-memory ``cbct.forward_project`` already refused it."""
+    from cbct.geometry import VolumeGrid
+    from cbct.streaming import forward_project_streaming
+
+    lines = _scan_folder(tmp_path)
+    lines.update({"volume size": "40", "voxel size (isotropic)": "0.3", "isocenter": "-5.85"})
+    cfg = _write_cfg(tmp_path, lines)
+    volume = np.zeros((40, 40, 40), "<f4")
+    volume[27, 3, 4] = np.nan
+    volume.tofile(tmp_path / "vol.raw")
+    out = tmp_path / "p.raw"
+    for extra in ([], ["--memory", "400KB"]):  # resident, and swept in z-slabs
+        status, _, err = run_cli(["project", str(cfg), str(tmp_path / "vol.raw"), "-o", str(out), "-q", *extra])
+        assert_clean(status, err, "project")
+        assert status == 2 and "vol.raw: contains NaN or Inf values (first in z-plane 27)" in err, err
+        assert not os.path.exists(out)
+    config = load_config(cfg)
+    assert config.grid == VolumeGrid(40, 0.3)
+    volume[27, 3, 4] = 0.0
+    volume[30, 0, 0] = -np.inf
+    volume.tofile(tmp_path / "vol.raw")
+    # the array read in place, the file whole, and the file in z-slabs
+    for source, budget in ((volume, None), (str(tmp_path / "vol.raw"), None), (str(tmp_path / "vol.raw"), "400KB")):
+        with pytest.raises(ValueError, match=r"first in z-plane 30\)"):
+            forward_project_streaming(source, config.geometry, config.grid, memory_bytes=budget, out=str(out), device="cpu")
+        assert not os.path.exists(out)
+    volume[30, 0, 0] = 0.0
+    volume.tofile(tmp_path / "vol.raw")
+    stats = {}
+    forward_project_streaming(str(tmp_path / "vol.raw"), config.geometry, config.grid, memory_bytes="400KB", out=str(out),
+                              device="cpu", stats=stats)
+    assert len(stats["plan"]["slabs"]) > 1  # the budget does sweep slabs, so both paths were checked
+    assert np.count_nonzero(io.read_raw(out, (24, 16, 20))) == 0  # zero volume, zero line integrals
+
+
 def test_out_of_memory_on_the_command_line_is_one_line(tmp_path, monkeypatch):
     import cbct.streaming as streaming
 
