@@ -23,6 +23,7 @@ import os
 import signal
 import sys
 import threading
+import warnings
 
 # name -> module under cbct.commands; modules are imported only when their command runs,
 # so `cbct --help` stays fast and one broken command cannot break the others.
@@ -59,6 +60,25 @@ def _sigterm_unwinds():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def _warnings_as_lines(prefix: str):
+    """Python warnings (e.g. FDK's short-scan warning) reach the user as one line each,
+    ``cbct NAME: warning: ...``, once per distinct message, without the source line."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip()
+        text = text.splitlines()[0] if text else category.__name__
+        if text not in seen:
+            seen.add(text)
+            print(f"{prefix}: warning: {text}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")  # every distinct message once (deduplicated above), also in-process reruns
+        warnings.showwarning = show
+        yield
 
 
 def _available() -> dict[str, str]:
@@ -107,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     name = _argv_command(argv) or "cbct"
     prefix = "cbct" if name == "cbct" else f"cbct {name}"
     try:
-        with _sigterm_unwinds():
+        with _sigterm_unwinds(), _warnings_as_lines(prefix):
             parser = build_parser()
             args = parser.parse_args(argv)
             if args.command is None:

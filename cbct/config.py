@@ -138,6 +138,19 @@ class BackprojectorConfig:
         src = self.path or "<config>"
         return f"{src} line {line}: {key!r}" if line else f"{src}: {key!r}"
 
+    @property
+    def notes(self) -> list[str]:
+        """Remarks on a config that is valid but probably not what was meant: an angles file
+        whose angles all lie within 2*pi *degrees* (likely written in radians)."""
+        notes = []
+        a = self.angles_deg
+        if a is not None and len(a) >= 3 and np.ptp(a) > 0 and np.abs(a).max() <= 2 * math.pi + 1e-6:
+            notes.append(
+                f"{self.where('input file angles')}: the angles span only {np.ptp(a):.4g} deg; the file is read in "
+                "degrees (if it holds radians, multiply by 180/pi)"
+            )
+        return notes
+
     def summary(self) -> str:
         """One line: the geometry and grid as understood, the filter and the output file."""
         return f"{self.geometry_summary()}; filter {self.filter}; output {os.path.basename(self.output_path)}"

@@ -553,6 +553,27 @@ def test_bad_config_in_a_subprocess_prints_one_line_and_no_traceback(tmp_path):
     assert not os.path.exists(tmp_path / "out.raw")
 
 
+def test_warnings_are_one_line_each_and_radian_angles_get_a_note(tmp_path, capsys):
+    """An angles file in radians (a common slip: the appendix's file is in degrees) runs, but
+    says so; the FDK short-scan warning is one ``cbct backproject: warning:`` line (it used to
+    come twice, each with a Python source line)."""
+    cfg = _scan_files(tmp_path)
+    io.write_angles(tmp_path / "angles.txt", np.deg2rad(np.arange(6) * 60.0))  # 0 .. 5.236 "degrees"
+    assert main(["backproject", str(cfg), "--device", "cpu"]) == 0
+    lines = capsys.readouterr().err.splitlines()
+    warning = [line for line in lines if ": warning: " in line]
+    assert len(warning) == 1 and warning[0].startswith("cbct backproject: warning: views cover 5.2 deg, less than"), lines
+    note = [line for line in lines if "note:" in line]
+    assert len(note) == 1 and "'input file angles': the angles span only 5.236 deg" in note[0], lines
+    assert all(line.startswith("cbct backproject: ") for line in lines), lines  # no source lines
+    assert main(["project", str(cfg), "--phantom", "ball", "-o", str(tmp_path / "p.h5"), "--device", "cpu"]) == 0
+    assert sum("the angles span only 5.236 deg" in line for line in capsys.readouterr().err.splitlines()) == 1
+    io.write_angles(tmp_path / "angles.txt", np.arange(6) * 60.0)  # degrees: no note, no warning
+    assert main(["backproject", str(cfg), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "note:" not in err and ": warning: " not in err, err
+
+
 def test_project_bad_input_fails_cleanly(tmp_path, capsys):
     cfg = _scan_files(tmp_path)
     grid = VolumeGrid(8, 1.0)

@@ -44,7 +44,7 @@ def run(args) -> int:
     check_fdk(cfg.geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
     say(args, f"cbct backproject: {cfg.summary()}; device {device}"
               + (f"; memory budget {format_bytes(budget)}" if budget is not None else ""))
-    for note in notes:
+    for note in cfg.notes + notes:
         say(args, f"cbct backproject: note: {note}")
 
     shape = (cfg.n_projections, *cfg.detector_shape)

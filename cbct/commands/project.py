@@ -93,6 +93,8 @@ def run(args) -> int:
         raise ValueError("--steps: only used with --method raymarch")
 
     head = cfg.geometry_summary()
+    for note in cfg.notes:
+        say(args, f"cbct project: note: {note}")
     memory_note = f"; memory budget {format_bytes(budget)}" if budget is not None else ""
     geometry = cfg.geometry
     if volume_path is None:
