@@ -415,6 +415,20 @@ def test_gpu_asked_for_but_absent_is_one_line(tmp_path):
     status, _, err = run_cli(["backproject", str(cfg), "--device", "cuda"])
     assert_clean(status, err, "backproject")
     assert status == 2 and "no CUDA GPU is available" in err
+    # every command names the option once and gives command-line advice (not "device: ... device='cpu'")
+    absent = "--device: 'cuda' was asked for but no CUDA GPU is available (use --device cpu)\n"
+    for argv in (["backproject", str(cfg), "--device", "cuda"], ["project", str(cfg), "--phantom", "ball", "--device", "cuda"],
+                 ["phantom", "ball", str(tmp_path / "b.h5"), "--size", "4", "--device", "cuda"],
+                 ["study", "--size", "8", "--views", "8", "--out", str(tmp_path / "s"), "--device", "cuda"]):
+        status, _, err = run_cli(argv)
+        assert (status, err) == (2, f"cbct {argv[0]}: error: {absent}")
+    status, _, err = run_cli(["backproject", str(cfg), "--device", "gpu"])
+    assert err == "cbct backproject: error: --device: expected cpu, cuda or cuda:N, got 'gpu'\n"
+    lines = _scan_folder(tmp_path)
+    lines["device"] = "cuda"
+    status, _, err = run_cli(["backproject", str(_write_cfg(tmp_path, lines))])
+    assert err.endswith("line 14: 'device': 'cuda' was asked for but no CUDA GPU is available (use --device cpu)\n"), err
+    assert not any(os.path.exists(tmp_path / f) for f in ("recon.raw", "b.h5", "s"))
 
 
 def test_truncated_inputs_are_one_line_errors(tmp_path):

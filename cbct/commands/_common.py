@@ -59,21 +59,28 @@ def add_memory(parser) -> None:
                              "the volume is processed in z-slabs and the views in chunks (same result)")
 
 
-def choose_device(args, cfg) -> str:
-    """``--device`` if given, else the config's ``device`` key, resolved (errors name the source)."""
+def cli_device(value, source: str = "--device") -> str:
+    """:func:`cbct.device.resolve_device` for a command-line value: errors name ``source``
+    (the option or config key) once and give command-line advice (``--device cpu``)."""
     from cbct.device import resolve_device
 
-    if args.device is not None:
-        try:
-            return resolve_device(args.device)
-        except ValueError as exc:
-            raise ValueError(f"--device: {exc}") from None
     try:
-        return resolve_device(cfg.device)
+        return resolve_device(value)
     except ValueError as exc:
-        if cfg.device is None:
+        if value is None:
             raise
-        raise ValueError(f"{cfg.where('device')}: {exc}") from None
+        message = str(exc)
+        message = message[len("device: "):] if message.startswith("device: ") else message
+        message = message.replace("(use device='cpu')", "(use --device cpu)").replace(
+            "'cpu', 'cuda', 'cuda:N' or None", "cpu, cuda or cuda:N")
+        raise ValueError(f"{source}: {message}") from None
+
+
+def choose_device(args, cfg) -> str:
+    """``--device`` if given, else the config's ``device`` key, resolved (errors name the source)."""
+    if args.device is not None:
+        return cli_device(args.device)
+    return cli_device(cfg.device, cfg.where("device"))
 
 
 def add_common(parser, *, device: bool = True) -> None:

@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from ._common import add_common, analytic_phantom, describe_output, provenance, say
+from ._common import add_common, analytic_phantom, cli_device, describe_output, provenance, say
 
 HELP = "write a Shepp-Logan, sine-wave or ball phantom volume"
 KINDS = ("shepp-logan", "sine", "ball")
@@ -77,8 +77,6 @@ def _grid(args):
 def run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path
-    from cbct.device import resolve_device
-
     output = os.path.abspath(args.output)
     grid, config_path = _grid(args)
     check_output_path(output, [config_path], "output")
@@ -86,7 +84,7 @@ def run(args) -> int:
         raise ValueError(f"--supersample: expected a positive integer, got {args.supersample}")
     if not np.isfinite(args.density) or args.density == 0:
         raise ValueError(f"--density: expected a non-zero finite number, got {args.density}")
-    device = resolve_device(args.device)
+    device = cli_device(args.device)
     attrs = provenance("phantom", args, device=device)
 
     if args.kind == "sine":

@@ -49,6 +49,10 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from ..progress import ProgressBar
     from ..study import StudyConfig, load_config, run_study
+    from ._common import cli_device
+
+    if args.device is not None:
+        cli_device(args.device)  # a GPU asked for but absent: a one-line error naming --device, before any work
 
     overrides = {
         "size": args.size, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
