@@ -399,6 +399,28 @@ def _dry_run(config):
     return grid
 
 
+def test_study_option_errors_name_the_option_and_nothing_runs(tmp_path):
+    """``--cases ""`` used to run every case and ``--ray-steps`` without the ray-marcher was
+    ignored (both ran the whole study); errors named StudyConfig fields (``voxel_size_mm``)."""
+    out = tmp_path / "study-out"
+    (tmp_path / "s.toml").write_text('[study]\nsize = "abc"\n')
+    expected = {
+        ("--cases", ""): "--cases: expected at least one case number, got ''",
+        ("--ray-steps", "64"): "--ray-steps: only used with --projector raymarch",
+        ("--voxel-size", "0"): "--voxel-size: expected a positive number, got 0.0",
+        ("--size", "-4"): "--size: expected a positive integer, got -4",
+        ("--cases", "2,9"): "--cases: unknown case number(s) [9]; defined: [1, 2, 3, 4, 5, 6]",
+        ("--phantom-blur", "1"): "--phantom-blur: a blurred phantom has no analytic line integrals; use --projector raymarch",
+        ("--config", str(tmp_path / "s.toml")): "s.toml: size: expected a positive integer, got 'abc'",  # the file's key
+        ("--config", str(tmp_path / "s.toml"), "--size", "0"): "--size: expected a positive integer, got 0",  # the option's
+    }
+    for argv, message in expected.items():
+        status, stdout, err = run_cli(["study", *argv, "--out", str(out), "--quiet"])
+        assert_clean(status, err, "study")
+        assert status == 2 and message in err and stdout == "", (argv, err)
+        assert not out.exists()
+
+
 # -- clear failures -------------------------------------------------------------------------------
 def _write_cfg(folder, lines):
     cfg = folder / "scan.cfg"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 
 HELP = ("Project the phantom through perturbed poses for each error case of Table 5-1, reconstruct by FDK "
@@ -18,6 +19,23 @@ def _cases(text: str) -> tuple[int, ...]:
     if not values:
         raise ValueError(f"--cases: expected at least one case number, got {text!r}")
     return values
+
+
+# StudyConfig field -> the option that sets it (errors about a value given on the command line name the option)
+OPTIONS = {
+    "size": "--size", "voxel_size_mm": "--voxel-size", "views": "--views", "detector": "--detector",
+    "seeds": "--seeds", "seed": "--seed", "cases": "--cases", "projector": "--projector", "ray_steps": "--ray-steps",
+    "phantom_blur_mm": "--phantom-blur", "filter": "--filter", "device": "--device", "trajectory": "--trajectory",
+}
+
+
+def _name_option(message: str, given) -> str:
+    """``[FILE: ]field: ...`` -> ``--option: ...`` when ``field`` was given on the command line."""
+    match = re.match(r"(?:.*?: )?(\w+): ", message)
+    if match is None or match.group(1) not in given:
+        return message
+    rest = message[match.end():].replace("projector='raymarch'", "--projector raymarch")
+    return f"{OPTIONS[match.group(1)]}: {rest}"
 
 
 def add_arguments(p) -> None:
@@ -57,21 +75,24 @@ def run(args) -> int:
     overrides = {
         "size": args.size, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
         "detector": tuple(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
-        "cases": _cases(args.cases) if args.cases else None, "projector": args.projector,
+        "cases": _cases(args.cases) if args.cases is not None else None, "projector": args.projector,
         "ray_steps": args.ray_steps, "phantom_blur_mm": args.phantom_blur_mm, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
     }
     if args.no_mtf:
         overrides["mtf"] = False
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    given = set(overrides)
     if args.full:
         from ..study import REFERENCE_DETECTOR, REFERENCE_RAY_STEPS, REFERENCE_SIZE
 
         full = {"size": REFERENCE_SIZE, "detector": REFERENCE_DETECTOR, "ray_steps": REFERENCE_RAY_STEPS}
         overrides = {**full, **overrides}
-    if args.config:
-        config = load_config(args.config, **overrides)
-    else:
-        config = StudyConfig(**overrides)
+    try:
+        config = load_config(args.config, **overrides) if args.config else StudyConfig(**overrides)
+    except ValueError as exc:
+        raise ValueError(_name_option(str(exc), given)) from None
+    if args.ray_steps is not None and config.projector != "raymarch":
+        raise ValueError("--ray-steps: only used with --projector raymarch (the analytic projector's line integrals are exact)")
 
     out = args.out
     parent = os.path.dirname(os.path.abspath(out))
