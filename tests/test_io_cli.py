@@ -810,6 +810,20 @@ def test_phantom_command_writes_the_phantoms_volumes(tmp_path, capsys):
     assert main(["phantom", "ball", str(tmp_path / "b.raw"), "--radius", "-2"]) == 2
     assert "--radius: expected a positive number" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "b.raw")
+    # sine with --size: 0.25 mm voxels as --help says (they were 1 mm, whose Nyquist limit 0.5 lp/mm refused 1.5)
+    assert main(["phantom", "sine", str(tmp_path / "s2.h5"), "--size", "80", "--frequencies", "1.5", "-q"]) == 0
+    vol, grid = io.read_volume(tmp_path / "s2.h5")
+    assert grid == VolumeGrid(80, 0.25)
+    layout = json.loads(io.provenance_h5(tmp_path / "s2.h5")["sine_layout"])
+    a, b = layout["regions"][0]
+    row = vol[layout["z_index"], layout["y_index"], a:b] - vol[layout["z_index"], layout["y_index"], a:b].mean()
+    assert len(row) == 8  # 3 periods of 1.5 lp/mm on 0.25 mm voxels: the spectrum's peak is exactly that bin
+    assert np.fft.rfftfreq(len(row), 0.25)[np.argmax(np.abs(np.fft.rfft(row)))] == 1.5  # lp/mm
+    assert main(["phantom", "sine", str(tmp_path / "s3.h5"), "--size", "40", "--frequencies", "1.5"]) == 2
+    assert "--size: 40 voxels along x are too few for the sine pattern" in capsys.readouterr().err
+    assert main(["phantom", "sine", str(tmp_path / "s3.h5"), "--frequencies", "0,1"]) == 2
+    assert capsys.readouterr().err.startswith("cbct phantom: error: --frequencies: expected a non-empty list of positive")
+    assert not os.path.exists(tmp_path / "s3.h5")
 
 
 @pytest.mark.parametrize("ext", [".h5", ".tif"])

@@ -69,7 +69,7 @@ def _grid(args):
             raise ValueError("--isocenter: needs --size for the sine phantom (it otherwise fits its own centred grid)")
         return None, None  # the sine phantom fits its own grid
     size = 128 if args.size is None else args.size
-    voxel = 1.0 if args.voxel_size is None else args.voxel_size
+    voxel = (0.25 if args.kind == "sine" else 1.0) if args.voxel_size is None else args.voxel_size
     origin = None if args.isocenter is None else (args.isocenter,) * 3
     return VolumeGrid((size, size, size), voxel, origin), None
 
@@ -102,7 +102,15 @@ def run(args) -> int:
             kwargs["voxel_size_mm"] = args.voxel_size
         if args.density != 1.0:
             kwargs["white_level"] = args.density
-        sine = phantoms.sine_phantom(grid, **kwargs)
+        try:
+            sine = phantoms.sine_phantom(grid, **kwargs)
+        except ValueError as exc:
+            message = str(exc)
+            if message.startswith("frequencies_lp_per_mm: "):  # name the option the values came from
+                message = ("--frequencies: " if args.frequencies is not None else "--size/--voxel-size: ") + message[23:]
+            elif message.startswith("grid: ") and args.size is not None:
+                message = "--size: " + message[6:] + "; leave --size out and the sine phantom fits its own grid"
+            raise ValueError(message) from None
         volume, grid, layout = sine.volume, sine.grid, sine.layout
         attrs["sine_layout"] = json.dumps(
             {
