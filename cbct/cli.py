@@ -129,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _sigterm_unwinds(), _warnings_as_lines(prefix):
             parser = build_parser()
-            args = parser.parse_args(argv)
+            args, extra = parser.parse_known_args(argv)
+            if extra:  # argparse would point at 'cbct --help' even after a command
+                raise _UsageError(f"unrecognized arguments: {' '.join(extra)} (see '{prefix} --help')")
             if args.command is None:
                 parser.print_help(sys.stderr)
                 return EXIT_INPUT_ERROR
@@ -150,8 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if isinstance(exc, OSError) and getattr(exc, "filename", None) and str(exc.filename) not in message:
-            message = f"{exc.filename}: {message}"
+        if isinstance(exc, OSError) and getattr(exc, "filename", None):
+            # "FILE: No such file or directory", not "[Errno 2] No such file or directory: 'FILE'"
+            message = f"{exc.filename}: {exc.strerror}" if exc.strerror else (
+                message if str(exc.filename) in message else f"{exc.filename}: {message}")
         print(f"{prefix}: error: {message}", file=sys.stderr)
         return EXIT_INPUT_ERROR
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -432,19 +431,13 @@ def write_measurements_csv(path, chain: DHChain, q, measured, angle_unit: str = 
     q = np.atleast_2d(chain.check_configuration(q))
     meas = np.asarray(measured, dtype=np.float64)
     vals = np.where(chain.revolute & (angle_unit == "deg"), np.rad2deg(q), q)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".csv", dir=folder)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(_joint_columns(chain, angle_unit) + ["x_mm", "y_mm", "z_mm"])
-            for row in np.concatenate([vals, meas], axis=1):
-                w.writerow([repr(float(x)) for x in row])
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from cbct.io import atomic_write  # names the file on errors, keeps the usual permissions
+
+    with atomic_write(path, "w") as f:
+        w = csv.writer(f)
+        w.writerow(_joint_columns(chain, angle_unit) + ["x_mm", "y_mm", "z_mm"])
+        for row in np.concatenate([vals, meas], axis=1):
+            w.writerow([repr(float(x)) for x in row])
 
 
 def read_measurements_csv(path, chain: DHChain) -> tuple[np.ndarray, np.ndarray]:

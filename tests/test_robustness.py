@@ -421,6 +421,50 @@ def test_study_option_errors_name_the_option_and_nothing_runs(tmp_path):
         assert not out.exists()
 
 
+def test_plan_and_calibrate_errors_name_the_option(tmp_path, monkeypatch):
+    """Missing input files read '[Errno 2] No such file or directory: ...', a missing output
+    folder for --write-measurements named a hidden temporary file after the whole simulation,
+    and the planners' / calibration's Python parameter names (start, n_fit) stood for options."""
+    missing = str(tmp_path / "nothere.csv")
+    expected = {
+        ("plan", "--costs", missing): f"--costs: {missing}: file does not exist",
+        ("plan", "--configs", str(tmp_path)): f"--configs: {tmp_path}: is not a file",
+        ("plan", "--views", missing): f"--views: {missing}: file does not exist",
+        ("plan", "--random-views", "5", "--start", "7"): "--start: expected a view index in 0..4, got 7",
+        ("calibrate", "--measurements", missing): f"--measurements: {missing}: file does not exist",
+        ("calibrate", "--load", "5kg", "--write-measurements", str(tmp_path / "no" / "m.csv")):
+            f"--write-measurements: output folder {tmp_path / 'no'} does not exist",
+        ("calibrate", "--poses", "5"): "--fit-poses: expected at most --poses (5), got 40",
+        ("calibrate", "--noise-mm", "-1"): "--noise-mm: expected a non-negative number, got -1.0",
+        ("calibrate", "--bogus"): "unrecognized arguments: --bogus (see 'cbct calibrate --help')",
+    }
+    for argv, message in expected.items():
+        status, stdout, err = run_cli(argv)
+        assert_clean(status, err, argv[0])
+        assert status == 2 and err == f"cbct {argv[0]}: error: {message}\n" and stdout == "", (argv, err)
+    # a written measurements file is an ordinary file (it was created 0600 by mkstemp) that reads back
+    out = tmp_path / "m.csv"
+    status, stdout, err = run_cli(["calibrate", "--load", "5kg", "--write-measurements", str(out), "-q"])
+    assert status == 0 and out.stat().st_mode & 0o777 == 0o666 & ~_current_umask()
+    assert [f for f in os.listdir(tmp_path) if f.startswith(".")] == []
+    assert len(out.read_text().splitlines()) == 51  # header + 50 poses
+    # any other OSError with a file name: 'FILE: reason', without the errno
+    import cbct.commands.plan as plan_command
+
+    def refuse(args):
+        raise PermissionError(13, "Permission denied", "/data/costs.csv")
+
+    monkeypatch.setattr(plan_command, "run", refuse)
+    status, _, err = run_cli(["plan", "--random-views", "3"])
+    assert (status, err) == (2, "cbct plan: error: /data/costs.csv: Permission denied\n")
+
+
+def _current_umask():
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 # -- clear failures -------------------------------------------------------------------------------
 def _write_cfg(folder, lines):
     cfg = folder / "scan.cfg"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 HELP = (
     "Kinematic calibration of the UTR or PA-10 (dissertation chapter 2): simulate the 50-pose "
     "FaroArm experiment (40 poses fit, 10 validate) and print the errors before and after "
@@ -27,19 +29,43 @@ def add_arguments(parser) -> None:
                         help="weight of the sum of squared DH deviations (mm, deg) in the cost (default 1)")
     parser.add_argument("--write-measurements", metavar="FILE.csv",
                         help="also write the simulated poses and measurements as CSV (needs a single --load for the UTR)")
-    parser.add_argument("--quiet", action="store_true", help="print only the error table")
+    parser.add_argument("-q", "--quiet", action="store_true", help="print only the error table")
 
 
 def run(args) -> int:
-    from robots.calibration import (calibrate_from_csv, format_deviation_table, format_error_table,
-                                    robot_chain, simulate_calibration, write_measurements_csv)
-
     robot = str(args.robot).lower().replace("-", "")
     if robot not in ("utr", "pa10"):
         raise ValueError(f"--robot: expected utr or pa10, got {args.robot!r}")
     if args.load not in LOADS + ("all",):
         raise ValueError(f"--load: expected unloaded, 5kg, 28kg or all, got {args.load!r}")
     args.robot = robot
+    if args.measurements and not os.path.isfile(args.measurements):
+        raise ValueError(f"--measurements: {args.measurements}: "
+                         + ("file does not exist" if not os.path.exists(args.measurements) else "is not a file"))
+    if args.write_measurements:
+        folder = os.path.dirname(os.path.abspath(args.write_measurements))
+        if not os.path.isdir(folder):
+            raise ValueError(f"--write-measurements: output folder {folder} does not exist")
+        if os.path.isdir(args.write_measurements):
+            raise ValueError(f"--write-measurements: {args.write_measurements} is a folder, expected a file name")
+    try:
+        return _run(args)
+    except ValueError as exc:
+        message = str(exc)
+        name = message.split(":", 1)[0]
+        if name in _OPTION_OF:
+            raise ValueError(_OPTION_OF[name] + message[len(name):].replace("n_poses", "--poses")) from None
+        raise
+
+
+# Python parameter names in the calibration's messages -> the options that set them
+_OPTION_OF = {"n_poses": "--poses", "n_fit": "--fit-poses", "noise_mm": "--noise-mm", "regularisation": "--regularisation"}
+
+
+def _run(args) -> int:
+    from robots.calibration import (calibrate_from_csv, format_deviation_table, format_error_table,
+                                    robot_chain, simulate_calibration, write_measurements_csv)
+
     if args.measurements:
         results = [calibrate_from_csv(args.measurements, args.robot, seed=args.seed, regularisation=args.regularisation)]
     else:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -62,7 +63,26 @@ def _unreachable_message(path, unreachable, n_views) -> str:
             "--skip-unreachable plans the others")
 
 
+# Python parameter names in the planners' messages -> the options that set them
+_OPTION_OF = {"start": "--start", "time_limit": "--time-limit"}
+
+
 def run(args) -> int:
+    for option in ("costs", "views", "configs"):
+        path = getattr(args, option)
+        if path is not None and not os.path.isfile(path):
+            raise ValueError(f"--{option}: {path}: " + ("file does not exist" if not os.path.exists(path) else "is not a file"))
+    try:
+        return _run(args)
+    except ValueError as exc:
+        message = str(exc)
+        name = message.split(":", 1)[0]
+        if name in _OPTION_OF:
+            raise ValueError(_OPTION_OF[name] + message[len(name):]) from None
+        raise
+
+
+def _run(args) -> int:
     from planning.tsp import solve, tour_cost
 
     _positive_time(args.time_limit)

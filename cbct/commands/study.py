@@ -61,7 +61,7 @@ def add_arguments(p) -> None:
     p.add_argument("--full", action="store_true", help="the dissertation's sizes: 512^3, 360 views of 1014x374 (GPU)")
     p.add_argument("--out", default="study-out", help="output folder (default study-out)")
     p.add_argument("--resume", action="store_true", help="reuse finished cases from an interrupted run in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or per-case lines")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or per-case lines")
 
 
 def run(args) -> int:
