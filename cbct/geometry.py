@@ -323,6 +323,17 @@ def concatenate(geometries: Iterable[Geometry]) -> Geometry:
     )
 
 
+def _pair(name: str, value, what: str) -> np.ndarray:
+    """A scalar or two finite numbers as a float64 array of 2; errors name ``name``."""
+    try:
+        arr = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected {what} in mm, got {value!r}") from None
+    if arr.ndim != 1 or arr.size not in (1, 2) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected {what} in mm, got {value!r}")
+    return np.broadcast_to(arr, (2,))
+
+
 def circular_geometry(
     angles_rad,
     source_to_isocentre_mm: float,
@@ -358,11 +369,11 @@ def circular_geometry(
         raise ValueError(
             f"source_to_detector_mm: expected a number larger than source_to_isocentre_mm ({sid}), got {sdd}"
         )
-    pitch = np.broadcast_to(np.asarray(pixel_pitch_mm, dtype=np.float64), (2,))
+    pitch = _pair("pixel_pitch_mm", pixel_pitch_mm, "du or (du, dv)")
     if not np.all(pitch > 0):
         raise ValueError(f"pixel_pitch_mm: expected positive pitch(es), got {pixel_pitch_mm}")
     du, dv = float(pitch[0]), float(pitch[1])
-    off = np.broadcast_to(np.asarray(detector_offset_mm, dtype=np.float64), (2,))
+    off = _pair("detector_offset_mm", detector_offset_mm, "(offset_u, offset_v)")
     c, s = np.cos(beta), np.sin(beta)
     zero = np.zeros_like(beta)
     radial = np.stack([c, s, zero], axis=1)
@@ -407,7 +418,12 @@ def rotation_matrix(axis, angle_rad: float) -> np.ndarray:
 
 
 def _triple(name: str, value, kind=float) -> tuple:
-    arr = np.atleast_1d(np.asarray(value))
+    try:
+        arr = np.atleast_1d(np.asarray(value))
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a scalar or 3 numbers, got {value!r}") from None
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected a scalar or 3 numbers, got {value!r}")
     if arr.shape == (1,):
         arr = np.repeat(arr, 3)
     if arr.shape != (3,):

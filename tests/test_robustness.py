@@ -472,6 +472,30 @@ def _write_cfg(folder, lines):
     return cfg
 
 
+def test_geometry_constructors_name_the_argument():
+    """A string grid size raised numpy's UFuncTypeError, a 3-value pixel pitch a broadcasting error."""
+    from cbct.geometry import VolumeGrid, circular_geometry
+
+    for call, message in [
+        (lambda: VolumeGrid("16", 1.0), "grid shape: expected a scalar or 3 numbers, got '16'"),
+        (lambda: VolumeGrid(16, "0.5"), "voxel_size_mm: expected a scalar or 3 numbers, got '0.5'"),
+        (lambda: VolumeGrid(16, 1.0, (0.0, None, 0.0)), "origin_mm: expected a scalar or 3 numbers"),
+        (lambda: circular_geometry([0.0, 1.0], 600.0, 1100.0, (0.4, 0.8, 1.0), (4, 6)),
+         "pixel_pitch_mm: expected du or (du, dv) in mm, got (0.4, 0.8, 1.0)"),
+        (lambda: circular_geometry([0.0], 600.0, 1100.0, 0.4, (4, 6), detector_offset_mm=(1.0, 2.0, 3.0)),
+         "detector_offset_mm: expected (offset_u, offset_v) in mm"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            call()
+        assert str(info.value).startswith(message), str(info.value)
+    # numpy scalars and a (du, dv) array still work, with the values given
+    grid = VolumeGrid(np.int64(16), np.float32(0.5))
+    assert grid.shape == (16, 16, 16) and grid.origin_mm == (-3.75,) * 3
+    g = circular_geometry([0.0], 600.0, 1100.0, np.array([0.4, 0.8]), (4, 6), detector_offset_mm=2.0)
+    np.testing.assert_allclose(g.pixel_pitch_mm, [[0.4, 0.8]])
+    np.testing.assert_allclose(g.detector, [[-500.0, 2.0, 2.0]])  # offsets along u = (0, 1, 0) and v = (0, 0, 1)
+
+
 def test_gpu_asked_for_but_absent_is_one_line(tmp_path):
     from cbct.device import cuda_available
 
