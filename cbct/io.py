@@ -384,7 +384,7 @@ def _numeric_lines(path, what: str) -> list[tuple[int, str]]:
         with open(path, encoding="utf-8") as f:
             text = f.read()
     except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a text file (expected a {what})") from None
+        raise ValueError(f"{path}: not a text file (expected {what})") from None
     lines = []
     for number, line in enumerate(text.splitlines(), start=1):
         content = line.split("#", 1)[0].strip()
@@ -400,7 +400,7 @@ def read_angles(path, expected_count: int | None = None) -> np.ndarray:
     when given.  Non-numeric or non-finite lines and lines with more than one number are
     errors naming the line.
     """
-    lines = _numeric_lines(path, "angles file (one angle in degrees per line)")
+    lines = _numeric_lines(path, "an angles file (one angle in degrees per line)")
     values = np.empty(len(lines), dtype=np.float64)
     for k, (number, content) in enumerate(lines):
         # a per-line parse: the files are one short line per view (hundreds), not per pixel
@@ -432,7 +432,7 @@ def write_angles(path, angles_deg) -> None:
 def _read_rows12(path, what: str, expected_count: int | None) -> tuple[np.ndarray, list[int]]:
     lines = _numeric_lines(path, what)
     if not lines:
-        raise ValueError(f"{path}: no views found (expected a {what})")
+        raise ValueError(f"{path}: no views found (expected {what})")
     rows = np.empty((len(lines), 12), dtype=np.float64)
     for k, (number, content) in enumerate(lines):
         fields = content.replace(",", " ").split()
@@ -478,7 +478,7 @@ def read_poses(path, shape, expected_count: int | None = None) -> Geometry:
     degenerate poses (``u`` parallel to ``v`` or zero, source on the detector plane) are errors
     naming the line; ``expected_count`` must match the number of views when given.
     """
-    rows, numbers = _read_rows12(path, "pose file (12 numbers per line)", expected_count)
+    rows, numbers = _read_rows12(path, "a pose file (12 numbers per line)", expected_count)
     return _geometry_from_rows(os.fspath(path), rows, numbers, shape)
 
 
@@ -507,7 +507,7 @@ def read_cone_vec(path, shape, expected_count: int | None = None) -> Geometry:
     they are; ``shape`` is ``(det_row_count, det_col_count)``.  Note ASTRA orders projection
     data ``(det_row, view, det_col)``: transpose with ``np.swapaxes(data, 0, 1)``.
     """
-    rows, numbers = _read_rows12(path, "cone_vec file (12 numbers per line)", expected_count)
+    rows, numbers = _read_rows12(path, "a cone_vec file (12 numbers per line)", expected_count)
     return _geometry_from_rows(os.fspath(path), rows, numbers, shape)
 
 
@@ -635,8 +635,8 @@ def read_projections_h5(path, *, geometry: bool = True):
 
 def write_volume_h5(path, volume, grid: VolumeGrid, *, compression=None, compression_level=None, attrs=None) -> None:
     """Write a volume ``(nz, ny, nx)`` with its grid to HDF5 (layout in the module doc)."""
-    volume = np.asarray(volume)
-    grid.check_volume(volume)
+    volume = _real("volume", volume)
+    _check_grid_arg(grid).check_volume(volume)
     with _h5_writer(path, grid.shape, lambda f, kw: _h5_volume_dataset(f, grid, kw), compression, compression_level,
                     attrs) as out:
         for start in range(0, grid.nz, 16):
@@ -791,7 +791,25 @@ def write_png(path, image, window=None, *, bits: int = 8) -> None:
 
 
 # -- by extension -------------------------------------------------------------------------------
+def _real(name: str, array) -> np.ndarray:
+    """``array`` as a numpy array of real numbers (bools, integers, floats): complex or object
+    input would be cast to float32 with its imaginary part (or its meaning) lost."""
+    array = np.asarray(array)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: expected real numbers (float32 is stored), got dtype {array.dtype}")
+    return array
+
+
+def _check_grid_arg(grid) -> VolumeGrid:
+    if not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a cbct.VolumeGrid, got {type(grid).__name__}")
+    return grid
+
+
 def _check_projections(projections, geometry: Geometry) -> None:
+    if not isinstance(geometry, Geometry):
+        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    _real("projections", projections)
     if projections.ndim != 3 or projections.shape != (geometry.n_views, *geometry.shape):
         raise ValueError(
             f"projections: expected shape {(geometry.n_views, *geometry.shape)} (n_views, nv, nu) for the geometry, "
@@ -815,8 +833,8 @@ def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None
     provenance ``attrs``; TIFF: one page per z slice, grid and provenance in the description.
     ``compression`` (``"gzip"``/True for HDF5, deflate for TIFF) is ignored for raw files.
     """
-    volume = np.asarray(volume)
-    grid.check_volume(volume)
+    volume = _real("volume", volume)
+    _check_grid_arg(grid).check_volume(volume)
     if file_format(path) == "tiff":  # in memory already: no staging file
         meta = _grid_metadata(grid) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
         write_tiff_stack(path, volume, metadata=meta, compression="deflate" if compression else None)
@@ -840,6 +858,7 @@ class BlockWriter:
         self.shape = tuple(int(n) for n in shape)
         self.name = name
         self._write = write
+        self._written = np.zeros(self.shape[0], dtype=bool)  # which planes/views have been written
 
     def write(self, start: int, block) -> None:
         block = np.asarray(block)
@@ -847,7 +866,16 @@ class BlockWriter:
         if block.ndim != len(self.shape) or block.shape[1:] != self.shape[1:] or not (
                 0 <= start and start + block.shape[0] <= self.shape[0]):
             raise ValueError(f"{self.name}: block of shape {block.shape} at {start} does not fit an array of shape {self.shape}")
-        self._write(start, np.ascontiguousarray(block, dtype=np.float32))
+        self._write(start, np.ascontiguousarray(_real(self.name, block), dtype=np.float32))
+        self._written[start : start + block.shape[0]] = True
+
+    def check_complete(self) -> None:
+        """Raise ``ValueError`` unless every plane (view) has been written: a file writer calls
+        it before the file appears, so an incomplete file is never saved."""
+        missing = np.flatnonzero(~self._written)
+        if missing.size:
+            raise ValueError(f"{self.name}: only {self.shape[0] - missing.size} of {self.shape[0]} planes were written "
+                             f"(first missing: {int(missing[0])}); nothing was saved")
 
 
 def array_writer(target, shape, name: str = "out") -> BlockWriter:
@@ -884,7 +912,9 @@ def _raw_writer(path, shape):
                 f.seek(start * row_bytes)
                 f.write(memoryview(np.ascontiguousarray(block, dtype=_RAW_DTYPE)).cast("B"))
 
-            yield BlockWriter(shape, write, os.fspath(path))
+            writer = BlockWriter(shape, write, os.fspath(path))
+            yield writer
+            writer.check_complete()
             f.flush()
             os.fsync(f.fileno())
 
@@ -899,7 +929,9 @@ def _h5_writer(path, shape, create, compression, compression_level, attrs):
         def write(start, block):
             d[start : start + block.shape[0]] = block
 
-        yield BlockWriter(shape, write, os.fspath(path))
+        writer = BlockWriter(shape, write, os.fspath(path))
+        yield writer
+        writer.check_complete()
         for key, value in _provenance(attrs).items():
             f.attrs[key] = value
 
@@ -919,7 +951,9 @@ def _tiff_writer(path, shape, metadata, compression):
         def write(start, block):
             stack[start : start + block.shape[0]] = block
 
-        yield BlockWriter(shape, write, path)
+        writer = BlockWriter(shape, write, path)
+        yield writer
+        writer.check_complete()
         stack.flush()
         write_tiff_stack(path, stack, metadata=metadata, compression=compression)
     finally:

@@ -245,6 +245,33 @@ def test_window_image_and_png_slices(tmp_path):
         io.window_image(image, (1.0, 1.0))
 
 
+@pytest.mark.parametrize("ext", [".raw", ".h5", ".tif"])
+def test_writers_refuse_complex_data_and_missing_grids(tmp_path, ext):
+    """Complex volumes were written as their real part (a ComplexWarning only); a None grid or
+    geometry raised AttributeError."""
+    grid = VolumeGrid(4, 1.0)
+    g = circular_geometry([0.0, 1.0], 100.0, 150.0, 1.0, (3, 5))
+    volume = np.ones(grid.shape, np.complex64) * (1 + 2j)
+    with pytest.raises(ValueError, match=r"^volume: expected real numbers \(float32 is stored\), got dtype complex64$"):
+        io.write_volume(tmp_path / f"v{ext}", volume, grid)
+    with pytest.raises(ValueError, match="^grid: expected a cbct.VolumeGrid, got NoneType$"):
+        io.write_volume(tmp_path / f"v{ext}", volume.real, None)
+    with pytest.raises(ValueError, match="^projections: expected real numbers"):
+        io.write_projections(tmp_path / f"p{ext}", np.zeros((2, 3, 5), np.complex128), g)
+    with pytest.raises(ValueError, match="^geometry: expected a cbct.Geometry, got VolumeGrid$"):
+        io.write_projections(tmp_path / f"p{ext}", np.zeros((2, 3, 5), np.float32), grid)
+    with pytest.raises(ValueError, match="expected real numbers"), io.volume_writer(tmp_path / f"w{ext}", grid) as writer:
+        writer.write(0, volume[:2])
+    # a writer left with planes unwritten saves nothing (it used to save them as zeros)
+    with pytest.raises(ValueError, match=r"w\.\w+: only 2 of 4 planes were written \(first missing: 1\); nothing was saved"):
+        with io.volume_writer(tmp_path / f"w{ext}", grid) as writer:
+            writer.write(0, np.ones((1, 4, 4)))
+            writer.write(2, np.ones((1, 4, 4)))
+    assert sorted(os.listdir(tmp_path)) == []  # nothing written, no temporary left
+    io.write_volume(tmp_path / f"v{ext}", np.arange(64).reshape(4, 4, 4) % 3 == 0, grid)  # bools and ints are data
+    assert np.array_equal(io.read_volume(tmp_path / f"v{ext}", grid)[0], (np.arange(64).reshape(4, 4, 4) % 3 == 0) * np.float32(1))
+
+
 def test_unknown_extension_names_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"out\.nrrd: unknown extension '\.nrrd'"):
         io.write_volume(tmp_path / "out.nrrd", np.zeros((1, 1, 1)), VolumeGrid(1))
