@@ -29,8 +29,8 @@ import warnings
 # so `cbct --help` stays fast and one broken command cannot break the others.
 COMMANDS = {
     "backproject": "FDK reconstruction from a back-projector config file (dissertation appendix format)",
-    "project": "forward-project a volume file with a config or geometry file",
-    "phantom": "write a Shepp-Logan or sine-wave phantom volume",
+    "project": "forward-project a volume file or an analytic phantom with a back-projector config's geometry",
+    "phantom": "write a Shepp-Logan, sine-wave or ball phantom volume",
     "study": "positioning-error sensitivity study (dissertation chapter 5)",
     "calibrate": "simulate and fit a robot calibration (dissertation chapter 2)",
     "plan": "order views for the shortest imaging time (dissertation chapter 4)",

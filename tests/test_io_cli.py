@@ -601,6 +601,25 @@ def test_warnings_are_one_line_each_and_radian_angles_get_a_note(tmp_path, capsy
     assert "note:" not in err and ": warning: " not in err, err
 
 
+def test_help_lists_every_command_and_each_help_runs(capsys):
+    """``cbct --help`` summarised ``phantom`` without its ball and ``project`` as taking a
+    geometry file (it takes a config file, or --phantom)."""
+    from cbct.cli import COMMANDS
+    from cbct.commands import phantom
+
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    assert all(name in text for name in COMMANDS)
+    assert all(kind.replace("-", " ").lower().split()[0] in COMMANDS["phantom"].lower() for kind in phantom.KINDS)
+    assert "phantom" in COMMANDS["project"] and "config" in COMMANDS["project"] and "geometry file" not in COMMANDS["project"]
+    for name in COMMANDS:
+        with pytest.raises(SystemExit) as info:
+            main([name, "--help"])
+        assert info.value.code == 0 and f"usage: cbct {name}" in capsys.readouterr().out
+
+
 def test_project_bad_input_fails_cleanly(tmp_path, capsys):
     cfg = _scan_files(tmp_path)
     grid = VolumeGrid(8, 1.0)
