@@ -23,13 +23,14 @@ import os
 import signal
 import sys
 import threading
+import warnings
 
 # name -> module under cbct.commands; modules are imported only when their command runs,
 # so `cbct --help` stays fast and one broken command cannot break the others.
 COMMANDS = {
     "backproject": "FDK reconstruction from a back-projector config file (dissertation appendix format)",
-    "project": "forward-project a volume file with a config or geometry file",
-    "phantom": "write a Shepp-Logan or sine-wave phantom volume",
+    "project": "forward-project a volume file or an analytic phantom with a back-projector config's geometry",
+    "phantom": "write a Shepp-Logan, sine-wave or ball phantom volume",
     "study": "positioning-error sensitivity study (dissertation chapter 5)",
     "calibrate": "simulate and fit a robot calibration (dissertation chapter 2)",
     "plan": "order views for the shortest imaging time (dissertation chapter 4)",
@@ -59,6 +60,25 @@ def _sigterm_unwinds():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def _warnings_as_lines(prefix: str):
+    """Python warnings (e.g. FDK's short-scan warning) reach the user as one line each,
+    ``cbct NAME: warning: ...``, once per distinct message, without the source line."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip()
+        text = text.splitlines()[0] if text else category.__name__
+        if text not in seen:
+            seen.add(text)
+            print(f"{prefix}: warning: {text}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")  # every distinct message once (deduplicated above), also in-process reruns
+        warnings.showwarning = show
+        yield
 
 
 def _available() -> dict[str, str]:
@@ -107,9 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     name = _argv_command(argv) or "cbct"
     prefix = "cbct" if name == "cbct" else f"cbct {name}"
     try:
-        with _sigterm_unwinds():
+        with _sigterm_unwinds(), _warnings_as_lines(prefix):
             parser = build_parser()
-            args = parser.parse_args(argv)
+            args, extra = parser.parse_known_args(argv)
+            if extra:  # argparse would point at 'cbct --help' even after a command
+                raise _UsageError(f"unrecognized arguments: {' '.join(extra)} (see '{prefix} --help')")
             if args.command is None:
                 parser.print_help(sys.stderr)
                 return EXIT_INPUT_ERROR
@@ -130,8 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if isinstance(exc, OSError) and getattr(exc, "filename", None) and str(exc.filename) not in message:
-            message = f"{exc.filename}: {message}"
+        if isinstance(exc, OSError) and getattr(exc, "filename", None):
+            # "FILE: No such file or directory", not "[Errno 2] No such file or directory: 'FILE'"
+            message = f"{exc.filename}: {exc.strerror}" if exc.strerror else (
+                message if str(exc.filename) in message else f"{exc.filename}: {message}")
         print(f"{prefix}: error: {message}", file=sys.stderr)
         return EXIT_INPUT_ERROR
 

@@ -245,6 +245,33 @@ def test_window_image_and_png_slices(tmp_path):
         io.window_image(image, (1.0, 1.0))
 
 
+@pytest.mark.parametrize("ext", [".raw", ".h5", ".tif"])
+def test_writers_refuse_complex_data_and_missing_grids(tmp_path, ext):
+    """Complex volumes were written as their real part (a ComplexWarning only); a None grid or
+    geometry raised AttributeError."""
+    grid = VolumeGrid(4, 1.0)
+    g = circular_geometry([0.0, 1.0], 100.0, 150.0, 1.0, (3, 5))
+    volume = np.ones(grid.shape, np.complex64) * (1 + 2j)
+    with pytest.raises(ValueError, match=r"^volume: expected real numbers \(float32 is stored\), got dtype complex64$"):
+        io.write_volume(tmp_path / f"v{ext}", volume, grid)
+    with pytest.raises(ValueError, match="^grid: expected a cbct.VolumeGrid, got NoneType$"):
+        io.write_volume(tmp_path / f"v{ext}", volume.real, None)
+    with pytest.raises(ValueError, match="^projections: expected real numbers"):
+        io.write_projections(tmp_path / f"p{ext}", np.zeros((2, 3, 5), np.complex128), g)
+    with pytest.raises(ValueError, match="^geometry: expected a cbct.Geometry, got VolumeGrid$"):
+        io.write_projections(tmp_path / f"p{ext}", np.zeros((2, 3, 5), np.float32), grid)
+    with pytest.raises(ValueError, match="expected real numbers"), io.volume_writer(tmp_path / f"w{ext}", grid) as writer:
+        writer.write(0, volume[:2])
+    # a writer left with planes unwritten saves nothing (it used to save them as zeros)
+    with pytest.raises(ValueError, match=r"w\.\w+: only 2 of 4 planes were written \(first missing: 1\); nothing was saved"):
+        with io.volume_writer(tmp_path / f"w{ext}", grid) as writer:
+            writer.write(0, np.ones((1, 4, 4)))
+            writer.write(2, np.ones((1, 4, 4)))
+    assert sorted(os.listdir(tmp_path)) == []  # nothing written, no temporary left
+    io.write_volume(tmp_path / f"v{ext}", np.arange(64).reshape(4, 4, 4) % 3 == 0, grid)  # bools and ints are data
+    assert np.array_equal(io.read_volume(tmp_path / f"v{ext}", grid)[0], (np.arange(64).reshape(4, 4, 4) % 3 == 0) * np.float32(1))
+
+
 def test_unknown_extension_names_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"out\.nrrd: unknown extension '\.nrrd'"):
         io.write_volume(tmp_path / "out.nrrd", np.zeros((1, 1, 1)), VolumeGrid(1))
@@ -553,6 +580,46 @@ def test_bad_config_in_a_subprocess_prints_one_line_and_no_traceback(tmp_path):
     assert not os.path.exists(tmp_path / "out.raw")
 
 
+def test_warnings_are_one_line_each_and_radian_angles_get_a_note(tmp_path, capsys):
+    """An angles file in radians (a common slip: the appendix's file is in degrees) runs, but
+    says so; the FDK short-scan warning is one ``cbct backproject: warning:`` line (it used to
+    come twice, each with a Python source line)."""
+    cfg = _scan_files(tmp_path)
+    io.write_angles(tmp_path / "angles.txt", np.deg2rad(np.arange(6) * 60.0))  # 0 .. 5.236 "degrees"
+    assert main(["backproject", str(cfg), "--device", "cpu"]) == 0
+    lines = capsys.readouterr().err.splitlines()
+    warning = [line for line in lines if ": warning: " in line]
+    assert len(warning) == 1 and warning[0].startswith("cbct backproject: warning: views cover 5.2 deg, less than"), lines
+    note = [line for line in lines if "note:" in line]
+    assert len(note) == 1 and "'input file angles': the angles span only 5.236 deg" in note[0], lines
+    assert all(line.startswith("cbct backproject: ") for line in lines), lines  # no source lines
+    assert main(["project", str(cfg), "--phantom", "ball", "-o", str(tmp_path / "p.h5"), "--device", "cpu"]) == 0
+    assert sum("the angles span only 5.236 deg" in line for line in capsys.readouterr().err.splitlines()) == 1
+    io.write_angles(tmp_path / "angles.txt", np.arange(6) * 60.0)  # degrees: no note, no warning
+    assert main(["backproject", str(cfg), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "note:" not in err and ": warning: " not in err, err
+
+
+def test_help_lists_every_command_and_each_help_runs(capsys):
+    """``cbct --help`` summarised ``phantom`` without its ball and ``project`` as taking a
+    geometry file (it takes a config file, or --phantom)."""
+    from cbct.cli import COMMANDS
+    from cbct.commands import phantom
+
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    assert all(name in text for name in COMMANDS)
+    assert all(kind.replace("-", " ").lower().split()[0] in COMMANDS["phantom"].lower() for kind in phantom.KINDS)
+    assert "phantom" in COMMANDS["project"] and "config" in COMMANDS["project"] and "geometry file" not in COMMANDS["project"]
+    for name in COMMANDS:
+        with pytest.raises(SystemExit) as info:
+            main([name, "--help"])
+        assert info.value.code == 0 and f"usage: cbct {name}" in capsys.readouterr().out
+
+
 def test_project_bad_input_fails_cleanly(tmp_path, capsys):
     cfg = _scan_files(tmp_path)
     grid = VolumeGrid(8, 1.0)
@@ -789,6 +856,20 @@ def test_phantom_command_writes_the_phantoms_volumes(tmp_path, capsys):
     assert main(["phantom", "ball", str(tmp_path / "b.raw"), "--radius", "-2"]) == 2
     assert "--radius: expected a positive number" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "b.raw")
+    # sine with --size: 0.25 mm voxels as --help says (they were 1 mm, whose Nyquist limit 0.5 lp/mm refused 1.5)
+    assert main(["phantom", "sine", str(tmp_path / "s2.h5"), "--size", "80", "--frequencies", "1.5", "-q"]) == 0
+    vol, grid = io.read_volume(tmp_path / "s2.h5")
+    assert grid == VolumeGrid(80, 0.25)
+    layout = json.loads(io.provenance_h5(tmp_path / "s2.h5")["sine_layout"])
+    a, b = layout["regions"][0]
+    row = vol[layout["z_index"], layout["y_index"], a:b] - vol[layout["z_index"], layout["y_index"], a:b].mean()
+    assert len(row) == 8  # 3 periods of 1.5 lp/mm on 0.25 mm voxels: the spectrum's peak is exactly that bin
+    assert np.fft.rfftfreq(len(row), 0.25)[np.argmax(np.abs(np.fft.rfft(row)))] == 1.5  # lp/mm
+    assert main(["phantom", "sine", str(tmp_path / "s3.h5"), "--size", "40", "--frequencies", "1.5"]) == 2
+    assert "--size: 40 voxels along x are too few for the sine pattern" in capsys.readouterr().err
+    assert main(["phantom", "sine", str(tmp_path / "s3.h5"), "--frequencies", "0,1"]) == 2
+    assert capsys.readouterr().err.startswith("cbct phantom: error: --frequencies: expected a non-empty list of positive")
+    assert not os.path.exists(tmp_path / "s3.h5")
 
 
 @pytest.mark.parametrize("ext", [".h5", ".tif"])

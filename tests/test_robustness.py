@@ -399,11 +399,101 @@ def _dry_run(config):
     return grid
 
 
+def test_study_option_errors_name_the_option_and_nothing_runs(tmp_path):
+    """``--cases ""`` used to run every case and ``--ray-steps`` without the ray-marcher was
+    ignored (both ran the whole study); errors named StudyConfig fields (``voxel_size_mm``)."""
+    out = tmp_path / "study-out"
+    (tmp_path / "s.toml").write_text('[study]\nsize = "abc"\n')
+    expected = {
+        ("--cases", ""): "--cases: expected at least one case number, got ''",
+        ("--ray-steps", "64"): "--ray-steps: only used with --projector raymarch",
+        ("--voxel-size", "0"): "--voxel-size: expected a positive number, got 0.0",
+        ("--size", "-4"): "--size: expected a positive integer, got -4",
+        ("--cases", "2,9"): "--cases: unknown case number(s) [9]; defined: [1, 2, 3, 4, 5, 6]",
+        ("--phantom-blur", "1"): "--phantom-blur: a blurred phantom has no analytic line integrals; use --projector raymarch",
+        ("--config", str(tmp_path / "s.toml")): "s.toml: size: expected a positive integer, got 'abc'",  # the file's key
+        ("--config", str(tmp_path / "s.toml"), "--size", "0"): "--size: expected a positive integer, got 0",  # the option's
+    }
+    for argv, message in expected.items():
+        status, stdout, err = run_cli(["study", *argv, "--out", str(out), "--quiet"])
+        assert_clean(status, err, "study")
+        assert status == 2 and message in err and stdout == "", (argv, err)
+        assert not out.exists()
+
+
+def test_plan_and_calibrate_errors_name_the_option(tmp_path, monkeypatch):
+    """Missing input files read '[Errno 2] No such file or directory: ...', a missing output
+    folder for --write-measurements named a hidden temporary file after the whole simulation,
+    and the planners' / calibration's Python parameter names (start, n_fit) stood for options."""
+    missing = str(tmp_path / "nothere.csv")
+    expected = {
+        ("plan", "--costs", missing): f"--costs: {missing}: file does not exist",
+        ("plan", "--configs", str(tmp_path)): f"--configs: {tmp_path}: is not a file",
+        ("plan", "--views", missing): f"--views: {missing}: file does not exist",
+        ("plan", "--random-views", "5", "--start", "7"): "--start: expected a view index in 0..4, got 7",
+        ("calibrate", "--measurements", missing): f"--measurements: {missing}: file does not exist",
+        ("calibrate", "--load", "5kg", "--write-measurements", str(tmp_path / "no" / "m.csv")):
+            f"--write-measurements: output folder {tmp_path / 'no'} does not exist",
+        ("calibrate", "--poses", "5"): "--fit-poses: expected at most --poses (5), got 40",
+        ("calibrate", "--noise-mm", "-1"): "--noise-mm: expected a non-negative number, got -1.0",
+        ("calibrate", "--bogus"): "unrecognized arguments: --bogus (see 'cbct calibrate --help')",
+    }
+    for argv, message in expected.items():
+        status, stdout, err = run_cli(argv)
+        assert_clean(status, err, argv[0])
+        assert status == 2 and err == f"cbct {argv[0]}: error: {message}\n" and stdout == "", (argv, err)
+    # a written measurements file is an ordinary file (it was created 0600 by mkstemp) that reads back
+    out = tmp_path / "m.csv"
+    status, stdout, err = run_cli(["calibrate", "--load", "5kg", "--write-measurements", str(out), "-q"])
+    assert status == 0 and out.stat().st_mode & 0o777 == 0o666 & ~_current_umask()
+    assert [f for f in os.listdir(tmp_path) if f.startswith(".")] == []
+    assert len(out.read_text().splitlines()) == 51  # header + 50 poses
+    # any other OSError with a file name: 'FILE: reason', without the errno
+    import cbct.commands.plan as plan_command
+
+    def refuse(args):
+        raise PermissionError(13, "Permission denied", "/data/costs.csv")
+
+    monkeypatch.setattr(plan_command, "run", refuse)
+    status, _, err = run_cli(["plan", "--random-views", "3"])
+    assert (status, err) == (2, "cbct plan: error: /data/costs.csv: Permission denied\n")
+
+
+def _current_umask():
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 # -- clear failures -------------------------------------------------------------------------------
 def _write_cfg(folder, lines):
     cfg = folder / "scan.cfg"
     cfg.write_text("".join(f"{k}: {v}\n" for k, v in lines.items()))
     return cfg
+
+
+def test_geometry_constructors_name_the_argument():
+    """A string grid size raised numpy's UFuncTypeError, a 3-value pixel pitch a broadcasting error."""
+    from cbct.geometry import VolumeGrid, circular_geometry
+
+    for call, message in [
+        (lambda: VolumeGrid("16", 1.0), "grid shape: expected a scalar or 3 numbers, got '16'"),
+        (lambda: VolumeGrid(16, "0.5"), "voxel_size_mm: expected a scalar or 3 numbers, got '0.5'"),
+        (lambda: VolumeGrid(16, 1.0, (0.0, None, 0.0)), "origin_mm: expected a scalar or 3 numbers"),
+        (lambda: circular_geometry([0.0, 1.0], 600.0, 1100.0, (0.4, 0.8, 1.0), (4, 6)),
+         "pixel_pitch_mm: expected du or (du, dv) in mm, got (0.4, 0.8, 1.0)"),
+        (lambda: circular_geometry([0.0], 600.0, 1100.0, 0.4, (4, 6), detector_offset_mm=(1.0, 2.0, 3.0)),
+         "detector_offset_mm: expected (offset_u, offset_v) in mm"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            call()
+        assert str(info.value).startswith(message), str(info.value)
+    # numpy scalars and a (du, dv) array still work, with the values given
+    grid = VolumeGrid(np.int64(16), np.float32(0.5))
+    assert grid.shape == (16, 16, 16) and grid.origin_mm == (-3.75,) * 3
+    g = circular_geometry([0.0], 600.0, 1100.0, np.array([0.4, 0.8]), (4, 6), detector_offset_mm=2.0)
+    np.testing.assert_allclose(g.pixel_pitch_mm, [[0.4, 0.8]])
+    np.testing.assert_allclose(g.detector, [[-500.0, 2.0, 2.0]])  # offsets along u = (0, 1, 0) and v = (0, 0, 1)
 
 
 def test_gpu_asked_for_but_absent_is_one_line(tmp_path):
@@ -415,6 +505,20 @@ def test_gpu_asked_for_but_absent_is_one_line(tmp_path):
     status, _, err = run_cli(["backproject", str(cfg), "--device", "cuda"])
     assert_clean(status, err, "backproject")
     assert status == 2 and "no CUDA GPU is available" in err
+    # every command names the option once and gives command-line advice (not "device: ... device='cpu'")
+    absent = "--device: 'cuda' was asked for but no CUDA GPU is available (use --device cpu)\n"
+    for argv in (["backproject", str(cfg), "--device", "cuda"], ["project", str(cfg), "--phantom", "ball", "--device", "cuda"],
+                 ["phantom", "ball", str(tmp_path / "b.h5"), "--size", "4", "--device", "cuda"],
+                 ["study", "--size", "8", "--views", "8", "--out", str(tmp_path / "s"), "--device", "cuda"]):
+        status, _, err = run_cli(argv)
+        assert (status, err) == (2, f"cbct {argv[0]}: error: {absent}")
+    status, _, err = run_cli(["backproject", str(cfg), "--device", "gpu"])
+    assert err == "cbct backproject: error: --device: expected cpu, cuda or cuda:N, got 'gpu'\n"
+    lines = _scan_folder(tmp_path)
+    lines["device"] = "cuda"
+    status, _, err = run_cli(["backproject", str(_write_cfg(tmp_path, lines))])
+    assert err.endswith("line 14: 'device': 'cuda' was asked for but no CUDA GPU is available (use --device cpu)\n"), err
+    assert not any(os.path.exists(tmp_path / f) for f in ("recon.raw", "b.h5", "s"))
 
 
 def test_truncated_inputs_are_one_line_errors(tmp_path):
@@ -455,6 +559,43 @@ def test_voxels_behind_the_source_are_one_line_errors(tmp_path):
     assert_clean(status, err, "backproject")
     assert status == 2 and "some voxels lie behind (or on the plane of) the source" in err
     assert not os.path.exists(tmp_path / "recon.raw")
+
+
+def test_non_finite_volumes_are_refused_by_the_streaming_projector(tmp_path):
+    """``cbct project`` of a volume holding NaN/Inf used to write all-NaN projections (exit 0);
+    the in-memory ``cbct.forward_project`` already refused it."""
+    from cbct.geometry import VolumeGrid
+    from cbct.streaming import forward_project_streaming
+
+    lines = _scan_folder(tmp_path)
+    lines.update({"volume size": "40", "voxel size (isotropic)": "0.3", "isocenter": "-5.85"})
+    cfg = _write_cfg(tmp_path, lines)
+    volume = np.zeros((40, 40, 40), "<f4")
+    volume[27, 3, 4] = np.nan
+    volume.tofile(tmp_path / "vol.raw")
+    out = tmp_path / "p.raw"
+    for extra in ([], ["--memory", "400KB"]):  # resident, and swept in z-slabs
+        status, _, err = run_cli(["project", str(cfg), str(tmp_path / "vol.raw"), "-o", str(out), "-q", *extra])
+        assert_clean(status, err, "project")
+        assert status == 2 and "vol.raw: contains NaN or Inf values (first in z-plane 27)" in err, err
+        assert not os.path.exists(out)
+    config = load_config(cfg)
+    assert config.grid == VolumeGrid(40, 0.3)
+    volume[27, 3, 4] = 0.0
+    volume[30, 0, 0] = -np.inf
+    volume.tofile(tmp_path / "vol.raw")
+    # the array read in place, the file whole, and the file in z-slabs
+    for source, budget in ((volume, None), (str(tmp_path / "vol.raw"), None), (str(tmp_path / "vol.raw"), "400KB")):
+        with pytest.raises(ValueError, match=r"first in z-plane 30\)"):
+            forward_project_streaming(source, config.geometry, config.grid, memory_bytes=budget, out=str(out), device="cpu")
+        assert not os.path.exists(out)
+    volume[30, 0, 0] = 0.0
+    volume.tofile(tmp_path / "vol.raw")
+    stats = {}
+    forward_project_streaming(str(tmp_path / "vol.raw"), config.geometry, config.grid, memory_bytes="400KB", out=str(out),
+                              device="cpu", stats=stats)
+    assert len(stats["plan"]["slabs"]) > 1  # the budget does sweep slabs, so both paths were checked
+    assert np.count_nonzero(io.read_raw(out, (24, 16, 20))) == 0  # zero volume, zero line integrals
 
 
 def test_out_of_memory_on_the_command_line_is_one_line(tmp_path, monkeypatch):

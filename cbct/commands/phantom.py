@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from ._common import add_common, analytic_phantom, describe_output, provenance, say
+from ._common import add_common, analytic_phantom, cli_device, describe_output, provenance, say
 
 HELP = "write a Shepp-Logan, sine-wave or ball phantom volume"
 KINDS = ("shepp-logan", "sine", "ball")
@@ -69,7 +69,7 @@ def _grid(args):
             raise ValueError("--isocenter: needs --size for the sine phantom (it otherwise fits its own centred grid)")
         return None, None  # the sine phantom fits its own grid
     size = 128 if args.size is None else args.size
-    voxel = 1.0 if args.voxel_size is None else args.voxel_size
+    voxel = (0.25 if args.kind == "sine" else 1.0) if args.voxel_size is None else args.voxel_size
     origin = None if args.isocenter is None else (args.isocenter,) * 3
     return VolumeGrid((size, size, size), voxel, origin), None
 
@@ -77,8 +77,6 @@ def _grid(args):
 def run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path
-    from cbct.device import resolve_device
-
     output = os.path.abspath(args.output)
     grid, config_path = _grid(args)
     check_output_path(output, [config_path], "output")
@@ -86,7 +84,7 @@ def run(args) -> int:
         raise ValueError(f"--supersample: expected a positive integer, got {args.supersample}")
     if not np.isfinite(args.density) or args.density == 0:
         raise ValueError(f"--density: expected a non-zero finite number, got {args.density}")
-    device = resolve_device(args.device)
+    device = cli_device(args.device)
     attrs = provenance("phantom", args, device=device)
 
     if args.kind == "sine":
@@ -104,7 +102,15 @@ def run(args) -> int:
             kwargs["voxel_size_mm"] = args.voxel_size
         if args.density != 1.0:
             kwargs["white_level"] = args.density
-        sine = phantoms.sine_phantom(grid, **kwargs)
+        try:
+            sine = phantoms.sine_phantom(grid, **kwargs)
+        except ValueError as exc:
+            message = str(exc)
+            if message.startswith("frequencies_lp_per_mm: "):  # name the option the values came from
+                message = ("--frequencies: " if args.frequencies is not None else "--size/--voxel-size: ") + message[23:]
+            elif message.startswith("grid: ") and args.size is not None:
+                message = "--size: " + message[6:] + "; leave --size out and the sine phantom fits its own grid"
+            raise ValueError(message) from None
         volume, grid, layout = sine.volume, sine.grid, sine.layout
         attrs["sine_layout"] = json.dumps(
             {
