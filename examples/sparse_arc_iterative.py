@@ -1,0 +1,61 @@
+"""FDK against SIRT and CGLS on a scan a pair of robots can actually take: few views on a short arc.
+
+The under-table source cannot pass over the table, so the robots reach a short arc (here 220
+degrees: a short scan, more than 180 degrees plus the fan) and, to keep the imaging time down, only a few
+dozen views on it.  FDK (Parker-weighted) streaks on such data; SIRT with non-negativity and
+CGLS, on the matched Siddon pair, use the same projections.
+
+    python examples/sparse_arc_iterative.py [N_VIEWS] [SIZE]
+
+Projections are exact analytic line integrals of the 3D Shepp-Logan phantom (not of its
+voxels, so the iterative methods do not meet their own model: no inverse crime).  Prints, for
+each method, the relative error and r against the voxelised phantom inside the field of view,
+and the time taken on this machine.  Defaults (40 views, 64^3) take well under a minute on two
+CPU cores.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+import cbct
+import cbct.metrics as metrics
+import phantoms
+
+
+def main(n_views: int = 40, size: int = 64) -> None:
+    voxel_mm = 192.0 / size
+    grid = cbct.VolumeGrid(size, voxel_mm)
+    shepp_logan = phantoms.shepp_logan_3d(fov_mm=180.0)
+    truth = shepp_logan.voxelize(grid)
+    # SPEC's distances; a detector that sees the whole grid (2x magnification at the isocentre)
+    sid, sdd = 647.7, 647.7 + 520.7
+    pitch = 2.0 * voxel_mm
+    angles = np.radians(np.linspace(-110.0, 110.0, n_views))
+    geometry = cbct.circular_geometry(angles, sid, sdd, pitch, (size, int(1.3 * size)))
+    projections = shepp_logan.line_integrals(geometry)
+    mask = metrics.fov_mask(grid, geometry)
+
+    def report(name, volume, seconds):
+        e = metrics.relative_error_percent(volume, truth, mask=mask)
+        r = metrics.correlation(volume, truth, mask=mask[size // 2])
+        print(f"{name:<28} relative error {e:6.2f} %   r (centre slice) {r:.4f}   {seconds:5.1f} s")
+
+    print(f"{size}^3 voxels of {voxel_mm:g} mm, {n_views} views over 220 degrees "
+          f"({geometry.nu} x {geometry.nv} pixels of {pitch:g} mm)")
+    t = time.perf_counter()
+    report("FDK (Parker, Hann)", cbct.fdk(projections, geometry, grid, filter="hann"), time.perf_counter() - t)
+    t = time.perf_counter()
+    sirt, _ = cbct.sirt(projections, geometry, grid, iterations=100, lower=0.0)
+    report("SIRT, 100 iterations, x >= 0", sirt, time.perf_counter() - t)
+    t = time.perf_counter()
+    cgls, _ = cbct.cgls(projections, geometry, grid, iterations=10)
+    report("CGLS, 10 iterations", cgls, time.perf_counter() - t)
+
+
+if __name__ == "__main__":
+    args = [int(a) for a in sys.argv[1:3]]
+    main(*args)
