@@ -897,7 +897,9 @@ def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, dev
     host_avail = budget - fixed - result_bytes
     dev_avail = budget - fixed
     if host_avail < max(per_view_host, 1):
-        raise _too_small(budget, fixed + result_bytes + view, "returning the projections as an array", _TO_FILE)
+        if result_in_memory:
+            raise _too_small(budget, fixed + result_bytes + view, "returning the projections as an array", _TO_FILE)
+        raise _too_small(budget, fixed + view, "streaming the projections to out (one view at a time)")
     if cuda:
         upload = int(min(nz, max(1, (host_avail // 4) // plane)))
         if dev_avail >= volume_bytes + view and host_avail >= upload * plane + per_view_host:
