@@ -9,7 +9,7 @@ Each subcommand lives in ``cbct/commands/<name>.py`` and provides
 
 Errors reach the user as one line on stderr (``cbct NAME: error: ...``) and a non-zero exit
 status, never as a traceback (set ``CBCT_DEBUG=1`` to see the traceback).  Running out of
-memory is such an error too (with a hint to use ``--memory``).  Ctrl-C (exit 130) and SIGTERM
+memory is such an error too (with a hint to use ``--memory`` where the command has it).  Ctrl-C (exit 130) and SIGTERM
 (exit 143) unwind the command like an error, so every output being written is discarded and
 any previous file at its path is kept (outputs are written atomically).
 """
@@ -121,11 +121,21 @@ def _argv_command(argv: list[str]) -> str | None:
     return None
 
 
+def _memory_hint(args) -> str:
+    """The advice after an out-of-memory error: ``--memory`` only for a command that has it."""
+    if args is None or not hasattr(args, "memory"):
+        return "; use smaller inputs (this command has no --memory option)"
+    if args.memory is None:
+        return "; use --memory SIZE to bound the memory used"
+    return "; give a smaller --memory SIZE"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("CBCT_DEBUG", "") not in ("", "0")
     name = _argv_command(argv) or "cbct"
     prefix = "cbct" if name == "cbct" else f"cbct {name}"
+    args = None
     try:
         with _sigterm_unwinds(), _warnings_as_lines(prefix):
             parser = build_parser()
@@ -146,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         detail = str(exc).strip().splitlines()[0] if str(exc).strip() else "allocation failed"
-        print(f"{prefix}: error: out of memory ({detail}); use --memory SIZE where the command has it", file=sys.stderr)
+        print(f"{prefix}: error: out of memory ({detail}){_memory_hint(args)}", file=sys.stderr)
         return EXIT_INPUT_ERROR
     except (ValueError, OSError, KeyError, RuntimeError) as exc:
         if debug:

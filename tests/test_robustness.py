@@ -621,6 +621,48 @@ def test_out_of_memory_on_the_command_line_is_one_line(tmp_path, monkeypatch):
     assert "out of memory" in err and (tmp_path / "recon.raw").read_bytes() == b"old"
 
 
+def test_out_of_memory_hint_names_memory_only_for_commands_that_have_it(tmp_path, monkeypatch):
+    """The hint was 'use --memory SIZE where the command has it' for every command."""
+    import cbct.streaming as streaming
+
+    def host_exhausted(*args, **kwargs):
+        raise MemoryError("Unable to allocate 4.00 TiB")
+
+    monkeypatch.setattr(streaming, "fdk_streaming", host_exhausted)
+    cfg = _write_cfg(tmp_path, _scan_folder(tmp_path))
+    status, _, err = run_cli(["backproject", str(cfg), "-q"])
+    assert status == 2
+    assert_clean(status, err, "backproject")
+    assert err.strip().endswith("out of memory (Unable to allocate 4.00 TiB); use --memory SIZE to bound the memory used")
+    status, _, err = run_cli(["backproject", str(cfg), "-q", "--memory", "1GB"])
+    assert status == 2
+    assert_clean(status, err, "backproject")
+    assert err.strip().endswith("; give a smaller --memory SIZE")
+    monkeypatch.setattr(io, "write_volume", host_exhausted)
+    status, _, err = run_cli(["phantom", "ball", str(tmp_path / "ball.raw"), "--size", "8", "-q"])
+    assert status == 2
+    assert_clean(status, err, "phantom")
+    assert err.strip() == ("cbct phantom: error: out of memory (Unable to allocate 4.00 TiB); "
+                           "use smaller inputs (this command has no --memory option)")
+    assert "--memory SIZE" not in err and not (tmp_path / "ball.raw").exists()
+
+
+def test_forward_plan_budget_error_matches_where_the_projections_go():
+    """With out= a file the too-small message said 'returning the projections as an array'."""
+    import cbct
+    from cbct.streaming import plan_forward
+
+    geometry = cbct.circular_geometry(np.linspace(0, 2 * np.pi, 36, endpoint=False), 500.0, 1000.0, 1.0, (20, 28))
+    grid = cbct.VolumeGrid(16, 1.0)
+    # 36 views of 20 x 28 float32 = 80640 bytes as an array, on top of 256 KiB + 1 KiB per view
+    with pytest.raises(ValueError, match=r"^memory: 97\.7 KiB is too small: returning the projections as an array "
+                                         r"needs at least 372\.9 KiB; write the result to a file or give a larger budget$"):
+        plan_forward(geometry, grid, memory_bytes=100_000, device="cpu", result_in_memory=True)
+    with pytest.raises(ValueError, match=r"^memory: 97\.7 KiB is too small: streaming the projections to out "
+                                         r"\(one view at a time\) needs at least 294\.2 KiB; give a larger budget$"):
+        plan_forward(geometry, grid, memory_bytes=100_000, device="cpu", result_in_memory=False)
+
+
 # -- interrupted runs -----------------------------------------------------------------------------
 def _env():
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
