@@ -10,6 +10,13 @@ Behaviour (chosen so logs stay clean):
 * ``enabled=False`` (the CLI's ``--quiet``) writes nothing at all.
 
 ``done`` may restart from 0 for a new ``total`` (e.g. a second stage); the bar follows.
+
+Work that runs in stages (FDK filters every view, then backprojects every view into each
+z-slab) counts all of it in ``done``/``total`` so the bar and the time left are right, and
+describes where it is with ``stage=`` text (``progress(done, total, stage="filtered 164/364
+views")``), which the bar shows in place of ``done/total``.  The core functions pass
+``stage=`` only to callables with a true ``takes_stage`` attribute (as :class:`ProgressBar`),
+so a plain ``progress(done, total)`` function keeps working.
 """
 
 from __future__ import annotations
@@ -32,9 +39,14 @@ class ProgressBar:
     width : bar width in characters.
     min_interval_s : minimum time between redraws on a terminal (s).
 
+    Calling ``bar(done, total, stage="...")`` shows the stage text instead of ``done/total``
+    (see the module docstring).
+
     Use as a context manager (``with ProgressBar("fdk") as bar: fdk(..., progress=bar)``), or
     call :meth:`close` when done.
     """
+
+    takes_stage = True
 
     def __init__(self, label: str, *, enabled: bool = True, stream=None, interactive: bool | None = None,
                  width: int = 30, min_interval_s: float = 0.1):
@@ -47,6 +59,7 @@ class ProgressBar:
         self.start = time.perf_counter()
         self.done = 0
         self.total = 0
+        self.stage = None
         self._last_draw = -float("inf")
         self._drawn = False
         self._closed = False
@@ -65,8 +78,9 @@ class ProgressBar:
         except ValueError:  # closed stream
             return False
 
-    def __call__(self, done, total) -> None:
+    def __call__(self, done, total, stage: str | None = None) -> None:
         self.done, self.total = int(done), int(total)
+        self.stage = None if stage is None else str(stage)
         if not self.enabled or not self.interactive:
             return
         now = time.perf_counter()
@@ -83,10 +97,13 @@ class ProgressBar:
         elapsed = now - self.start
         frac = min(1.0, self.done / self.total) if self.total > 0 else 0.0
         filled = int(round(frac * self.width))
-        text = f"{self.label} [{'#' * filled}{'.' * (self.width - filled)}] {100 * frac:3.0f}%  {self.done}/{self.total}  {elapsed:.1f} s"
+        text = f"{self.label} [{'#' * filled}{'.' * (self.width - filled)}] {100 * frac:3.0f}%  {self._count()}  {elapsed:.1f} s"
         if 0 < frac < 1:
             text += f", ~{elapsed * (1 - frac) / frac:.0f} s left"
         return text
+
+    def _count(self) -> str:
+        return self.stage if self.stage is not None else f"{self.done}/{self.total}"
 
     def close(self) -> None:
         """Finish: end the terminal line, or write the one summary line when not on a terminal."""
@@ -100,7 +117,7 @@ class ProgressBar:
             if self._drawn:
                 self.stream.write("\r" + self.render() + "\n")
         else:
-            self.stream.write(f"{self.label}: {self.done}/{self.total} in {elapsed:.1f} s\n")
+            self.stream.write(f"{self.label}: {self._count()} in {elapsed:.1f} s\n")
         self.stream.flush()
 
     def __enter__(self) -> "ProgressBar":

@@ -96,8 +96,14 @@ def _load_kernels(device: str):
     return module
 
 
-def _report(progress: Progress, done: int, total: int) -> None:
-    if progress is not None:
+def _report(progress: Progress, done: int, total: int, stage: str | None = None) -> None:
+    """``progress(done, total)``; with ``stage=`` text too where the callable takes it
+    (a true ``takes_stage`` attribute, as :class:`cbct.progress.ProgressBar`)."""
+    if progress is None:
+        return
+    if stage is not None and getattr(progress, "takes_stage", False):
+        progress(int(done), int(total), stage=stage)
+    else:
         progress(int(done), int(total))
 
 

@@ -548,7 +548,11 @@ def fdk_streaming(
         in ``stats["non_finite_replaced"]``).
     spill_dir : folder for the anonymous spill file of filtered views when they do not fit the
         budget (default: the output file's folder, else the system temporary folder).
-    progress : callable ``progress(done, total)`` over filtering and backprojection work.
+    progress : callable ``progress(done, total)`` over filtering and backprojection work:
+        ``total`` is ``n_views * (1 + number of z-slabs)`` (every view filtered once, then
+        backprojected into each slab); a callable with a true ``takes_stage`` attribute (as
+        :class:`cbct.progress.ProgressBar`) also gets ``stage=`` text such as ``"filtered
+        164/364 views"`` or ``"backprojected 73/364 views"``.
     stats : a dict to fill with the plan (:class:`FdkPlan` as a dict), the ledger's peak bytes
         per pool (``peak_host_bytes``, ``peak_device_bytes``), Warp's CUDA pool high-water mark
         where available (``cuda_mempool_high_bytes``) and ``non_finite_replaced``.
@@ -595,12 +599,14 @@ def fdk_streaming(
             if result is not None:
                 # the plan counts the result from the start when it is returned
                 ledger.take("result", result.nbytes, "host")
+            # progress counts every view filtered once and backprojected into each slab; the
+            # stage text says which (``takes_stage`` callables, see cbct.progress)
             total = n + len(plan.slabs) * n
             done = [0]
 
-            def step(k):
+            def step(k, stage=None):
                 done[0] += k
-                _report(progress, done[0], total)
+                _report(progress, done[0], total, stage)
 
             store, spill = _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger, policy,
                                              spill_dir, step, nan_hint)
@@ -715,7 +721,7 @@ def _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, po
                                            padded, ledger)
                         del pre
                 del block
-            step(b - a)
+            step(b - a, f"filtered {b}/{n} views")
     finally:
         if host_buffer is not None:
             ledger.give(host_buffer.nbytes, "host")
@@ -791,7 +797,8 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
         staging = np.zeros((plan.staging_planes, ny, nx), dtype=np.float32)
         ledger.take("staging", staging.nbytes, "host")
     mats = np.ascontiguousarray(matrices)
-    for z0, z1 in plan.slabs:
+    n_slabs = len(plan.slabs)
+    for s, (z0, z1) in enumerate(plan.slabs):
         if slab_buffer is None:
             volume = _wrap_host(wp, result[z0:z1])  # accumulate straight into the returned array
         else:
@@ -812,7 +819,7 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
                 views = chunk_device[: b - a]
             with ledger.hold("texture", (b - a) * view_bytes if plan.backprojector == "texture" else 0, "device"):
                 bp.add(views, mats[a:b], weights[a:b], padded=padded)
-            step(b - a)
+            step(b - a, f"backprojected {b}/{n} views" + (f" into slab {s + 1}/{n_slabs}" if n_slabs > 1 else ""))
         _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda)
         del bp
 
@@ -966,7 +973,11 @@ def forward_project_streaming(
         (``.raw``/``.vol``, ``.h5``, ``.tif``: written chunk by chunk, atomically), a
         :class:`cbct.io.BlockWriter`, a float32 array / writable ``np.memmap`` / h5py dataset of
         shape ``(n_views, nv, nu)``, or a callable ``out(view_start, chunk)``.
-    device, progress, stats, attrs : as for :func:`fdk_streaming`.
+    device, stats, attrs : as for :func:`fdk_streaming`.
+    progress : callable ``progress(done, total)`` over passes of views through the volume:
+        ``total`` is ``n_views`` when the volume fits, else ``n_views * 2 * number of z-slabs``
+        (each chunk of views sweeps the slabs up and down); ``stage=`` text such as
+        ``"projected 120/364 views"`` as for :func:`fdk_streaming`.
 
     Returns
     -------
@@ -1015,12 +1026,14 @@ def forward_project_streaming(
                 ledger.take("result", result.nbytes, "host")
             run = _ForwardRun(wp, K, plan, ledger, grid, _edge_index_geometry(geometry, grid, device), method,
                               n_steps, (nv, nu))
+            # progress counts every pass of a view through the volume (two per slab when slabs
+            # are swept); the stage text counts the finished views
             total = n * (1 if plan.resident else 2 * len(plan.slabs))
             done = [0]
 
-            def step(k):
+            def step(k, stage=None):
                 done[0] += k
-                _report(progress, done[0], total)
+                _report(progress, done[0], total, stage)
 
             if plan.resident:
                 run.resident(reader, volume if in_place else None, writer, result, n, step)
@@ -1146,7 +1159,7 @@ class _ForwardRun:
             target = self.target(a, b, result, buffer)
             self.launch(volume, a, b, target, (0, nz), 0, 1, 1, None)
             self.deliver(a, b, target, writer, result, staging)
-            step(b - a)
+            step(b - a, f"projected {b}/{n} views")
 
     def _load(self, reader, k, device_slab):
         """Slab ``k`` (with the ray-marcher's halo plane) as a device array; returns
@@ -1182,6 +1195,7 @@ class _ForwardRun:
             for a in range(0, n, chunk):
                 b = min(a + chunk, n)
                 acc = self.target(a, b, result, buffer)
+                passes = 0
                 for k, direction in sweeps:
                     if loaded is None or loaded[0] != k:
                         if loaded is not None:
@@ -1191,8 +1205,11 @@ class _ForwardRun:
                     first = int(k == 0) if direction > 0 else int(k == S - 1)
                     last = int(k == S - 1) if direction > 0 else int(k == 0)
                     self.launch(loaded[1], a, b, acc, plan.slabs[k], direction, first, last, acc)
-                    step(b - a)
+                    passes += 1
+                    if passes < len(sweeps):
+                        step(b - a, f"projected {a}/{n} views, slab pass {passes}/{len(sweeps)}")
                 self.deliver(a, b, acc, writer, result, staging)
+                step(b - a, f"projected {b}/{n} views")
         finally:
             if loaded is not None:
                 ledger.give(loaded[3], "host")

@@ -676,6 +676,60 @@ def test_progress_bar_terminal_log_and_quiet_modes():
     assert quiet.text == ""
 
 
+def test_progress_stages_count_views_once_and_plain_callbacks_keep_two_arguments():
+    """`cbct backproject` showed 728/728 for 364 views: filtering and backprojection both counted."""
+    from cbct.progress import ProgressBar
+    from cbct.streaming import fdk_streaming, forward_project_streaming
+
+    n = 12
+    g = circular_geometry(np.linspace(0, 2 * np.pi, n, endpoint=False), 100.0, 150.0, 1.0, (6, 8))
+    grid = VolumeGrid((64, 16, 16), 0.5)
+    p = np.ones((n, 6, 8), np.float32)
+    plain = []
+    fdk_streaming(p, g, grid, out=lambda z, s: None, device="cpu", progress=lambda d, t: plain.append((d, t)))
+    assert plain[-1] == (2 * n, 2 * n)  # the work: n filtered, n backprojected into one slab
+
+    class Staged:
+        takes_stage = True
+
+        def __init__(self):
+            self.calls = []
+
+        def __call__(self, done, total, stage=None):
+            self.calls.append((done, total, stage))
+
+    # 64 planes in slabs of 32 (the CPU alignment): every view is backprojected twice
+    staged, stats = Staged(), {}
+    fdk_streaming(p, g, grid, memory_bytes=320_000, out=lambda z, s: None, device="cpu", progress=staged, stats=stats)
+    assert len(stats["plan"]["slabs"]) == 2
+    stages = [c[2] for c in staged.calls]
+    assert staged.calls[-1][:2] == (3 * n, 3 * n)
+    assert stages[0].startswith("filtered ") and f"filtered {n}/{n} views" in stages
+    assert stages[-1] == f"backprojected {n}/{n} views into slab 2/2"
+    assert all(int(t.split()[1].split("/")[1]) == n for t in stages)  # counts of views, never of work items
+
+    staged = Staged()
+    forward_project_streaming(np.ones(grid.shape, np.float32), g, grid, out=lambda a, c: None, device="cpu",
+                              progress=staged)
+    assert staged.calls[-1] == (n, n, f"projected {n}/{n} views")
+
+    log = _Stream(False)
+    with ProgressBar("cbct backproject", stream=log) as bar:
+        fdk_streaming(p, g, grid, out=lambda z, s: None, device="cpu", progress=bar)
+    assert log.text.startswith(f"cbct backproject: backprojected {n}/{n} views in ") and log.text.count("\n") == 1
+    tty = _Stream(True)
+    with ProgressBar("fdk", stream=tty, min_interval_s=0.0, width=10) as bar:
+        bar(3, 24, stage="filtered 3/12 views")
+    assert tty.text.startswith("\rfdk [#.........]  12%  filtered 3/12 views  ")
+
+
+def test_backproject_progress_line_counts_views(tmp_path, capsys):
+    cfg = _scan_files(tmp_path, n_views=10, extra="device: cpu\n")
+    assert main(["backproject", str(cfg)]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if " in " in line and "views" in line]
+    assert len(lines) == 1 and lines[0].startswith("cbct backproject: backprojected 10/10 views in "), lines
+
+
 # -- end to end (need cbct.fdk, cbct.forward_project and the phantoms package) -------------------
 def _fov_mask(geometry, grid, margin_px=2.0):
     """Voxels whose centres project inside every view's detector (with a margin), in numpy."""
