@@ -316,6 +316,17 @@ def _shape_tuple(shape, what="shape") -> tuple[int, ...]:
     return shape
 
 
+def _raw_dtype(dtype) -> np.dtype:
+    """``dtype`` as a numpy integer or float dtype; anything else is a ``ValueError`` naming it."""
+    try:
+        d = None if dtype is None else np.dtype(dtype)  # np.dtype(None) would be float64
+    except (TypeError, ValueError):
+        d = None
+    if d is None or d.kind not in "iuf":
+        raise ValueError(f"dtype: expected a numpy integer or float dtype such as '<f4', '<u2' or '>i2', got {dtype!r}")
+    return d
+
+
 def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = False) -> np.ndarray:
     """Read a headerless raw file of ``shape`` samples of ``dtype`` (C order).
 
@@ -323,7 +334,8 @@ def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = Fal
     ----------
     path : file name.
     shape : array shape, e.g. ``(n_views, nv, nu)`` or ``(nz, ny, nx)``.
-    dtype : numpy dtype with explicit byte order; default float32 little-endian (``"<f4"``).
+    dtype : numpy integer or float dtype, with explicit byte order; default float32
+        little-endian (``"<f4"``).  Anything else is a ``ValueError`` naming ``dtype``.
     offset : bytes to skip at the start of the file.
     mmap : return a read-only ``np.memmap`` instead of reading into memory.
 
@@ -333,7 +345,7 @@ def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = Fal
     """
     path = _require_file(path)
     shape = _shape_tuple(shape)
-    dtype = np.dtype(dtype)
+    dtype = _raw_dtype(dtype)
     offset = int(offset)
     if offset < 0:
         raise ValueError(f"offset: expected a non-negative byte count, got {offset}")
@@ -358,10 +370,14 @@ def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = Fal
 def write_raw(path, array, dtype=_RAW_DTYPE) -> None:
     """Write ``array`` as headerless raw samples of ``dtype`` (default float32 little-endian), C order.
 
-    Written atomically, slab by slab along the first axis, so memory stays bounded.
+    ``dtype``: a numpy integer or float dtype; ``array``: real numbers (complex or object data
+    is a ``ValueError`` naming the array, as for the other writers).  Written atomically, slab
+    by slab along the first axis, so memory stays bounded.
     """
+    dtype = _raw_dtype(dtype)
     array = np.asarray(array)
-    dtype = np.dtype(dtype)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"array: expected real numbers (stored as {dtype}), got dtype {array.dtype}")
     if array.ndim == 0:
         raise ValueError("array: expected at least one dimension")
     rows_per_block = max(1, _WRITE_BLOCK_BYTES // max(1, int(np.prod(array.shape[1:], dtype=np.int64)) * dtype.itemsize))
@@ -421,8 +437,18 @@ def read_angles(path, expected_count: int | None = None) -> np.ndarray:
 
 
 def write_angles(path, angles_deg) -> None:
-    """Write an angles file (one angle in degrees per line; shortest exact float text)."""
-    angles = np.asarray(angles_deg, dtype=np.float64).ravel()
+    """Write an angles file (one angle in degrees per line; shortest exact float text).
+
+    ``angles_deg``: a 1-D array ``(n_views,)`` of finite angles in degrees; anything else
+    (a 2-D array, a scalar, text, complex numbers) is a ``ValueError`` naming ``angles_deg``.
+    Written atomically.
+    """
+    angles = np.asarray(angles_deg)
+    if angles.dtype.kind not in "iuf":
+        raise ValueError(f"angles_deg: expected real numbers (angles in degrees), got dtype {angles.dtype}")
+    if angles.ndim != 1:
+        raise ValueError(f"angles_deg: expected a 1-D array (n_views,) of angles in degrees, got shape {angles.shape}")
+    angles = angles.astype(np.float64)
     if angles.size == 0 or not np.all(np.isfinite(angles)):
         raise ValueError("angles_deg: expected a non-empty array of finite angles")
     with atomic_write(path, "w") as f:

@@ -109,6 +109,27 @@ def test_raw_size_mismatch_is_reported_before_reading(tmp_path):
         io.read_raw(tmp_path / "nope.raw", (2,))
 
 
+@pytest.mark.parametrize("dtype", ["foo", "U4", object, complex, None, "bool", "M8[s]"])
+def test_raw_dtype_must_be_integer_or_float(tmp_path, dtype):
+    """read_raw(dtype="foo") raised numpy's TypeError without naming dtype; None meant float64."""
+    p = tmp_path / "a.raw"
+    p.write_bytes(b"\0" * 16)
+    message = r"^dtype: expected a numpy integer or float dtype such as '<f4', '<u2' or '>i2', got "
+    with pytest.raises(ValueError, match=message):
+        io.read_raw(p, (4,), dtype=dtype)
+    with pytest.raises(ValueError, match=message):
+        io.write_raw(tmp_path / "b.raw", np.zeros(4), dtype=dtype)
+    assert not (tmp_path / "b.raw").exists()
+
+
+def test_write_raw_rejects_complex_data_and_keeps_integer_dtypes(tmp_path):
+    with pytest.raises(ValueError, match=r"^array: expected real numbers \(stored as >i2\), got dtype complex128$"):
+        io.write_raw(tmp_path / "c.raw", np.array([1 + 2j, 3]), dtype=">i2")
+    assert not (tmp_path / "c.raw").exists()
+    io.write_raw(tmp_path / "d.raw", np.array([[1, -2], [300, 4]]), dtype=">i2")
+    assert (tmp_path / "d.raw").read_bytes() == struct.pack(">4h", 1, -2, 300, 4)
+
+
 # -- atomic writes ------------------------------------------------------------------------------
 def test_atomic_write_keeps_the_old_file_on_failure_and_leaves_no_temp(tmp_path):
     p = tmp_path / "out.raw"
@@ -294,6 +315,25 @@ def test_angles_file_round_trip_and_errors(tmp_path):
     (tmp_path / "d.txt").write_text("0 1\n")
     with pytest.raises(ValueError, match=r"d\.txt line 1: expected one angle"):
         io.read_angles(tmp_path / "d.txt")
+
+
+def test_write_angles_requires_a_1d_array_of_real_angles(tmp_path):
+    """A 2-D array was flattened silently (a (n, 2) array wrote 2n 'views')."""
+    p = tmp_path / "angles.txt"
+    with pytest.raises(ValueError, match=r"^angles_deg: expected a 1-D array \(n_views,\) of angles in degrees, "
+                                         r"got shape \(3, 2\)$"):
+        io.write_angles(p, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"got shape \(\)$"):
+        io.write_angles(p, 45.0)
+    with pytest.raises(ValueError, match=r"^angles_deg: expected real numbers \(angles in degrees\), got dtype <U"):
+        io.write_angles(p, ["0", "ninety"])
+    with pytest.raises(ValueError, match=r"got dtype complex128"):
+        io.write_angles(p, np.array([0, 1j]))
+    with pytest.raises(ValueError, match="non-empty array of finite angles"):
+        io.write_angles(p, [0.0, np.nan])
+    assert not p.exists()
+    io.write_angles(p, [0, 90, 180])  # integers are angles too
+    assert p.read_text() == "0.0\n90.0\n180.0\n"
 
 
 def test_pose_and_cone_vec_files(tmp_path):
