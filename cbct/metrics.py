@@ -2,7 +2,10 @@
 
 ``f`` is the image under test and ``f0`` the reference ("gold standard": the error-free
 reconstruction, or the phantom itself).  Volumes are ``(nz, ny, nx)``; every metric takes an
-optional boolean ``mask`` (e.g. :func:`fov_mask`) selecting the voxels that count.
+optional boolean ``mask`` (e.g. :func:`fov_mask`) selecting the voxels that count.  Images are
+real-valued arrays (integers or floats) with finite values throughout; bools, complex numbers
+and masked arrays with masked values are a ``ValueError`` naming the argument, as are masks of
+another shape or dtype.
 
 * :func:`correlation` -- eq. 5.2, on the centre z-slice by default;
 * :func:`rms_error_eq53` -- eq. 5.3 exactly, ``(1/IJK) sqrt(sum (f - f0)^2)``;
@@ -34,9 +37,12 @@ __all__ = [
 
 
 def _array(name: str, value) -> np.ndarray:
+    if isinstance(value, np.ma.MaskedArray) and np.ma.is_masked(value):
+        # np.asarray would drop the mask and compare the hidden values too
+        raise ValueError(f"{name}: is a masked array with masked values; pass its data and mask=~array.mask instead")
     arr = np.asarray(value)
-    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    if arr.dtype.kind not in "iuf":  # complex would lose its imaginary part, bools are masks
+        raise ValueError(f"{name}: expected a real-valued numeric array, got dtype {arr.dtype}")
     if arr.size == 0:
         raise ValueError(f"{name}: is empty")
     if not np.all(np.isfinite(arr)):
@@ -44,7 +50,7 @@ def _array(name: str, value) -> np.ndarray:
     return arr
 
 
-def _mask(mask, shape) -> np.ndarray | None:
+def _mask(mask, shape, where: str = "") -> np.ndarray | None:
     if mask is None:
         return None
     m = np.asarray(mask)
@@ -53,17 +59,25 @@ def _mask(mask, shape) -> np.ndarray | None:
     if m.shape != tuple(shape):
         raise ValueError(f"mask: expected shape {tuple(shape)} like the images, got {m.shape}")
     if not m.any():
-        raise ValueError("mask: selects no voxels")
+        raise ValueError(f"mask: selects no voxels{where}")
     return m
 
 
-def _pair(f, f0, mask) -> tuple[np.ndarray, np.ndarray]:
+def _norm(d: np.ndarray) -> float:
+    """Euclidean norm of a float64 vector, scaled so that huge values do not overflow."""
+    scale = float(np.abs(d).max()) if d.size else 0.0
+    if scale == 0.0:
+        return 0.0
+    return scale * float(np.sqrt(np.dot(d / scale, d / scale)))
+
+
+def _pair(f, f0, mask, where: str = "") -> tuple[np.ndarray, np.ndarray]:
     """The selected values of ``f`` and ``f0`` as float64 1-D arrays."""
     a = _array("f", f)
     b = _array("f0", f0)
     if a.shape != b.shape:
         raise ValueError(f"f0: expected shape {a.shape} like f, got {b.shape}")
-    m = _mask(mask, a.shape)
+    m = _mask(mask, a.shape, where)
     if m is None:
         return a.astype(np.float64).ravel(), b.astype(np.float64).ravel()
     return a[m].astype(np.float64), b[m].astype(np.float64)
@@ -73,7 +87,8 @@ def correlation(f, f0, *, axis_slice=None, mask=None) -> float:
     """Correlation coefficient r of eq. 5.2 between ``f`` and ``f0``.
 
     ``r = sum (f - mean f)(f0 - mean f0) / sqrt(sum (f - mean f)^2 sum (f0 - mean f0)^2)``,
-    1 for identical images, -1 for negated ones, unchanged by ``a f + b`` with ``a > 0``.
+    1 for identical images, -1 for negated ones, unchanged by ``a f + b`` with ``a > 0``
+    (unitless).  A constant ``f`` or ``f0`` over the compared voxels is a ``ValueError``.
 
     Parameters
     ----------
@@ -88,7 +103,10 @@ def correlation(f, f0, *, axis_slice=None, mask=None) -> float:
     b = _array("f0", f0)
     if a.shape != b.shape:
         raise ValueError(f"f0: expected shape {a.shape} like f, got {b.shape}")
+    if a.ndim not in (2, 3):
+        raise ValueError(f"f: expected a volume (nz, ny, nx) or a slice (ny, nx), got shape {a.shape}")
     m = None if mask is None else np.asarray(mask)
+    where = ""
     if a.ndim == 3 and not (isinstance(axis_slice, str) and axis_slice == "all"):
         nz = a.shape[0]
         if axis_slice is None:
@@ -99,15 +117,26 @@ def correlation(f, f0, *, axis_slice=None, mask=None) -> float:
                 raise ValueError(f"axis_slice: expected a slice index in [{-nz}, {nz}), got {axis_slice}")
         else:
             raise ValueError(f"axis_slice: expected None, an integer slice index or 'all', got {axis_slice!r}")
+        if m is not None:
+            if m.shape == a.shape:
+                m = m[k]
+            elif m.shape != a.shape[1:]:
+                raise ValueError(f"mask: expected shape {a.shape} like f or {a.shape[1:]} like its slice {k}, got {m.shape}")
         a, b = a[k], b[k]
-        if m is not None and m.shape == tuple(np.shape(f)):
-            m = m[k]
+        where = f" in slice {k}"
     elif a.ndim != 3:
         if axis_slice is not None:
             raise ValueError(f"axis_slice: only for 3-D volumes; f has shape {a.shape}")
-    x, y = _pair(a, b, m)
+    x, y = _pair(a, b, m, where)
+    for name, values in (("f", x), ("f0", y)):
+        # tested on the values: x - mean(x) of a constant x is rounding noise, not zero
+        if values.min() == values.max():
+            raise ValueError(f"{name}: is constant over the selected voxels; the correlation coefficient is undefined")
     x = x - x.mean()
     y = y - y.mean()
+    # r does not change when x or y is scaled: scaled so that huge values do not overflow
+    x /= max(float(np.abs(x).max()), np.finfo(np.float64).tiny)
+    y /= max(float(np.abs(y).max()), np.finfo(np.float64).tiny)
     sxx = float(np.dot(x, x))
     syy = float(np.dot(y, y))
     if sxx == 0.0 or syy == 0.0:
@@ -121,25 +150,27 @@ def rms_error_eq53(f, f0, mask=None) -> float:
 
     ``IJK`` is the number of voxels compared (those in ``mask``, if given).  Note that this is
     ``||f - f0|| / N``, not the conventional RMS (see :func:`rms_error`, which is
-    ``sqrt(N)`` times larger); it is reproduced to compare with Table 5-2.
+    ``sqrt(N)`` times larger); it is reproduced to compare with Table 5-2.  In the images'
+    units (e.g. 1/mm).
     """
     a, b = _pair(f, f0, mask)
-    return float(np.sqrt(np.sum((a - b) ** 2)) / a.size)
+    return _norm(a - b) / a.size
 
 
 def rms_error(f, f0, mask=None) -> float:
-    """Conventional RMS error ``sqrt(mean((f - f0)^2))`` over all (or the masked) voxels."""
+    """Conventional RMS error ``sqrt(mean((f - f0)^2))`` over all (or the masked) voxels, in
+    the images' units (e.g. 1/mm)."""
     a, b = _pair(f, f0, mask)
-    return float(np.sqrt(np.mean((a - b) ** 2)))
+    return _norm(a - b) / float(np.sqrt(a.size))
 
 
 def relative_error_percent(f, f0, mask=None) -> float:
     """Relative error ``100 ||f - f0|| / ||f0||`` (Euclidean norms over the selected voxels), %."""
     a, b = _pair(f, f0, mask)
-    norm0 = float(np.sqrt(np.sum(b**2)))
+    norm0 = _norm(b)
     if norm0 == 0.0:
         raise ValueError("f0: is zero over the selected voxels; the relative error is undefined")
-    return float(100.0 * np.sqrt(np.sum((a - b) ** 2)) / norm0)
+    return 100.0 * _norm(a - b) / norm0
 
 
 @dataclass(frozen=True)
@@ -260,9 +291,12 @@ def line_profile(volume, *, z=None, y=None, x_range=None) -> np.ndarray:
     line = v[int(row)]
     if x_range is not None:
         try:
-            a, b = (int(i) for i in x_range)
+            a, b = x_range
         except (TypeError, ValueError):
             raise ValueError(f"x_range: expected (start, stop) column indices, got {x_range!r}") from None
+        if not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in (a, b)):
+            raise ValueError(f"x_range: expected (start, stop) integer column indices, got {x_range!r}")
+        a, b = int(a), int(b)
         if not 0 <= a < b <= nx:
             raise ValueError(f"x_range: expected 0 <= start < stop <= {nx}, got {x_range!r}")
         line = line[a:b]
@@ -284,6 +318,8 @@ def fov_mask(grid: VolumeGrid, geometry: Geometry, *, margin_px: float = 0.0) ->
         raise ValueError(f"grid: expected a cbct.VolumeGrid, got {type(grid).__name__}")
     if not isinstance(geometry, Geometry):
         raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    if isinstance(margin_px, (bool, str, bytes)) or not isinstance(margin_px, (int, float, np.integer, np.floating)):
+        raise ValueError(f"margin_px: expected a non-negative number of pixels, got {margin_px!r}")
     margin = float(margin_px)
     nv, nu = geometry.shape
     if not (np.isfinite(margin) and margin >= 0 and 2 * margin < min(nu, nv)):

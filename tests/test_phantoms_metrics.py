@@ -533,6 +533,49 @@ def test_metric_bad_input():
         metrics.rms_error(a * np.nan, a)
 
 
+def test_metrics_reject_what_they_would_silently_misread():
+    """Complex images lost their imaginary part (a ComplexWarning), masked arrays their mask,
+    a constant image gave r = 4e-16 instead of an error, 1-D/4-D images skipped the centre
+    slice, huge values overflowed to inf, fractional x_range was truncated, margin_px=None
+    raised a TypeError."""
+    rng = np.random.default_rng(8)
+    f, f0 = rng.random((4, 5, 6)), rng.random((4, 5, 6))
+    with pytest.raises(ValueError, match=r"^f: expected a real-valued numeric array, got dtype complex128$"):
+        metrics.rms_error(f + 1j, f0)
+    with pytest.raises(ValueError, match=r"^volume: expected a real-valued numeric array, got dtype complex128$"):
+        metrics.line_profile(f + 0j)
+    with pytest.raises(ValueError, match=r"^f0: is a masked array with masked values; pass its data and mask="):
+        metrics.relative_error_percent(f, np.ma.masked_array(f0, mask=f0 > 0.5))
+    assert metrics.rms_error(f, np.ma.masked_array(f0)) == metrics.rms_error(f, f0)  # nothing masked: plain data
+    for c in (0.1, 1 / 3, 123.456):  # mean(x) != x in floating point for these
+        with pytest.raises(ValueError, match=r"^f: is constant over the selected voxels"):
+            metrics.correlation(np.full(f.shape, c), f0)
+    for shape in ((120,), (1, 4, 5, 6)):
+        with pytest.raises(ValueError, match=r"^f: expected a volume \(nz, ny, nx\) or a slice \(ny, nx\)"):
+            metrics.correlation(f.reshape(shape), f0.reshape(shape))
+    with pytest.raises(ValueError, match=r"^mask: expected shape \(4, 5, 6\) like f or \(5, 6\) like its slice 2, got \(1, 5, 6\)$"):
+        metrics.correlation(f, f0, mask=np.ones((1, 5, 6), bool))
+    only_slice_0 = np.zeros(f.shape, bool)
+    only_slice_0[0] = True
+    with pytest.raises(ValueError, match=r"^mask: selects no voxels in slice 2$"):
+        metrics.correlation(f, f0, mask=only_slice_0)
+    # huge values: exact answers instead of inf (d = 1e200 everywhere; r of x and 2x + c is 1)
+    big = np.full((2, 3), 3e200)
+    assert metrics.rms_error(big, big - 1e200) == pytest.approx(1e200, rel=1e-12)
+    assert metrics.rms_error_eq53(big, big - 1e200) == pytest.approx(1e200 * np.sqrt(6) / 6, rel=1e-12)
+    assert metrics.relative_error_percent(big - 1e200, big) == pytest.approx(100 / 3, rel=1e-12)
+    assert metrics.correlation(1e200 * f, 2e200 * f + 5.0) == pytest.approx(1.0, abs=1e-12)
+    v = np.arange(24, dtype=np.float32).reshape(4, 6)
+    for bad in ((0.5, 3.7), "03", (True, 3)):
+        with pytest.raises(ValueError, match=r"^x_range: expected \(start, stop\) integer column indices"):
+            metrics.line_profile(v, x_range=bad)
+    np.testing.assert_array_equal(metrics.line_profile(v, x_range=(np.int64(1), 3)), [13.0, 14.0])
+    geometry = circular_geometry(np.linspace(0, 2 * np.pi, 8, endpoint=False), 100.0, 150.0, 1.5, (8, 10))
+    for bad in (None, "1", True):
+        with pytest.raises(ValueError, match=r"^margin_px: expected a non-negative number of pixels"):
+            metrics.fov_mask(VolumeGrid(8), geometry, margin_px=bad)
+
+
 def test_line_profile():
     v = np.arange(4 * 5 * 6, dtype=np.float32).reshape(4, 5, 6)
     np.testing.assert_array_equal(metrics.line_profile(v), v[2, 2])
