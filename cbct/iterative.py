@@ -23,13 +23,14 @@ float64.  Units: the volume in the projections' units per mm (line integrals of 
 
 from __future__ import annotations
 
+import numbers
 from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
 from .device import init_warp, resolve_device
 from .geometry import Geometry, VolumeGrid
-from .projectors import _check_geometry, _check_grid, _device_float32, backproject, forward_project
+from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, backproject, forward_project
 
 __all__ = ["sirt", "cgls", "IterativeResult"]
 
@@ -69,11 +70,13 @@ class _Algebra:
         return float(self.partials.numpy().sum())
 
 
-def _check_inputs(projections, geometry, grid, iterations, device):
+def _check_inputs(projections, geometry, grid, iterations, device, callback):
     geometry = _check_geometry(geometry)
     grid = _check_grid(grid)
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations: expected a non-negative integer, got {iterations!r}")
+    if callback is not None and not callable(callback):
+        raise ValueError(f"callback: expected a callable callback(k, volume, residual_norm) or None, got {callback!r}")
     device = resolve_device(device)
     shape = (geometry.n_views, *geometry.shape)
     b = _device_float32("projections", projections, shape, "(n_views, nv, nu) matching the geometry", device)
@@ -88,16 +91,32 @@ def _start(x0, grid: VolumeGrid, device: str):
     return wp.clone(x)  # never update the caller's array in place
 
 
+def _number(name: str, value, expected: str) -> float:
+    """A real number (Python or numpy; not a bool or text) as float, else a ``ValueError``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    return float(value)
+
+
 def _bound(name: str, value, default: float) -> float:
+    """``lower`` / ``upper``: None (``default``, an infinity) or a number within float32's range
+    (the volume is float32); ``-inf`` for ``lower`` and ``+inf`` for ``upper`` mean no bound."""
     if value is None:
         return default
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a number or None, got {value!r}") from None
+    x = _number(name, value, "a number or None")
     if np.isnan(x):
         raise ValueError(f"{name}: expected a number or None, got NaN")
+    if x != default and abs(x) > float(np.finfo(np.float32).max):
+        raise ValueError(f"{name}: expected a number within float32's range (|x| <= 3.4e38) or None, got {value!r}")
     return x
+
+
+def _check_finite(alg, name: str, given, flat) -> None:
+    """A ``wp.array`` input (``given``; numpy input is checked on the host) must hold finite
+    values: the float64 sum of squares of ``flat``, its device copy, is finite exactly when
+    every float32 value is."""
+    if _is_warp_array(given) and not np.isfinite(alg.dot(flat, flat)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or Inf)")
 
 
 def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
@@ -123,8 +142,9 @@ def sirt(
     Parameters
     ----------
     projections : array (n_views, nv, nu)
-        Line integrals ``b`` (e.g. of attenuation in 1/mm, so unitless), numpy or float32
-        ``wp.array``.
+        Line integrals ``b`` (e.g. of attenuation in 1/mm, so unitless), numpy (integers or
+        floats within float32's range) or float32 ``wp.array``; NaN or Inf is a ``ValueError``
+        (for a ``wp.array`` too).
     geometry, grid : Geometry, VolumeGrid
         Per-view poses (mm) and the volume's voxels, as for :func:`cbct.forward_project`.
     iterations : int
@@ -134,8 +154,9 @@ def sirt(
     x0 : array (nz, ny, nx), optional
         Start (default zeros); not modified.
     lower, upper : float, optional
-        Box constraints applied after every update (e.g. ``lower=0`` for attenuation); ``x0``
-        is clipped to them first.
+        Box constraints applied after every update (e.g. ``lower=0`` for attenuation, 1/mm);
+        ``x0`` is clipped to them first.  Numbers within float32's range, or None (``-inf`` /
+        ``+inf`` also mean no bound).
     device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
         Where everything runs (None: CUDA if present, else CPU).
     callback : callable ``callback(k, volume, residual_norm)``, optional
@@ -149,11 +170,8 @@ def sirt(
     IterativeResult ``(volume, residual_norms)``: the volume (nz, ny, nx) in the projections'
     units per mm, and ``||b - A x_k||_2`` for ``k = 0 .. iterations``.
     """
-    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device)
-    try:
-        relaxation = float(relaxation)
-    except (TypeError, ValueError):
-        raise ValueError(f"relaxation: expected a number in (0, 2), got {relaxation!r}") from None
+    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
+    relaxation = _number("relaxation", relaxation, "a number in (0, 2)")
     if not 0 < relaxation < 2:
         raise ValueError(f"relaxation: expected a number in (0, 2), got {relaxation!r}")
     lo, hi = _bound("lower", lower, -np.inf), _bound("upper", upper, np.inf)
@@ -163,6 +181,8 @@ def sirt(
     alg = _Algebra(device)
     x = _start(x0, grid, device)
     xf, bf = x.flatten(), b.flatten()
+    _check_finite(alg, "projections", projections, bf)
+    _check_finite(alg, "x0", x0, xf)
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     f32 = np.finfo(np.float32)
     lo32, hi32 = float(max(lo, -f32.max)), float(min(hi, f32.max))
@@ -237,17 +257,16 @@ def cgls(
     IterativeResult ``(volume, residual_norms)``; ``residual_norms`` has one entry per iteration
     run plus the start's.
     """
-    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device)
-    try:
-        tolerance = float(tolerance)
-    except (TypeError, ValueError):
-        raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}") from None
+    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
+    tolerance = _number("tolerance", tolerance, "a non-negative number")
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
     wp = init_warp()
     alg = _Algebra(device)
     x = _start(x0, grid, device)
     xf, bf = x.flatten(), b.flatten()
+    _check_finite(alg, "projections", projections, bf)
+    _check_finite(alg, "x0", x0, xf)
     n_vox, n_pix = xf.shape[0], bf.shape[0]
 
     def A(vol):

@@ -55,14 +55,18 @@ def _host_float32(name: str, arr, shape: tuple[int, ...], what: str) -> np.ndarr
     if _is_warp_array(arr):
         arr = arr.numpy()
     a = np.asarray(arr)
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        got = f"{arr!r:.40}" if a.ndim == 0 else f"dtype {a.dtype}"
+        raise ValueError(f"{name}: expected a real-valued array of shape {tuple(shape)} {what}, got {got}")
     if a.shape != tuple(shape):
         raise ValueError(f"{name}: expected shape {tuple(shape)} {what}, got {a.shape}")
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"{name}: expected a real-valued array, got dtype {a.dtype}")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(a)):
+    with np.errstate(over="ignore"):  # float64 beyond float32's range: reported below
+        c = np.ascontiguousarray(a, dtype=np.float32)
+    if not np.all(np.isfinite(c)):
+        if np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: has values beyond float32's range (|x| <= 3.4e38), up to {np.abs(a).max():.3g}")
         raise ValueError(f"{name}: contains non-finite values (NaN or Inf)")
-    return a
+    return c
 
 
 def _device_float32(name: str, arr, shape: tuple[int, ...], what: str, device: str):

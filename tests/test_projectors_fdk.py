@@ -894,3 +894,54 @@ def test_iterative_reconstruction_of_few_views_and_bad_input():
         cgls(b[:5], geometry, grid, device="cpu")
     with pytest.raises(ValueError, match="tolerance"):
         cgls(b, geometry, grid, tolerance=-1.0, device="cpu")
+
+
+def test_iterative_bad_input_is_named_before_any_iteration():
+    """A NaN-holding wp.array gave SIRT a volume of 3.4e38 and CGLS NaN; lower=inf or 1e39 the
+    same; a non-callable callback a TypeError after the first update; '1' and True passed as
+    numbers; float64 beyond float32's range a RuntimeWarning and a misleading NaN message."""
+    import warp as wp
+
+    from cbct.iterative import cgls, sirt
+
+    grid = VolumeGrid(6, 1.0)
+    geometry = circular_geometry(np.linspace(0, 2 * np.pi, 8, endpoint=False), 100.0, 150.0, 1.5, (6, 8))
+    b = forward_project(np.full(grid.shape, 0.02, np.float32), geometry, grid, device="cpu")
+    holed = b.copy()
+    holed[3, 2, 4] = np.nan
+    huge = b.astype(np.float64)
+    huge[3, 2, 4] = 1e39
+    calls = []
+
+    def expect(message, method, *args, **kwargs):
+        calls.clear()
+        with pytest.raises(ValueError, match=message):
+            method(*args, device="cpu", callback=lambda k, v, r: calls.append(k), **kwargs)
+        assert calls == []  # rejected before the first update
+
+    for method in (sirt, cgls):
+        expect(r"^projections: contains non-finite values \(NaN or Inf\)$", method,
+               wp.array(holed, dtype=wp.float32, device="cpu"), geometry, grid)
+        expect(r"^x0: contains non-finite values \(NaN or Inf\)$", method, b, geometry, grid,
+               x0=wp.array(np.full(grid.shape, np.inf, np.float32), device="cpu"))
+        expect(r"^projections: has values beyond float32's range \(\|x\| <= 3\.4e38\), up to 1e\+39$", method,
+               huge, geometry, grid)
+        expect(r"^projections: expected a real-valued array of shape \(8, 6, 8\) .*, got 'proj\.raw'$", method,
+               "proj.raw", geometry, grid)
+        with pytest.raises(ValueError, match=r"^callback: expected a callable callback\(k, volume, residual_norm\) or None, got 5$"):
+            method(b, geometry, grid, device="cpu", callback=5)
+    for kwargs, message in (
+        ({"lower": np.inf}, r"^lower: expected a number within float32's range \(\|x\| <= 3\.4e38\) or None, got inf$"),
+        ({"upper": -1e39}, r"^upper: expected a number within float32's range"),
+        ({"lower": "0"}, r"^lower: expected a number or None, got '0'$"),
+        ({"upper": True}, r"^upper: expected a number or None, got True$"),
+        ({"relaxation": "1"}, r"^relaxation: expected a number in \(0, 2\), got '1'$"),
+    ):
+        expect(message, sirt, b, geometry, grid, **kwargs)
+    expect(r"^tolerance: expected a non-negative number, got True$", cgls, b, geometry, grid, tolerance=True)
+    # what stays accepted: numpy scalars, explicit infinite bounds, integer projections
+    vol, norms = sirt(b, geometry, grid, iterations=3, lower=np.float32(0.0), upper=np.inf, device="cpu")
+    ref, ref_norms = sirt(b, geometry, grid, iterations=3, lower=0.0, device="cpu")
+    assert np.array_equal(vol, ref) and np.array_equal(norms, ref_norms)
+    zero, zero_norms = cgls(np.zeros(b.shape, np.int32), geometry, grid, iterations=3, device="cpu")
+    assert not zero.any() and zero_norms.tolist() == [0.0]  # A^T b = 0: nothing to fit
