@@ -109,6 +109,27 @@ def test_raw_size_mismatch_is_reported_before_reading(tmp_path):
         io.read_raw(tmp_path / "nope.raw", (2,))
 
 
+@pytest.mark.parametrize("dtype", ["foo", "U4", object, complex, None, "bool", "M8[s]"])
+def test_raw_dtype_must_be_integer_or_float(tmp_path, dtype):
+    """read_raw(dtype="foo") raised numpy's TypeError without naming dtype; None meant float64."""
+    p = tmp_path / "a.raw"
+    p.write_bytes(b"\0" * 16)
+    message = r"^dtype: expected a numpy integer or float dtype such as '<f4', '<u2' or '>i2', got "
+    with pytest.raises(ValueError, match=message):
+        io.read_raw(p, (4,), dtype=dtype)
+    with pytest.raises(ValueError, match=message):
+        io.write_raw(tmp_path / "b.raw", np.zeros(4), dtype=dtype)
+    assert not (tmp_path / "b.raw").exists()
+
+
+def test_write_raw_rejects_complex_data_and_keeps_integer_dtypes(tmp_path):
+    with pytest.raises(ValueError, match=r"^array: expected real numbers \(stored as >i2\), got dtype complex128$"):
+        io.write_raw(tmp_path / "c.raw", np.array([1 + 2j, 3]), dtype=">i2")
+    assert not (tmp_path / "c.raw").exists()
+    io.write_raw(tmp_path / "d.raw", np.array([[1, -2], [300, 4]]), dtype=">i2")
+    assert (tmp_path / "d.raw").read_bytes() == struct.pack(">4h", 1, -2, 300, 4)
+
+
 # -- atomic writes ------------------------------------------------------------------------------
 def test_atomic_write_keeps_the_old_file_on_failure_and_leaves_no_temp(tmp_path):
     p = tmp_path / "out.raw"
@@ -294,6 +315,25 @@ def test_angles_file_round_trip_and_errors(tmp_path):
     (tmp_path / "d.txt").write_text("0 1\n")
     with pytest.raises(ValueError, match=r"d\.txt line 1: expected one angle"):
         io.read_angles(tmp_path / "d.txt")
+
+
+def test_write_angles_requires_a_1d_array_of_real_angles(tmp_path):
+    """A 2-D array was flattened silently (a (n, 2) array wrote 2n 'views')."""
+    p = tmp_path / "angles.txt"
+    with pytest.raises(ValueError, match=r"^angles_deg: expected a 1-D array \(n_views,\) of angles in degrees, "
+                                         r"got shape \(3, 2\)$"):
+        io.write_angles(p, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"got shape \(\)$"):
+        io.write_angles(p, 45.0)
+    with pytest.raises(ValueError, match=r"^angles_deg: expected real numbers \(angles in degrees\), got dtype <U"):
+        io.write_angles(p, ["0", "ninety"])
+    with pytest.raises(ValueError, match=r"got dtype complex128"):
+        io.write_angles(p, np.array([0, 1j]))
+    with pytest.raises(ValueError, match="non-empty array of finite angles"):
+        io.write_angles(p, [0.0, np.nan])
+    assert not p.exists()
+    io.write_angles(p, [0, 90, 180])  # integers are angles too
+    assert p.read_text() == "0.0\n90.0\n180.0\n"
 
 
 def test_pose_and_cone_vec_files(tmp_path):
@@ -674,6 +714,60 @@ def test_progress_bar_terminal_log_and_quiet_modes():
     with ProgressBar("fdk", stream=quiet, enabled=False) as bar:
         bar(1, 1)
     assert quiet.text == ""
+
+
+def test_progress_stages_count_views_once_and_plain_callbacks_keep_two_arguments():
+    """`cbct backproject` showed 728/728 for 364 views: filtering and backprojection both counted."""
+    from cbct.progress import ProgressBar
+    from cbct.streaming import fdk_streaming, forward_project_streaming
+
+    n = 12
+    g = circular_geometry(np.linspace(0, 2 * np.pi, n, endpoint=False), 100.0, 150.0, 1.0, (6, 8))
+    grid = VolumeGrid((64, 16, 16), 0.5)
+    p = np.ones((n, 6, 8), np.float32)
+    plain = []
+    fdk_streaming(p, g, grid, out=lambda z, s: None, device="cpu", progress=lambda d, t: plain.append((d, t)))
+    assert plain[-1] == (2 * n, 2 * n)  # the work: n filtered, n backprojected into one slab
+
+    class Staged:
+        takes_stage = True
+
+        def __init__(self):
+            self.calls = []
+
+        def __call__(self, done, total, stage=None):
+            self.calls.append((done, total, stage))
+
+    # 64 planes in slabs of 32 (the CPU alignment): every view is backprojected twice
+    staged, stats = Staged(), {}
+    fdk_streaming(p, g, grid, memory_bytes=320_000, out=lambda z, s: None, device="cpu", progress=staged, stats=stats)
+    assert len(stats["plan"]["slabs"]) == 2
+    stages = [c[2] for c in staged.calls]
+    assert staged.calls[-1][:2] == (3 * n, 3 * n)
+    assert stages[0].startswith("filtered ") and f"filtered {n}/{n} views" in stages
+    assert stages[-1] == f"backprojected {n}/{n} views into slab 2/2"
+    assert all(int(t.split()[1].split("/")[1]) == n for t in stages)  # counts of views, never of work items
+
+    staged = Staged()
+    forward_project_streaming(np.ones(grid.shape, np.float32), g, grid, out=lambda a, c: None, device="cpu",
+                              progress=staged)
+    assert staged.calls[-1] == (n, n, f"projected {n}/{n} views")
+
+    log = _Stream(False)
+    with ProgressBar("cbct backproject", stream=log) as bar:
+        fdk_streaming(p, g, grid, out=lambda z, s: None, device="cpu", progress=bar)
+    assert log.text.startswith(f"cbct backproject: backprojected {n}/{n} views in ") and log.text.count("\n") == 1
+    tty = _Stream(True)
+    with ProgressBar("fdk", stream=tty, min_interval_s=0.0, width=10) as bar:
+        bar(3, 24, stage="filtered 3/12 views")
+    assert tty.text.startswith("\rfdk [#.........]  12%  filtered 3/12 views  ")
+
+
+def test_backproject_progress_line_counts_views(tmp_path, capsys):
+    cfg = _scan_files(tmp_path, n_views=10, extra="device: cpu\n")
+    assert main(["backproject", str(cfg)]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if " in " in line and "views" in line]
+    assert len(lines) == 1 and lines[0].startswith("cbct backproject: backprojected 10/10 views in "), lines
 
 
 # -- end to end (need cbct.fdk, cbct.forward_project and the phantoms package) -------------------
