@@ -31,6 +31,9 @@ Extensions, all optional:
   are checked against the poses (pixel sizes to 1e-6, distances to 1 % of the median view).
 * ``filter:`` ``ram-lak`` (default), ``shepp-logan``, ``cosine``, ``hamming`` or ``hann``.
 * ``device:`` ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (default: CUDA if present).
+* ``algorithm:`` ``fdk`` (default), ``sirt`` or ``cgls`` (:mod:`cbct.iterative`, on the matched
+  Siddon pair: for few or irregular views), with ``iterations:`` (default 100 for SIRT, 20 for
+  CGLS) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no``.  ``filter:`` is FDK's only.
 * the output format follows the output file's extension: ``.raw``/``.vol`` (raw float32 LE),
   ``.h5``/``.hdf5`` (HDF5 with grid metadata), ``.tif``/``.tiff`` (multi-page float32).
 
@@ -83,6 +86,9 @@ OPTIONAL_KEYS = {
     "input file geometry": ("geometry_path", "path"),
     "filter": ("filter", "filter"),
     "device": ("device", "device"),
+    "algorithm": ("algorithm", "algorithm"),
+    "iterations": ("iterations", "count"),
+    "nonnegative": ("nonnegative", "yes-no"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -94,6 +100,9 @@ POSE_IMPLIED_KEYS = (
     "isocenter to detector",
 )
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
+ALGORITHMS = ("fdk", "sirt", "cgls")
+#: iterations when the config does not say
+DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20}
 _FIELD_KEY = {f: k for k, (f, _) in ALL_KEYS.items()}
 
 
@@ -125,6 +134,9 @@ class BackprojectorConfig:
     isocentre_to_detector_mm: float | None = None
     filter: str = "ram-lak"
     device: str | None = None
+    algorithm: str = "fdk"
+    iterations: int | None = None  # SIRT / CGLS only (None: fdk)
+    nonnegative: bool = True  # SIRT only
     lines: dict = field(default_factory=dict)  # appendix/optional key -> line number
 
     @property
@@ -153,7 +165,12 @@ class BackprojectorConfig:
 
     def summary(self) -> str:
         """One line: the geometry and grid as understood, the filter and the output file."""
-        return f"{self.geometry_summary()}; filter {self.filter}; output {os.path.basename(self.output_path)}"
+        if self.algorithm == "fdk":
+            method = f"filter {self.filter}"
+        else:
+            method = f"{self.algorithm.upper()}, {self.iterations} iterations" + (
+                ", x >= 0" if self.algorithm == "sirt" and self.nonnegative else "")
+        return f"{self.geometry_summary()}; {method}; output {os.path.basename(self.output_path)}"
 
     def geometry_summary(self) -> str:
         """One line describing the views, detector and volume grid as understood."""
@@ -245,6 +262,19 @@ def _convert(kind: str, value: str, where: str):
         if name not in FILTERS:
             raise ValueError(f"{where}: unknown filter {value!r}, expected one of {', '.join(FILTERS)}{_suggest(name, FILTERS)}")
         return name
+    if kind == "algorithm":
+        name = value.strip().lower()
+        if name not in ALGORITHMS:
+            raise ValueError(f"{where}: unknown algorithm {value!r}, expected one of {', '.join(ALGORITHMS)}"
+                             f"{_suggest(name, ALGORITHMS)}")
+        return name
+    if kind == "yes-no":
+        name = value.strip().lower()
+        if name in ("yes", "true", "on", "1"):
+            return True
+        if name in ("no", "false", "off", "0"):
+            return False
+        raise ValueError(f"{where}: expected yes or no, got {value!r}")
     if kind == "device":
         name = value.lower()
         if name in ("auto", "cpu", "cuda") or (name.startswith("cuda:") and name[5:].isdigit()):
@@ -317,6 +347,18 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
     def where(key):
         return f"{source} line {lines[key]}: {key!r}"
 
+    algorithm = values.get("algorithm", "fdk")
+    if algorithm == "fdk":
+        for key in ("iterations", "nonnegative"):
+            if key in raw:
+                raise ValueError(f"{where(key)}: only for 'algorithm: sirt' or 'cgls' (this config reconstructs by FDK)")
+    else:
+        if "filter" in raw:
+            raise ValueError(f"{where('filter')}: only for 'algorithm: fdk' ({algorithm} does not filter)")
+        if algorithm == "cgls" and "nonnegative" in raw:
+            raise ValueError(f"{where('nonnegative')}: only for 'algorithm: sirt' (CGLS has no constraints)")
+    iterations = values.get("iterations", DEFAULT_ITERATIONS.get(algorithm))
+
     n_views = values["n_projections"]
     nv, nu = values["n_detectors_y"], values["n_detectors_x"]
     size = values["volume_size"]
@@ -365,6 +407,9 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         isocentre_to_detector_mm=iso_det,
         filter=values.get("filter", "ram-lak"),
         device=values.get("device"),
+        algorithm=algorithm,
+        iterations=iterations,
+        nonnegative=values.get("nonnegative", True),
         lines=dict(lines),
     )
 

@@ -135,6 +135,7 @@ def sirt(
     upper: float | None = None,
     device=None,
     callback: Callback = None,
+    progress=None,
     return_device: bool = False,
 ) -> IterativeResult:
     """SIRT reconstruction: ``x <- clip(x + relaxation * C A^T R (b - A x), lower, upper)``.
@@ -162,6 +163,8 @@ def sirt(
     callback : callable ``callback(k, volume, residual_norm)``, optional
         Called after update ``k`` (1-based) with the volume as a numpy array (a device-to-host
         copy on CUDA: leave it out for speed) and its residual ``||b - A x_k||``.
+    progress : callable ``progress(done, total)``, optional
+        Called after every iteration with the iterations done and asked for (no volume copy).
     return_device : bool
         Return the volume as a ``wp.array`` on ``device``.
 
@@ -218,6 +221,8 @@ def sirt(
         norms.append(norm)
         if callback is not None:
             callback(k, x.numpy(), norm)
+        if progress is not None:
+            progress(k, iterations)
     return _finish(x, norms, return_device)
 
 
@@ -231,6 +236,7 @@ def cgls(
     tolerance: float = 0.0,
     device=None,
     callback: Callback = None,
+    progress=None,
     return_device: bool = False,
 ) -> IterativeResult:
     """CGLS: conjugate gradients on ``A^T A x = A^T b`` (least squares, no constraints).
@@ -248,7 +254,7 @@ def cgls(
         Start (default zeros: the iterates then tend to the minimum-norm solution); not modified.
     tolerance : float
         Stop early when ``||A^T (b - A x)|| <= tolerance * ||A^T b||`` (0: run every iteration).
-    device, callback, return_device
+    device, callback, progress, return_device
         As for :func:`sirt` (``callback(k, volume, residual_norm)`` after iteration ``k`` with
         ``||b - A x_k||``).
 
@@ -303,4 +309,6 @@ def cgls(
         norms.append(np.sqrt(max(alg.dot(r, r), 0.0)))
         if callback is not None:
             callback(k, x.numpy(), norms[-1])
+        if progress is not None:
+            progress(k, iterations)
     return _finish(x, norms, return_device)

@@ -983,3 +983,50 @@ def test_projection_files_with_stored_geometry_are_checked_against_the_config(tm
     io.write_projections(tmp_path / ("proj" + ext), proj[:5], cfg.geometry[:5])
     with pytest.raises(ValueError, match=r"line 1: 'input file volume': proj\.(h5|tif) holds projections of shape \(5, 4, 5\), expected \(6, 4, 5\)"):
         check_backproject_files(cfg)
+
+
+def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
+    """'algorithm: sirt' / 'cgls' give what cbct.sirt / cbct.cgls give on the same data, with the
+    residuals recorded; the keys that do not fit the algorithm are one-line errors."""
+    from cbct.iterative import cgls, sirt
+
+    rng = np.random.default_rng(3)
+    cfg = _small_scan(tmp_path, size=12, n_views=20, nu=20, nv=16, extra="device: cpu\nalgorithm: sirt\niterations: 7\n")
+    config = load_config(cfg)
+    assert (config.algorithm, config.iterations, config.nonnegative) == ("sirt", 7, True)
+    truth = rng.uniform(0.0, 0.02, size=config.grid.shape).astype(np.float32)
+    from cbct.projectors import forward_project
+
+    projections = forward_project(truth, config.geometry, config.grid, device="cpu")
+    io.write_raw(tmp_path / "proj.raw", projections)
+    assert main(["backproject", str(cfg), "--quiet"]) == 0
+    expected, residuals = sirt(projections, config.geometry, config.grid, iterations=7, lower=0.0, device="cpu")
+    np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), expected)
+    recorded = json.loads(json.loads((tmp_path / "recon.raw.json").read_text())["provenance"]["residual_norms"])
+    assert recorded == pytest.approx(list(residuals), rel=1e-12)
+    assert residuals[-1] < 0.5 * residuals[0]
+    _replace_line(cfg, "algorithm", "algorithm: CGLS")
+    _replace_line(cfg, "iterations", "iterations: 4")
+    assert main(["backproject", str(cfg)]) == 0
+    assert "CGLS, 4 iterations" in capsys.readouterr().err
+    expected, _ = cgls(projections, config.geometry, config.grid, iterations=4, device="cpu")
+    np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), expected)
+    for key, line, message in (("algorithm", "algorithm: art", "unknown algorithm 'art'"),
+                               ("iterations", "iterations: 0", "positive integer"),
+                               ("iterations", "filter: hann", "only for 'algorithm: fdk'"),
+                               ("iterations", "nonnegative: yes", "only for 'algorithm: sirt'"),
+                               ("algorithm", "nonnegative: maybe", "expected yes or no")):
+        text = cfg.read_text()
+        _replace_line(cfg, key, line)
+        assert main(["backproject", str(cfg)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+        cfg.write_text(text)
+    _replace_line(cfg, "algorithm", "device: cpu")  # back to FDK: iterations is not for it
+    text = cfg.read_text().replace("device: cpu\ndevice: cpu\n", "device: cpu\n")
+    cfg.write_text(text)
+    assert main(["backproject", str(cfg)]) == 2
+    assert "only for 'algorithm: sirt' or 'cgls'" in capsys.readouterr().err
+    _replace_line(cfg, "iterations", "algorithm: sirt")
+    assert main(["backproject", str(cfg), "--memory", "64KB"]) == 2
+    assert "keeps the whole projection stack" in capsys.readouterr().err

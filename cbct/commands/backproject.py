@@ -15,11 +15,13 @@ file and the first bad view named, unless ``--nan-policy zero`` replaces them wi
 
 from __future__ import annotations
 
+import json
 import os
 
 from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, say
 
-HELP = "FDK reconstruction from a back-projector config file (dissertation appendix format)"
+HELP = ("FDK reconstruction from a back-projector config file (dissertation appendix format); "
+        "'algorithm: sirt' or 'cgls' in the config reconstructs iteratively")
 
 
 def add_arguments(parser) -> None:
@@ -41,6 +43,8 @@ def run(args) -> int:
     cfg = load_config(args.config)
     notes = check_backproject_files(cfg)
     device = choose_device(args, cfg)
+    if cfg.algorithm != "fdk":
+        return _run_iterative(args, cfg, notes, device, budget)
     check_fdk(cfg.geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
     say(args, f"cbct backproject: {cfg.summary()}; device {device}"
               + (f"; memory budget {format_bytes(budget)}" if budget is not None else ""))
@@ -66,5 +70,52 @@ def run(args) -> int:
                   f"{'spilled to disk' if plan['store'] == 'disk' else 'kept in memory'}; peak "
                   f"{format_bytes(stats['peak_host_bytes'])} host"
                   + ("" if device == "cpu" else f", {format_bytes(stats['peak_device_bytes'])} device"))
+    say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape))
+    return 0
+
+
+def _iterative_bytes(cfg) -> int:
+    """Memory SIRT / CGLS hold (bytes, on the host and again on a GPU): the projections, two
+    more stacks (residual and weights or A p) and four volumes, float32."""
+    stack = 4 * cfg.n_projections * cfg.detector_shape[0] * cfg.detector_shape[1]
+    return 3 * stack + 4 * 4 * cfg.grid.n_voxels
+
+
+def _run_iterative(args, cfg, notes, device, budget) -> int:
+    """``algorithm: sirt`` / ``cgls``: the whole stack in memory, the volume written at the end."""
+    import numpy as np
+
+    from cbct import io
+    from cbct.iterative import cgls, sirt
+    from cbct.progress import ProgressBar
+    from cbct.streaming import _apply_nan_policy, format_bytes
+
+    need = _iterative_bytes(cfg)
+    if budget is not None and need > budget:
+        raise ValueError(f"--memory: {format_bytes(budget)} is too small: {cfg.algorithm.upper()} keeps the whole "
+                         f"projection stack and its work arrays in memory ({format_bytes(need)}); give at least that, "
+                         "or use 'algorithm: fdk', which streams")
+    say(args, f"cbct backproject: {cfg.summary()}; device {device}")
+    for note in cfg.notes + notes:
+        say(args, f"cbct backproject: note: {note}")
+    shape = (cfg.n_projections, *cfg.detector_shape)
+    with io.open_projections_reader(cfg.projections_path, shape) as reader:
+        projections = np.ascontiguousarray(reader.read(0, shape[0]), dtype=np.float32)
+    replaced = _apply_nan_policy(projections, 0, args.nan_policy, cfg.projections_path,
+                                 "use --nan-policy zero to replace them with 0")
+    if replaced:
+        say(args, f"cbct backproject: note: replaced {replaced} NaN/Inf projection values with 0")
+    attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
+        if cfg.algorithm == "sirt":
+            volume, residuals = sirt(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
+                                     lower=0.0 if cfg.nonnegative else None, device=device, progress=bar)
+        else:
+            volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations, device=device,
+                                     progress=bar)
+    attrs["residual_norms"] = json.dumps([float(r) for r in residuals])  # ||b - A x_k||, k = 0 .. iterations
+    io.write_volume(cfg.output_path, volume, cfg.grid, compression=args.compress, attrs=attrs)
+    say(args, f"cbct backproject: {cfg.algorithm.upper()} residual ||b - Ax|| {residuals[0]:.4g} -> {residuals[-1]:.4g} "
+              f"after {len(residuals) - 1} iterations")
     say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape))
     return 0
