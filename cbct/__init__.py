@@ -27,6 +27,8 @@ _LAZY = {
     "forward_project_streaming": "cbct.streaming",
     "sirt": "cbct.iterative",
     "cgls": "cbct.iterative",
+    "transmission_noise": "cbct.noise",
+    "expected_variance": "cbct.noise",
 }
 
 # The submodule cbct.fdk shares its name with the function: import the function now, so that
