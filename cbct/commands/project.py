@@ -20,6 +20,12 @@ The volume is read slab by slab and the projections are written a chunk of views
 (:func:`cbct.streaming.forward_project_streaming`), atomically; ``--memory SIZE`` bounds the
 memory used on the device and on the host (a volume that does not fit is swept in z-slabs;
 the projections are the same).
+
+``--noise-i0 PHOTONS`` adds transmission noise (:func:`cbct.noise.transmission_noise`: Poisson
+counts of ``i0 * exp(-p)`` plus ``--electronic-sigma`` counts of Gaussian noise, then
+``-log(max(counts, 1) / i0)``), seeded by ``--noise-seed`` (default 0) per view, so the noisy
+file is the same for any ``--memory``.  The output's metadata records ``noise_i0``,
+``noise_seed`` (also as ``seed``), ``noise_electronic_sigma`` and ``noise_min_counts``.
 """
 
 from __future__ import annotations
@@ -47,6 +53,13 @@ def add_arguments(parser) -> None:
                         help="exact intersection lengths (siddon, default) or trilinear ray marching")
     parser.add_argument("--steps", type=int, default=None,
                         help="samples per ray for --method raymarch (default: the projector's)")
+    parser.add_argument("--noise-i0", type=float, default=None, metavar="PHOTONS",
+                        help="add transmission noise: unattenuated photons per pixel (Poisson counts of i0*exp(-p), "
+                             "then -log(max(counts, 1)/i0))")
+    parser.add_argument("--noise-seed", type=int, default=None, metavar="N",
+                        help="--noise-i0: random seed, an integer >= 0 (default 0; the same seed gives the same noise)")
+    parser.add_argument("--electronic-sigma", type=float, default=None, metavar="COUNTS",
+                        help="--noise-i0: standard deviation of additive Gaussian detector noise, in counts (default 0)")
     add_common(parser)
     add_memory(parser)
 
@@ -66,6 +79,52 @@ def _check_phantom_options(args) -> None:
         raise ValueError("--method/--steps: not used with --phantom (its line integrals are exact)")
 
 
+def _noise_options(args) -> dict | None:
+    """The transmission-noise settings (None without ``--noise-i0``); errors name the option."""
+    from cbct.noise import _scalar
+
+    if args.noise_i0 is None:
+        used = [o for o, v in (("--noise-seed", args.noise_seed), ("--electronic-sigma", args.electronic_sigma)) if v is not None]
+        if used:
+            raise ValueError(f"{used[0]}: only used with --noise-i0")
+        return None
+    i0 = _scalar("--noise-i0", args.noise_i0, positive=True)
+    if i0 > 1e18:
+        raise ValueError(f"--noise-i0: expected at most 1e18 photons per pixel, got {args.noise_i0:g}")
+    sigma = 0.0 if args.electronic_sigma is None else _scalar("--electronic-sigma", args.electronic_sigma, positive=False)
+    seed = 0 if args.noise_seed is None else args.noise_seed
+    if seed < 0:
+        raise ValueError(f"--noise-seed: expected an integer >= 0, got {seed}")
+    return {"i0": i0, "seed": seed, "electronic_sigma": sigma}
+
+
+def _noise_attrs(noise: dict) -> dict:
+    """What the output's metadata records about the noise (besides ``seed``)."""
+    from cbct.noise import DEFAULT_MIN_COUNTS
+
+    return {
+        "noise": "transmission: counts = Poisson(noise_i0 * exp(-p)) + Normal(0, noise_electronic_sigma^2), "
+                 "stored -log(max(counts, noise_min_counts) / noise_i0); seeds per view from SeedSequence(noise_seed)",
+        "noise_i0": noise["i0"],
+        "noise_seed": noise["seed"],
+        "noise_electronic_sigma": noise["electronic_sigma"],
+        "noise_min_counts": DEFAULT_MIN_COUNTS,
+    }
+
+
+def _noisy(writer, noise: dict):
+    """``out(view_start, chunk)`` that writes the chunk to ``writer`` with transmission noise,
+    one view at a time (bounded memory; the noise does not depend on how views are chunked)."""
+    from cbct.noise import transmission_noise
+
+    def write(start, block):
+        for k in range(block.shape[0]):
+            writer.write(start + k, transmission_noise(block[k : k + 1], noise["i0"], seed=noise["seed"],
+                                                       electronic_sigma=noise["electronic_sigma"], first_view=start + k))
+
+    return write
+
+
 def run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path, load_config
@@ -73,6 +132,7 @@ def run(args) -> int:
     from cbct.streaming import format_bytes, forward_project_streaming, memory_errors, plan_forward
 
     _check_phantom_options(args)
+    noise = _noise_options(args)
     budget = memory_budget(args)
     cfg = load_config(args.config)
     volume_path = None
@@ -97,23 +157,40 @@ def run(args) -> int:
         say(args, f"cbct project: note: {note}")
     memory_note = f"; memory budget {format_bytes(budget)}" if budget is not None else ""
     geometry = cfg.geometry
+    noise_note, seed, reserve = "", None, 0
+    if noise is not None:
+        from cbct.noise import NOISE_BYTES_PER_PIXEL
+
+        noise_note = (f"; transmission noise i0 {noise['i0']:g} photons/pixel"
+                      + (f", electronic sigma {noise['electronic_sigma']:g}" if noise["electronic_sigma"] else "")
+                      + f", seed {noise['seed']}")
+        seed = noise["seed"]
+        # drawn one view at a time: the temporaries and the noisy view come out of the budget
+        reserve = geometry.nv * geometry.nu * (NOISE_BYTES_PER_PIXEL + 4)
+        if budget is not None and budget <= reserve:
+            raise ValueError(f"--memory: {format_bytes(budget)} is too small: the noise of one view needs "
+                             f"{format_bytes(reserve)} besides the projection")
+    project_budget = None if budget is None else budget - reserve
     if volume_path is None:
         phantom, what = analytic_phantom(args.phantom, cfg.grid, fov=args.fov, radius=args.radius,
                                          density=args.density, original=args.original)
         device = choose_device(args, cfg)
         # views in chunks: each ray's integral is independent of the others
         view_bytes = geometry.nv * geometry.nu * 4
-        chunk = max(1, min(geometry.n_views, (budget // (4 * view_bytes)) if budget else (1 << 26) // view_bytes))
-        if budget is not None and budget < 4 * view_bytes:
-            raise ValueError(f"--memory: {format_bytes(budget)} is too small: one view needs {format_bytes(4 * view_bytes)}")
-        say(args, f"cbct project: {head}; exact line integrals of the {what}; device {device}{memory_note} -> "
+        chunk = max(1, min(geometry.n_views, (project_budget // (4 * view_bytes)) if budget else (1 << 26) // view_bytes))
+        if budget is not None and project_budget < 4 * view_bytes:
+            raise ValueError(f"--memory: {format_bytes(budget)} is too small: one view needs {format_bytes(4 * view_bytes + reserve)}")
+        say(args, f"cbct project: {head}; exact line integrals of the {what}{noise_note}; device {device}{memory_note} -> "
                   f"{os.path.basename(output)}")
-        attrs = provenance("project", args, cfg.text, device=device)
+        attrs = provenance("project", args, cfg.text, device=device, seed=seed)
+        if noise is not None:
+            attrs.update(_noise_attrs(noise))
         with io.projections_writer(output, geometry, compression=args.compress, attrs=attrs) as writer, \
                 ProgressBar("cbct project", enabled=not args.quiet) as bar, memory_errors(device):
+            write = writer.write if noise is None else _noisy(writer, noise)
             for a in range(0, geometry.n_views, chunk):
                 b = min(a + chunk, geometry.n_views)
-                writer.write(a, phantom.line_integrals(geometry[a:b], device=device))
+                write(a, phantom.line_integrals(geometry[a:b], device=device))
                 bar(b, geometry.n_views)
     else:
         # None for raw volumes, whose size the reader checks against the config grid before reading
@@ -129,23 +206,32 @@ def run(args) -> int:
                     )
                 grid = cfg.grid
             device = choose_device(args, cfg)
-            plan = plan_forward(geometry, grid, memory_bytes=budget, device=device, result_in_memory=False)
+            try:
+                plan = plan_forward(geometry, grid, memory_bytes=project_budget, device=device, result_in_memory=False)
+            except ValueError as exc:
+                if not reserve or budget is None:
+                    raise
+                raise ValueError(f"{exc} (--memory {format_bytes(budget)} less {format_bytes(reserve)} kept for the noise "
+                                 "of one view)") from None
             source = "config" if grid == cfg.grid else f"the volume file (not the config's {cfg.grid.nx}^3)"
             nz, ny, nx = grid.shape
             say(
                 args,
                 f"cbct project: {head}; volume grid from {source}: {nx} x {ny} x {nz} of {grid.voxel_size_mm[0]:g} mm; "
-                f"method {args.method}; device {device}{memory_note} -> {os.path.basename(output)}",
+                f"method {args.method}{noise_note}; device {device}{memory_note} -> {os.path.basename(output)}",
             )
             if budget is not None and not plan.resident:
                 say(args, f"cbct project: the volume does not fit: {len(plan.slabs)} slab(s) of up to "
                           f"{plan.slab_planes} planes, views in chunks of {plan.view_chunk}")
-            kwargs = {"method": args.method, "device": device, "memory_bytes": budget}
+            kwargs = {"method": args.method, "device": device, "memory_bytes": project_budget}
             if args.steps is not None:
                 kwargs["n_steps"] = args.steps
-            attrs = provenance("project", args, cfg.text, device=device)
+            attrs = provenance("project", args, cfg.text, device=device, seed=seed)
+            if noise is not None:
+                attrs.update(_noise_attrs(noise))
             with io.projections_writer(output, geometry, compression=args.compress, attrs=attrs) as writer, \
                     ProgressBar("cbct project", enabled=not args.quiet) as bar:
-                forward_project_streaming(reader, geometry, grid, out=writer, progress=bar, **kwargs)
+                out = writer if noise is None else _noisy(writer, noise)
+                forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
     say(args, "cbct project: " + describe_output(output, (geometry.n_views, *geometry.shape)))
     return 0
