@@ -77,7 +77,7 @@ def _i0_array(i0, shape: tuple[int, ...]) -> np.ndarray:
     if a.size == 0:
         raise ValueError(f"i0: is empty; expected a number or an array broadcastable to {shape}")
     if not (np.all(np.isfinite(a)) and np.all(a > 0)):
-        bad = a[~(np.isfinite(a) & (a > 0))].flat[0]
+        bad = float(a[~(np.isfinite(a) & (a > 0))].flat[0])
         raise ValueError(f"i0: expected finite photon counts > 0 per pixel, got {bad!r}")
     try:
         return np.broadcast_to(a.astype(np.float64, copy=False), shape)

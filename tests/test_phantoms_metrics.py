@@ -3,15 +3,20 @@
 Truths used: closed-form chords of balls and cylinders, numerical integration of the
 voxelised phantom along rays (scipy map_coordinates), the analytic ellipsoid volume 4/3 pi abc,
 scipy's Euler-angle rotations, hand-computed metric values, the Gaussian MTF
-exp(-2 pi^2 sigma^2 f^2) with scipy.ndimage.gaussian_filter, and brute-force projection for the
-field-of-view mask.
+exp(-2 pi^2 sigma^2 f^2) with scipy.ndimage.gaussian_filter, brute-force projection for the
+field-of-view mask, and for the projection noise the exact mean and variance of -log(counts)
+over scipy's Poisson pmf (with Gauss-Hermite quadrature for the electronic noise), the normal
+cdf at the photon-starvation clamp, and the sampling distribution of means and variances.
 """
+
+import json
 
 import numpy as np
 import pytest
-from scipy import ndimage
+from scipy import ndimage, stats
 from scipy.spatial.transform import Rotation
 
+import cbct
 import cbct.metrics as metrics
 import phantoms
 from cbct.device import cuda_available
@@ -619,3 +624,253 @@ def test_fov_mask_matches_brute_force_projection():
         seen &= (depth > 0) & np.all((ij >= -0.5 + 1.5) & (ij <= np.array([30, 20]) - 0.5 - 1.5), axis=1)
     assert 0 < seen.sum() < seen.size
     np.testing.assert_array_equal(mask.ravel(), seen)
+
+
+# ---------------------------------------------------------------------------------------------
+# projection noise (cbct.noise)
+# ---------------------------------------------------------------------------------------------
+
+
+def _exact_log_moments(p, i0, sigma, min_counts=1.0):
+    """Mean and variance of -log(max(N + sigma Z, min_counts) / i0), N ~ Poisson(i0 e^-p),
+    Z ~ N(0, 1): sums over scipy's Poisson pmf (+-20 sd) and Gauss-Hermite nodes for Z."""
+    lam = i0 * np.exp(-p)
+    n = np.arange(max(0, int(lam - 20 * np.sqrt(lam))), int(lam + 20 * np.sqrt(lam)) + 1)
+    w = stats.poisson.pmf(n, lam)
+    if sigma:
+        z, gw = np.polynomial.hermite_e.hermegauss(80)
+        c, w = n[:, None] + sigma * z[None, :], w[:, None] * (gw / gw.sum())[None, :]
+    else:
+        c = n.astype(np.float64)
+    assert abs(w.sum() - 1) < 1e-9
+    f = -np.log(np.maximum(c, min_counts) / i0)
+    mean = (w * f).sum()
+    return mean, (w * (f - mean) ** 2).sum()
+
+
+@pytest.mark.parametrize("p, sigma", [(1.0, 0.0), (1.0, 30.0), (2.5, 0.0)])
+def test_transmission_noise_moments_match_the_poisson_log_model(p, sigma):
+    i0 = 1e4
+    y = cbct.transmission_noise(np.full((8, 250, 500), p, np.float32), i0, seed=7, electronic_sigma=sigma)
+    assert y.shape == (8, 250, 500) and y.dtype == np.float32
+    y = y.astype(np.float64)
+    mean, var = _exact_log_moments(p, i0, sigma)
+    se = np.sqrt(var / y.size)
+    assert abs(y.mean() - mean) < 4 * se
+    # the -log bias, ~ Var/2 = (lam + sigma^2) / (2 lam^2), is resolved: 8-19 standard errors
+    lam = i0 * np.exp(-p)
+    assert y.mean() - p > 6 * se and abs((mean - p) / ((lam + sigma**2) / (2 * lam**2)) - 1) < 0.02
+    sd_var = np.sqrt(2 / (y.size - 1))  # relative sd of a sample variance (near-Gaussian samples)
+    assert abs(y.var() / var - 1) < 4 * sd_var
+    ev = cbct.expected_variance(np.full((1, 1, 1), p, np.float32), i0, electronic_sigma=sigma)
+    assert ev.shape == (1, 1, 1) and abs(ev.item() / var - 1) < 6 / lam  # delta method: O(1/lam)
+    assert abs(y.var() / ev.item() - 1) < 4 * sd_var + 6 / lam
+
+
+def test_transmission_noise_per_view_i0_and_expected_variance_by_hand():
+    i0 = np.array([2e3, 5e3, 2e4, 1e5]).reshape(4, 1, 1)  # a per-view tube output
+    p = np.full((4, 200, 300), 0.5, np.float32)
+    y = cbct.transmission_noise(p, i0, seed=3).astype(np.float64)
+    want = cbct.expected_variance(p, i0)
+    np.testing.assert_allclose(want[:, 0, 0], np.exp(0.5) / i0.ravel(), rtol=1e-6)
+    got = y.reshape(4, -1).var(axis=1)
+    np.testing.assert_allclose(got, want[:, 0, 0], rtol=4 * np.sqrt(2 / 6e4) + 6 * np.exp(0.5) / 2e3)
+    # hand-computed: (100 + 10^2) / 100^2 at p = 0; a flat field broadcasts over views
+    np.testing.assert_allclose(cbct.expected_variance(np.zeros((2, 1, 3)), np.full((1, 3), 100.0), 10.0), 0.02)
+    # far beyond the dynamic range: infinite, not NaN
+    assert np.isposinf(cbct.expected_variance(np.array([1e4]), 1e4)).all()
+    assert np.isposinf(cbct.expected_variance(np.array([1e4]), 1e4, electronic_sigma=2.0)).all()
+
+
+def test_transmission_noise_is_reproducible_and_independent_of_chunking():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.0, 4.0, size=(9, 6, 7)).astype(np.float32)
+    whole = cbct.transmission_noise(p, 500.0, seed=11, electronic_sigma=3.0)
+    assert np.array_equal(whole, cbct.transmission_noise(p, 500.0, seed=11, electronic_sigma=3.0))
+    assert not np.array_equal(whole, cbct.transmission_noise(p, 500.0, seed=12, electronic_sigma=3.0))
+    assert not np.array_equal(cbct.transmission_noise(p, 500.0, seed=None), cbct.transmission_noise(p, 500.0, seed=None))
+    for cuts in ([1], [3, 4], [2, 5, 8], list(range(1, 9))):
+        edges = [0, *cuts, 9]
+        chunks = [cbct.transmission_noise(p[a:b], 500.0, seed=11, electronic_sigma=3.0, first_view=a)
+                  for a, b in zip(edges[:-1], edges[1:])]
+        assert np.array_equal(np.concatenate(chunks), whole), cuts
+    # a view's noise depends only on the seed, its index and its own values
+    q = p.copy()
+    q[0] += 1.0
+    assert np.array_equal(cbct.transmission_noise(q, 500.0, seed=11, electronic_sigma=3.0)[1:], whole[1:])
+    # the documented scheme: view k draws Poisson, then Gaussian, from SeedSequence(seed).spawn(n)[k]
+    k = 4
+    g = np.random.default_rng(np.random.SeedSequence(11).spawn(9)[k])
+    lam = 500.0 * np.exp(-p[k].astype(np.float64))
+    counts = g.poisson(lam) + g.normal(0.0, 3.0, size=lam.shape)
+    np.testing.assert_array_equal(whole[k], (-np.log(np.maximum(counts, 1.0) / 500.0)).astype(np.float32))
+
+
+def test_transmission_noise_memory_is_a_few_views():
+    import tracemalloc
+
+    from cbct.noise import NOISE_BYTES_PER_PIXEL
+
+    p = np.ones((24, 100, 150), np.float32)
+    tracemalloc.start()
+    try:
+        y = cbct.transmission_noise(p, 1e4, seed=0, electronic_sigma=2.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak - y.nbytes < NOISE_BYTES_PER_PIXEL * 100 * 150 + (64 << 10)  # vs 8 B/pixel for the whole stack in float64
+    assert 8 * p.size > NOISE_BYTES_PER_PIXEL * 100 * 150 + (64 << 10)
+
+
+def test_photon_starvation_gives_finite_values_at_the_clamp():
+    p = np.full((4, 50, 50), 30.0, np.float32)  # 10 e^-30 ~ 1e-12 photons expected: none arrive
+    y = cbct.transmission_noise(p, 10.0, seed=1)
+    assert np.all(y == np.float32(np.log(10.0)))
+    y = cbct.transmission_noise(p, 10.0, seed=1, min_counts=0.25)
+    assert np.all(y == np.float32(np.log(40.0)))
+    # electronic noise alone: counts = 2 Z, clamped below 1 count, i.e. with probability Phi(0.5)
+    y = cbct.transmission_noise(p, 10.0, seed=1, electronic_sigma=2.0)
+    assert np.all(np.isfinite(y)) and y.max() == np.float32(np.log(10.0))
+    at_clamp = np.mean(y == np.float32(np.log(10.0)))
+    q = stats.norm.cdf(0.5)
+    assert abs(at_clamp - q) < 4 * np.sqrt(q * (1 - q) / y.size)
+    assert np.all(y[y < np.float32(np.log(10.0))] >= -np.log(2.0 * 8.0 / 10.0))  # no 8-sigma Gaussian draws
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"line_integrals": np.zeros((3, 4))}, r"^line_integrals: expected a 3-D array \(n_views, nv, nu\), got shape \(3, 4\)$"),
+        ({"line_integrals": np.zeros((2, 3, 4), complex)}, r"^line_integrals: expected a real-valued array .*complex128$"),
+        ({"line_integrals": np.zeros((2, 3, 4), bool)}, r"^line_integrals: expected a real-valued array .*bool$"),
+        ({"line_integrals": "p.raw"}, r"^line_integrals: expected a real-valued array"),
+        ({"line_integrals": np.where(np.arange(24).reshape(2, 3, 4) == 17, np.nan, 0.0)},
+         r"^line_integrals: view 1 contains non-finite values \(NaN or Inf\)$"),
+        ({"i0": 0.0}, r"^i0: expected finite photon counts > 0 per pixel, got 0.0$"),
+        ({"i0": -5}, r"^i0: expected finite photon counts > 0"),
+        ({"i0": np.inf}, r"^i0: expected finite photon counts > 0"),
+        ({"i0": np.array([1.0, 2.0, 0.0, 4.0])}, r"^i0: expected finite photon counts > 0 per pixel, got 0.0$"),
+        ({"i0": np.ones(3)}, r"^i0: shape \(3,\) does not broadcast to the line integrals' \(2, 3, 4\)"),
+        ({"i0": np.ones(0)}, r"^i0: is empty"),
+        ({"i0": True}, r"^i0: expected photons per pixel"),
+        ({"i0": "1e4"}, r"^i0: expected a real-valued array"),
+        ({"i0": 1e30}, r"^i0: the expected counts i0 \* exp\(-line_integrals\) of view 0 reach 1e\+30, beyond the 1e\+18"),
+        ({"seed": -1}, r"^seed: expected an integer >= 0 or None, got -1$"),
+        ({"seed": 1.5}, r"^seed: expected an integer >= 0 or None, got 1.5$"),
+        ({"seed": "3"}, r"^seed: expected an integer >= 0 or None"),
+        ({"seed": True}, r"^seed: expected an integer >= 0 or None"),
+        ({"electronic_sigma": -1.0}, r"^electronic_sigma: expected a finite number >= 0, got -1.0$"),
+        ({"electronic_sigma": np.nan}, r"^electronic_sigma: expected a finite number >= 0"),
+        ({"electronic_sigma": "5"}, r"^electronic_sigma: expected a real number"),
+        ({"electronic_sigma": True}, r"^electronic_sigma: expected a real number"),
+        ({"min_counts": 0.0}, r"^min_counts: expected a finite number > 0, got 0.0$"),
+        ({"min_counts": np.inf}, r"^min_counts: expected a finite number > 0"),
+        ({"first_view": -2}, r"^first_view: expected an integer >= 0"),
+        ({"first_view": 1.0}, r"^first_view: expected an integer >= 0"),
+    ],
+)
+def test_transmission_noise_bad_input(kwargs, message):
+    args = {"line_integrals": np.zeros((2, 3, 4), np.float32), "i0": 1e4, "seed": 0, **kwargs}
+    with pytest.raises(ValueError, match=message) as info:
+        cbct.transmission_noise(args.pop("line_integrals"), args.pop("i0"), **args)
+    assert "\n" not in str(info.value)
+
+
+def test_expected_variance_bad_input():
+    with pytest.raises(ValueError, match=r"^line_integrals: contains non-finite values"):
+        cbct.expected_variance(np.array([0.0, np.inf]), 1e4)
+    with pytest.raises(ValueError, match=r"^i0: expected finite photon counts > 0"):
+        cbct.expected_variance(np.zeros((2, 3, 4)), -1.0)
+    with pytest.raises(ValueError, match=r"^electronic_sigma: expected a finite number >= 0"):
+        cbct.expected_variance(np.zeros((2, 3, 4)), 1e4, electronic_sigma=-0.5)
+    with pytest.raises(ValueError, match=r"^line_integrals: expected a real-valued array"):
+        cbct.expected_variance(np.zeros(3, complex), 1e4)
+
+
+def _noise_scan(folder, n_views=12, nv=48, nu=64, size=16):
+    angles = np.arange(n_views) * (360.0 / n_views)
+    (folder / "angles.txt").write_text("".join(f"{a!r}\n" for a in angles.tolist()))
+    cfg = folder / "scan.cfg"
+    cfg.write_text(
+        "input file volume: proj.raw\ninput file angles: angles.txt\noutput file: recon.raw\n"
+        f"number of projections: {n_views}\nvoxel size (isotropic): 1\nisocenter: {-(size - 1) / 2}\n"
+        "detector element size x (mm): 0.6\ndetector element size y (mm): 0.6\n"
+        f"number of detectors x: {nu}\nnumber of detectors y: {nv}\nsource to isocenter: 100\n"
+        f"isocenter to detector: 60\nvolume size: {size}\ndevice: cpu\n")
+    return cfg
+
+
+def test_project_noise_option_adds_the_expected_variance(tmp_path, capsys):
+    from cbct import io
+    from cbct.cli import main
+
+    cfg = _noise_scan(tmp_path)
+    ball = ["project", str(cfg), "--phantom", "ball", "--density", "0.15", "-q"]
+    assert main([*ball, "-o", str(tmp_path / "clean.h5")]) == 0
+    noisy = [*ball, "--noise-i0", "1e4", "--electronic-sigma", "30", "--noise-seed", "5"]
+    assert main([*noisy, "-o", str(tmp_path / "noisy.h5")]) == 0
+    clean, _ = io.read_projections(tmp_path / "clean.h5")
+    y, _ = io.read_projections(tmp_path / "noisy.h5")
+    assert clean.max() > 1.2 and clean.min() == 0  # the ball, and unattenuated rays beside it
+    # the difference, standardised by the delta-method variance, has unit variance (electronic
+    # noise is 9-45 % of it, so a dropped --electronic-sigma fails) and the -log bias as mean
+    ev = cbct.expected_variance(clean, 1e4, electronic_sigma=30.0)
+    z = (y.astype(np.float64) - clean) / np.sqrt(ev)
+    n = z.size
+    assert abs(z.var() - 1) < 4 * np.sqrt(2 / n) + 0.005
+    assert abs(z.mean() - np.mean(np.sqrt(ev) / 2)) < 4 / np.sqrt(n)
+    # exactly the library's noise, and recorded in the metadata
+    np.testing.assert_array_equal(y, cbct.transmission_noise(clean, 1e4, seed=5, electronic_sigma=30.0))
+    prov = io.provenance_h5(tmp_path / "noisy.h5")
+    assert (prov["noise_i0"], prov["noise_seed"], prov["seed"], prov["noise_electronic_sigma"], prov["noise_min_counts"]) \
+        == (1e4, 5, 5, 30.0, 1.0)
+    assert "Poisson" in prov["noise"] and "noise_i0" not in io.provenance_h5(tmp_path / "clean.h5")
+    # views in small chunks (--memory) give the same bytes; the default seed is 0, recorded
+    assert main([*ball, "--noise-i0", "1e4", "-o", str(tmp_path / "a.raw")]) == 0
+    assert main([*ball, "--noise-i0", "1e4", "-o", str(tmp_path / "b.raw"), "--memory", "420kB"]) == 0
+    assert (tmp_path / "a.raw").read_bytes() == (tmp_path / "b.raw").read_bytes()
+    side = json.loads((tmp_path / "a.raw.json").read_text())["provenance"]
+    assert side["noise_seed"] == 0 and side["seed"] == 0 and side["noise_electronic_sigma"] == 0.0
+
+
+def test_project_noise_option_on_the_streaming_volume_path(tmp_path, capsys):
+    from cbct import io
+    from cbct.cli import main
+
+    cfg = _noise_scan(tmp_path, nv=24, nu=32, size=32)
+    io.write_volume(tmp_path / "vol.h5", 0.05 * np.random.default_rng(2).random((32, 32, 32), dtype=np.float32),
+                    VolumeGrid(32, 1.0))
+    base = ["project", str(cfg), str(tmp_path / "vol.h5"), "-q"]
+    assert main([*base, "-o", str(tmp_path / "clean.h5")]) == 0
+    assert main([*base, "--noise-i0", "300", "--noise-seed", "9", "-o", str(tmp_path / "a.h5")]) == 0
+    assert main([*base[:-1], "--noise-i0", "300", "--noise-seed", "9", "-o", str(tmp_path / "b.h5"), "--memory", "330kB"]) == 0
+    assert "the volume does not fit" in capsys.readouterr().err
+    clean, _ = io.read_projections(tmp_path / "clean.h5")
+    a, _ = io.read_projections(tmp_path / "a.h5")
+    b, _ = io.read_projections(tmp_path / "b.h5")
+    assert np.array_equal(a, b) and not np.array_equal(a, clean)
+    np.testing.assert_array_equal(a, cbct.transmission_noise(clean, 300.0, seed=9))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--electronic-sigma", "3"], "--electronic-sigma: only used with --noise-i0"),
+        (["--noise-seed", "3"], "--noise-seed: only used with --noise-i0"),
+        (["--noise-i0", "0"], "--noise-i0: expected a finite number > 0, got 0.0"),
+        (["--noise-i0", "nan"], "--noise-i0: expected a finite number > 0, got nan"),
+        (["--noise-i0", "1e20"], "--noise-i0: expected at most 1e18 photons per pixel"),
+        (["--noise-i0", "1e4", "--noise-seed", "-1"], "--noise-seed: expected an integer >= 0, got -1"),
+        (["--noise-i0", "1e4", "--electronic-sigma", "-2"], "--electronic-sigma: expected a finite number >= 0"),
+        (["--noise-i0", "1e4", "--memory", "100kB"], "--memory: 97.7 KiB is too small: the noise of one view needs"),
+    ],
+)
+def test_project_noise_option_bad_input(tmp_path, capsys, extra, message):
+    from cbct.cli import main
+
+    cfg = _noise_scan(tmp_path)
+    (tmp_path / "p.raw").write_bytes(b"previous")
+    assert main(["project", str(cfg), "--phantom", "ball", "-o", str(tmp_path / "p.raw"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("cbct project: error: ") and message in err, err
+    assert (tmp_path / "p.raw").read_bytes() == b"previous"
