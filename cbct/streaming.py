@@ -194,7 +194,9 @@ def _floor_to(n: int, multiple: int) -> int:
 
 
 def _too_small(budget: int, need: int, what: str, remedy: str = "give a larger budget") -> ValueError:
-    return ValueError(f"memory: {format_bytes(budget)} is too small: {what} needs at least {format_bytes(need)}; {remedy}")
+    exc = ValueError(f"memory: {format_bytes(budget)} is too small: {what} needs at least {_format_bytes_up(need)}; {remedy}")
+    exc.need_bytes = int(need)
+    return exc
 
 
 _TO_FILE = "write the result to a file or give a larger budget"
@@ -311,16 +313,61 @@ def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=
                 nu=nu, nz=nz, plane=plane, align=align, fixed=fixed, view_raw=view_raw, view_store=view_store,
                 store_bytes=store_bytes, host_filter=host_filter, texture=texture, short=short_scan,
                 result_in_memory=result_in_memory)
-    # the filtered views stay in memory (on the device for CUDA) when that leaves room, else spill
-    candidates = (["host"] if not cuda else ["device"]) if store_bytes <= budget // 2 else []
-    error = None
-    for store in candidates + ["disk"]:
+    def attempt(budget):
+        # the filtered views stay in memory (on the device for CUDA) when that leaves room, else spill
+        candidates = (["host"] if not cuda else ["device"]) if store_bytes <= budget // 2 else []
+        error = None
+        for store in candidates + ["disk"]:
+            try:
+                return planner(store=store, **{**args, "budget": budget})
+            except ValueError as exc:
+                error = error or exc
+                last = exc
+        raise last if candidates else error
+
+    try:
+        return attempt(budget)
+    except ValueError as exc:
+        # the message names the first requirement the budget misses; a budget that meets it
+        # may still miss the next one, so also give the smallest budget that plans at all
+        smallest = _smallest_budget(attempt, budget)
+        need = getattr(exc, "need_bytes", None)
+        if smallest is None or need is None or _format_bytes_up(smallest) == _format_bytes_up(need):
+            raise
+        what, remedy = str(exc).split("; ", 1)
+        raise ValueError(f"{what} (the whole run at least {_format_bytes_up(smallest)}); {remedy}") from None
+
+
+def _smallest_budget(attempt, refused: int) -> int | None:
+    """Smallest budget (bytes) above ``refused`` for which ``attempt`` returns a plan: doubling,
+    then bisection (the planners are arithmetic only, so the ~60 attempts are cheap)."""
+    hi = max(2 * refused, 1 << 16)
+    while True:
         try:
-            return planner(store=store, **args)
-        except ValueError as exc:
-            error = error or exc
-            last = exc
-    raise last if candidates else error
+            attempt(hi)
+            break
+        except ValueError:
+            if hi > 1 << 60:
+                return None
+            hi *= 2
+    lo = refused
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        try:
+            attempt(mid)
+            hi = mid
+        except ValueError:
+            lo = mid
+    return hi
+
+
+def _format_bytes_up(n: int) -> str:
+    """:func:`format_bytes` rounded up, so that the budget it names is never too small."""
+    n = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{math.ceil(n):.0f} {unit}" if unit == "B" else f"{math.ceil(n * 10) / 10:.1f} {unit}"
+        n /= 1024
 
 
 def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz, plane, align, fixed, view_raw,
@@ -341,6 +388,8 @@ def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz
         slab_planes = nz
     else:
         bp_chunk = n if store == "host" else int(min(n, max(1, (avail // 8) // view_store)))
+        if chunk_cost:  # the view chunk shrinks (to one view) before the slab drops below `align` planes
+            bp_chunk = int(max(1, min(bp_chunk, (avail - align * plane) // chunk_cost)))
         slab_planes = min(nz, _floor_to((avail - bp_chunk * chunk_cost) // plane, align))
         if slab_planes < align:
             raise _too_small(budget, resident + chunk_cost + align * plane,
@@ -379,6 +428,8 @@ def _plan_fdk_cuda(*, budget, device, backprojector, device_filter, n, nv, nu, n
     bp_chunk = n if dev_chunk_cost == 0 else int(min(n, max(1, (avail_dev // 8) // dev_chunk_cost)))
     if host_chunk_cost:
         bp_chunk = int(min(bp_chunk, max(1, ((budget - host_resident) // 8) // host_chunk_cost)))
+    if dev_chunk_cost:  # the view chunk shrinks (to one view) before the slab drops below `align` planes
+        bp_chunk = int(max(1, min(bp_chunk, (avail_dev - align * plane) // dev_chunk_cost)))
     slab_planes = min(nz, _floor_to(max(0, avail_dev - bp_chunk * dev_chunk_cost) // plane, align))
     if slab_planes < align:
         raise _too_small(budget, dev_resident + dev_chunk_cost + align * plane,

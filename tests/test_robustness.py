@@ -656,7 +656,7 @@ def test_forward_plan_budget_error_matches_where_the_projections_go():
     grid = cbct.VolumeGrid(16, 1.0)
     # 36 views of 20 x 28 float32 = 80640 bytes as an array, on top of 256 KiB + 1 KiB per view
     with pytest.raises(ValueError, match=r"^memory: 97\.7 KiB is too small: returning the projections as an array "
-                                         r"needs at least 372\.9 KiB; write the result to a file or give a larger budget$"):
+                                         r"needs at least 373\.0 KiB; write the result to a file or give a larger budget$"):
         plan_forward(geometry, grid, memory_bytes=100_000, device="cpu", result_in_memory=True)
     with pytest.raises(ValueError, match=r"^memory: 97\.7 KiB is too small: streaming the projections to out "
                                          r"\(one view at a time\) needs at least 294\.2 KiB; give a larger budget$"):

@@ -368,3 +368,30 @@ def test_streaming_on_cuda_matches_the_in_memory_paths(tmp_path):
     got = forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=400_000, device="cuda", stats=stats)
     assert not stats["plan"]["resident"]
     assert np.array_equal(bits(got), bits(ref))
+
+
+def test_a_refused_budget_names_a_budget_that_is_accepted():
+    """Whatever a budget is refused for, the figure the message gives last (the first unmet
+    requirement, or the whole run's minimum when that is larger) is accepted, on both pools'
+    planners, with the volume returned or written."""
+    import re
+
+    units = {"B": 1, "KiB": 1024, "MiB": 2**20, "GiB": 2**30}
+    refused = 0
+    for size, views, det in ((24, 30, (20, 28)), (40, 64, (32, 48))):
+        grid = VolumeGrid(size, 1.0)
+        g = circular_geometry(np.linspace(0, 2 * np.pi, views, endpoint=False), 200.0, 300.0, 1.0, det)
+        for in_memory in (False, True):
+            for pools in (False, True):
+                for budget in np.geomspace(20e3, 8e6, 25).astype(int):
+                    try:
+                        plan_fdk(g, grid, memory_bytes=int(budget), device="cpu", result_in_memory=in_memory,
+                                 separate_pools=pools)
+                        continue
+                    except ValueError as exc:
+                        number, unit = re.findall(r"at least ([\d.]+) (B|KiB|MiB|GiB)", str(exc))[-1]
+                    refused += 1
+                    plan = plan_fdk(g, grid, memory_bytes=int(float(number) * units[unit]), device="cpu",
+                                    result_in_memory=in_memory, separate_pools=pools)
+                    assert max(plan.estimated_peak.values()) <= float(number) * units[unit]
+    assert refused > 40
