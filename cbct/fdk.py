@@ -810,10 +810,25 @@ _QUAD_KERNELS = {"quads": (8, False, False), "quads16": (16, False, False), "qua
                  "quads-half-wide": (8, True, True), "quads16-half-wide": (16, True, True)}
 
 
+# What "columns" runs on CUDA unless told otherwise: float16 quads of the filtered stack, one
+# 8-byte load per sample (measured on an H100 at 512^3 x 360 views of 1014 x 374: 55 ms, 873
+# GUPS, max error 3.3e-4 of the float64 reference, vs 125 ms for the scalar column kernel;
+# benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False and the streaming path.
+CUDA_COLUMNS_KERNEL = "quads-half-wide"
+
+
+def _resolve_kernel(kernel: str, device: str, cpu_tuned: bool | None) -> str:
+    """The kernel :class:`_Backprojector` runs for a public name on ``device``."""
+    if kernel == "columns" and device != "cpu" and cpu_tuned is None:
+        return CUDA_COLUMNS_KERNEL
+    return kernel
+
+
 def _slab_alignment(kernel: str, device: str = "cpu", cpu_tuned: bool | None = None) -> int:
     """Multiple of which a z-slab's first plane must be for ``kernel`` on ``device`` (as
     :class:`_Backprojector` picks it) to compute the slab's voxels exactly as in the whole
     volume (the column kernels step along z from the first voxel of each column)."""
+    kernel = _resolve_kernel(kernel, device, cpu_tuned)
     if kernel == "voxel":
         return 1
     if kernel in _QUAD_KERNELS:
@@ -831,7 +846,8 @@ class _Backprojector:
     """Accumulates voxel-driven backprojections of view chunks into one volume.
 
     ``kernel``: ``"columns"`` (default; exact bilinear, a column of voxels per thread: on the
-    CPU :mod:`kernels.cpu_backprojection`, elsewhere :mod:`kernels.fast_backprojection`),
+    CPU :mod:`kernels.cpu_backprojection`, on CUDA :data:`CUDA_COLUMNS_KERNEL` of
+    :mod:`kernels.quad_backprojection`, with ``cpu_tuned=False`` :mod:`kernels.fast_backprojection`),
     ``"texture"`` (the same with the texture unit's bilinear filter: on CUDA its weights have
     8 fractional bits, so it is approximate), or ``"voxel"`` (the plain one-voxel-per-thread
     reference kernel).  ``cpu_tuned=False`` runs the GPU-oriented column kernel on the CPU too
@@ -846,6 +862,7 @@ class _Backprojector:
         to accumulate into (default: a new one)."""
         if kernel not in BACKPROJECTORS and kernel not in _QUAD_KERNELS:
             raise ValueError(f"backprojector: expected one of {', '.join(BACKPROJECTORS)}, got {kernel!r}")
+        kernel = _resolve_kernel(kernel, device, cpu_tuned)
         self.wp = init_warp()
         self.K = _load_kernels(device)
         # the long-column kernel of kernels.cpu_backprojection: default on the CPU; on CUDA only

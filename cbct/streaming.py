@@ -266,6 +266,12 @@ def _device_filter_bytes(nv: int, nu: int, short: bool) -> int:
     return per
 
 
+def _streaming_cpu_tuned(backprojector: str, device: str):
+    """``cpu_tuned`` for the streaming backprojector: None (the default kernel) on the CPU,
+    False (the scalar column kernel, whose memory the planner books) for "columns" on CUDA."""
+    return False if backprojector == "columns" and device != "cpu" else None
+
+
 def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None, backprojector: str = "columns",
              short_scan: bool = False, result_in_memory: bool = True, separate_pools: bool | None = None) -> FdkPlan:
     """The work split :func:`fdk_streaming` uses for a budget (see :class:`FdkPlan`).
@@ -293,7 +299,7 @@ def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=
     view_raw = nv * nu * 4
     plane = ny * nx * 4
     volume_bytes = nz * plane
-    align = min(_slab_alignment(backprojector, device), nz)
+    align = min(_slab_alignment(backprojector, device, _streaming_cpu_tuned(backprojector, device)), nz)
     fixed = _FIXED_BYTES + _PER_VIEW_FIXED_BYTES * n
     store_bytes = n * view_store
     host_filter = _host_filter_bytes(nv, nu, short_scan)
@@ -855,7 +861,10 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
         else:
             volume = slab_buffer[: z1 - z0]
             volume.zero_()
-        bp = _Backprojector(grid, device, plan.backprojector, z_range=(z0, z1), volume=volume)
+        # the scalar column kernel on CUDA (cpu_tuned=False): the plan books its chunk memory
+        # (the quad kernels' stacks take two to four times more)
+        bp = _Backprojector(grid, device, plan.backprojector, z_range=(z0, z1), volume=volume,
+                            cpu_tuned=_streaming_cpu_tuned(plan.backprojector, device))
         for a in range(0, n, chunk):
             b = min(a + chunk, n)
             if store["where"] == "device":
