@@ -763,7 +763,7 @@ def _voxel_matrices(geometry: Geometry, grid: VolumeGrid) -> np.ndarray:
     return np.ascontiguousarray(M.reshape(len(P), 12), dtype=np.float32)
 
 
-BACKPROJECTORS = ("columns", "texture", "voxel")
+BACKPROJECTORS = ("columns", "half", "texture", "voxel")
 
 # Blocks of work per CPU thread for the CPU column kernel: more blocks than threads, so a core
 # slowed by other work does not hold the others up.
@@ -810,17 +810,22 @@ _QUAD_KERNELS = {"quads": (8, False, False), "quads16": (16, False, False), "qua
                  "quads-half-wide": (8, True, True), "quads16-half-wide": (16, True, True)}
 
 
-# What "columns" runs on CUDA unless told otherwise: float16 quads of the filtered stack, one
-# 8-byte load per sample (measured on an H100 at 512^3 x 360 views of 1014 x 374: 55 ms, 873
-# GUPS, max error 3.3e-4 of the float64 reference, vs 125 ms for the scalar column kernel;
-# benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False and the streaming path.
-CUDA_COLUMNS_KERNEL = "quads-half-wide"
+# What "columns" runs on CUDA unless told otherwise: float32 quads of the filtered stack, one
+# 16-byte load per sample (H100, 512^3 x 360 views of 1014 x 374: 78 ms and FDK on the device in
+# 83 ms, max error 1.6e-4 of the float64 reference, vs 125 ms / 151 ms for the scalar column
+# kernel; benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False and the
+# streaming path.
+CUDA_COLUMNS_KERNEL = "quads-wide"
+# "half": float16 quads (8-byte loads): 55 ms, FDK 70 ms, max error 3.3e-4 on the same card
+HALF_KERNEL = "quads-half-wide"
 
 
 def _resolve_kernel(kernel: str, device: str, cpu_tuned: bool | None) -> str:
     """The kernel :class:`_Backprojector` runs for a public name on ``device``."""
     if kernel == "columns" and device != "cpu" and cpu_tuned is None:
         return CUDA_COLUMNS_KERNEL
+    if kernel == "half":
+        return HALF_KERNEL
     return kernel
 
 
@@ -848,6 +853,7 @@ class _Backprojector:
     ``kernel``: ``"columns"`` (default; exact bilinear, a column of voxels per thread: on the
     CPU :mod:`kernels.cpu_backprojection`, on CUDA :data:`CUDA_COLUMNS_KERNEL` of
     :mod:`kernels.quad_backprojection`, with ``cpu_tuned=False`` :mod:`kernels.fast_backprojection`),
+    ``"half"`` (the quad-stack kernel on float16 quads: faster on CUDA, ~3e-4 relative error),
     ``"texture"`` (the same with the texture unit's bilinear filter: on CUDA its weights have
     8 fractional bits, so it is approximate), or ``"voxel"`` (the plain one-voxel-per-thread
     reference kernel).  ``cpu_tuned=False`` runs the GPU-oriented column kernel on the CPU too
@@ -1029,8 +1035,10 @@ def fdk_backproject(
     progress : callable ``progress(done_views, total_views)``, optional
     return_device : bool
         Return a ``wp.array`` on ``device``.
-    backprojector : ``"columns"`` (default, exact), ``"texture"`` (CUDA texture-unit bilinear
-        filtering: faster, but its interpolation weights have 8 fractional bits) or ``"voxel"``
+    backprojector : ``"columns"`` (default, exact bilinear in float32; on CUDA the float32
+        quad-stack kernel), ``"half"`` (the quad-stack kernel on float16 copies of the filtered
+        views: fastest on CUDA, about 3e-4 relative error), ``"texture"`` (CUDA texture-unit
+        bilinear filtering: its interpolation weights have 8 fractional bits) or ``"voxel"``
         (the plain one-voxel-per-thread reference kernel).  All compute the same sum.
 
     Returns
@@ -1117,7 +1125,7 @@ def fdk(
         Rotation axis, if the fit from the source positions should not be used.
     return_device : bool
         Return a ``wp.array`` on ``device``.
-    backprojector : ``"columns"`` (default), ``"texture"`` or ``"voxel"``; see
+    backprojector : ``"columns"`` (default), ``"half"``, ``"texture"`` or ``"voxel"``; see
         :func:`fdk_backproject`.
 
     Returns
@@ -1132,7 +1140,7 @@ def fdk(
     c = _check_cutoff(cutoff)
     n_views = geometry.n_views
     shape = (n_views, *geometry.shape)
-    on_device = device != "cpu" and (backprojector in ("columns", "texture") or backprojector in _QUAD_KERNELS)
+    on_device = device != "cpu" and (backprojector in ("columns", "half", "texture") or backprojector in _QUAD_KERNELS)
     what = "(n_views, nv, nu) matching the geometry"
     if on_device and _is_warp_array(projections):
         proj = _device_float32("projections", projections, shape, what, device)

@@ -286,8 +286,9 @@ def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=
     """
     from .fdk import BACKPROJECTORS, _slab_alignment
 
-    if backprojector not in BACKPROJECTORS:
-        raise ValueError(f"backprojector: expected one of {', '.join(BACKPROJECTORS)}, got {backprojector!r}")
+    streamed = [k for k in BACKPROJECTORS if k != "half"]  # the planner books these kernels' memory
+    if backprojector not in streamed:
+        raise ValueError(f"backprojector: expected one of {', '.join(streamed)} for the streaming path, got {backprojector!r}")
     device = resolve_device(device)
     budget = None if memory_bytes is None else parse_memory(memory_bytes)
     n, (nv, nu) = geometry.n_views, geometry.shape

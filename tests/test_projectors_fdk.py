@@ -673,7 +673,7 @@ def test_every_cuda_kernel_variant_matches_the_cpu():
     warnings.simplefilter("error")  # the device filter's host fallback warns: that is a failure here
     for window in ("ram-lak", "hann"):
         cpu = fdk(p, c, grid, filter=window, device="cpu")
-        for kernel, tol in (("columns", 1e-4), ("voxel", 1e-4), ("texture", 5e-3)):
+        for kernel, tol in (("columns", 1e-4), ("half", 1e-3), ("voxel", 1e-4), ("texture", 5e-3)):
             got = fdk(p, c, grid, filter=window, backprojector=kernel, device="cuda")
             assert np.abs(got - cpu).max() <= tol * np.abs(cpu).max(), (window, kernel)
 
@@ -945,3 +945,23 @@ def test_iterative_bad_input_is_named_before_any_iteration():
     assert np.array_equal(vol, ref) and np.array_equal(norms, ref_norms)
     zero, zero_norms = cgls(np.zeros(b.shape, np.int32), geometry, grid, iterations=3, device="cpu")
     assert not zero.any() and zero_norms.tolist() == [0.0]  # A^T b = 0: nothing to fit
+
+
+def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding():
+    """'half' (float16 copies of the filtered views, the fastest CUDA kernel) against the
+    float64 bilinear reference: within float16's rounding, above float32's (so it really is
+    the half-precision path); the streaming path, which budgets other kernels, refuses it."""
+    rng = np.random.default_rng(7)
+    g = random_geometry(rng, n=5, shape=(17, 23), distance=70.0)
+    grid = VolumeGrid((13, 11, 12), (1.1, 0.9, 1.3), origin_mm=(-6.0, -4.0, -7.5))
+    filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
+    weights = rng.uniform(0.5, 1.5, g.n_views)
+    ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
+    for device in DEVICES:
+        got = fdk_backproject(filtered, g, grid, view_weights=weights, device=device, backprojector="half")
+        error = np.abs(got - ref).max() / np.abs(ref).max()
+        assert 2e-5 < error <= 1e-3, (device, error)
+    from cbct.streaming import plan_fdk
+
+    with pytest.raises(ValueError, match="streaming path"):
+        plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
