@@ -15,6 +15,10 @@ Cases that share a magnitude share the random draws (``robots.errors.draw_unit_e
 seed-``s`` errors of case 3 are exactly twice those of case 2, and case 4 adds orientation
 errors to case 2's position errors, so differences between cases are not sampling noise.
 
+With ``noise_i0`` every case's projections also carry photon (transmission) noise, the same
+noise for every case at a seed (:func:`study_noise`), and case 1 runs for every seed: against the
+noise-free gold standard it measures the noise floor that a positioning error must rise above.
+
 The default size keeps the dissertation's physical scale where it matters for the errors --
 0.5 mm voxels, the 0.388 x 0.776 mm detector pitch, SID 647.7 mm, isocentre to detector
 520.7 mm, 360 views -- on a smaller field of view (128^3 voxels = 64 mm, the detector cropped to
@@ -44,7 +48,8 @@ import numpy as np
 
 from .geometry import Geometry, VolumeGrid, circular_geometry
 
-__all__ = ["StudyCase", "StudyConfig", "default_cases", "load_config", "run_study", "METRIC_NAMES"]
+__all__ = ["StudyCase", "StudyConfig", "default_cases", "load_config", "run_study", "study_noise", "noise_seed",
+           "METRIC_NAMES"]
 
 # The reference scan of the dissertation (§5 Methods; SPEC §8).
 REFERENCE_SOURCE_TO_ISOCENTRE_MM = 647.7
@@ -56,6 +61,12 @@ REFERENCE_VIEWS = 360
 REFERENCE_RAY_STEPS = 2048
 
 METRIC_NAMES = ("r", "rms_eq53", "rms", "relative_error_percent")
+
+# the noise model's attenuation (1/mm) of phantom density 1 (the modified Shepp-Logan skull), as
+# in `cbct phantom/project --density 0.02` ("0.02 for attenuation in 1/mm")
+DEFAULT_NOISE_DENSITY = 0.02
+# transmission_noise cannot draw expected counts beyond 1e18 (numpy's Poisson sampler)
+MAX_NOISE_I0 = 1e18
 
 
 @dataclass(frozen=True)
@@ -156,6 +167,14 @@ class StudyConfig:
     ``detector=None`` crops the reference pitch's detector to just cover the volume's field of
     view (plus ``detector_margin_px``).  ``cases`` lists case numbers to run from ``case_table``
     (default: Table 5-1).  Seeds are ``seed, seed + 1, ...``.
+
+    ``noise_i0`` (photons per pixel without attenuation) adds transmission noise
+    (:func:`cbct.noise.transmission_noise`, with ``noise_electronic_sigma`` counts of Gaussian
+    detector noise) to every case's projections, case 1 included, before FDK; the gold standard
+    stays noise-free.  The phantom's densities are in arbitrary units (the modified Shepp-Logan
+    skull is 1), so the noise is drawn on the line integrals times ``noise_density``, the
+    attenuation in 1/mm of density 1 (default 0.02, ``cbct project --density``'s example), and
+    divided back.  See :func:`study_noise`.  ``None`` (default): no noise, as before.
     """
 
     size: int = 128
@@ -184,6 +203,9 @@ class StudyConfig:
     detector_margin_px: int = 4
     trajectory: str = "circle"  # or "arc": a short scan over arc_deg (Parker-weighted)
     arc_deg: tuple[float, float] = (-190.0, 10.0)  # the arc the default robot placement reaches
+    noise_i0: float | None = None  # photons per pixel without attenuation; None: noise-free projections
+    noise_electronic_sigma: float = 0.0  # Gaussian detector noise, counts (only with noise_i0)
+    noise_density: float = DEFAULT_NOISE_DENSITY  # attenuation (1/mm) of phantom density 1 in the noise model
 
     def __post_init__(self):
         for name in ("size", "views", "seeds", "supersample"):
@@ -239,6 +261,18 @@ class StudyConfig:
             value = getattr(self, name)
             if value is not None and not isinstance(value, str):
                 raise ValueError(f"{name}: expected text, got {value!r}")
+        if self.noise_i0 is not None and not (_positive_number(self.noise_i0) and self.noise_i0 <= MAX_NOISE_I0):
+            raise ValueError(f"noise_i0: expected unattenuated photons per pixel, a number > 0 and at most "
+                             f"{MAX_NOISE_I0:g}, got {self.noise_i0!r}")
+        sigma = self.noise_electronic_sigma
+        if isinstance(sigma, bool) or not (isinstance(sigma, (int, float, np.integer, np.floating))
+                                           and math.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"noise_electronic_sigma: expected a non-negative number of counts, got {sigma!r}")
+        if sigma > 0 and self.noise_i0 is None:
+            raise ValueError("noise_electronic_sigma: only used with noise_i0 (photon noise); set noise_i0 too")
+        if not _positive_number(self.noise_density):
+            raise ValueError(f"noise_density: expected the attenuation in 1/mm of phantom density 1, a number > 0, "
+                             f"got {self.noise_density!r}")
         if self.cases is not None and not (isinstance(self.cases, (tuple, list))
                                            and all(_positive_int(c) for c in self.cases)):
             raise ValueError(f"cases: expected case numbers, got {self.cases!r}")
@@ -482,6 +516,47 @@ def predicted_jitter_mtf(case: StudyCase, nominal: Geometry, frequencies_lp_per_
             * np.sinc(2 * f * o * case.source_lever_mm * c_s) * np.sinc(2 * f * o * case.detector_lever_mm * c_d))
 
 
+# SeedSequence entropy words that set the noise streams apart from the positioning-error draws
+# (robots.errors.draw_unit_errors: default_rng(seed)) and the two scans from each other
+_NOISE_TAG = 0x6E6F697365  # "noise"
+_NOISE_SCANS = {"scan": 1, "mtf": 2}
+_NOISE_KEYS = ("noise_i0", "noise_electronic_sigma", "noise_density")
+
+
+def noise_seed(seed: int, scan: str = "scan") -> int:
+    """The :func:`cbct.noise.transmission_noise` seed of study seed ``seed``, for the phantom's
+    scan (``"scan"``) or the sine phantom's MTF scan (``"mtf"``): a hash of both, independent of
+    the positioning-error draws of the same seed and the same for every case."""
+    return int(np.random.SeedSequence([_NOISE_TAG, _NOISE_SCANS[scan], int(seed)]).generate_state(1, np.uint64)[0])
+
+
+def study_noise(nominal_projections: np.ndarray, config: StudyConfig, seed: int, scan: str = "scan") -> np.ndarray:
+    """Seed ``seed``'s transmission noise, in the phantom's line-integral units, that every case of
+    a noisy study adds to its noise-free projections (``float32``, the shape of the stack).
+
+    It is drawn once, on the error-free projections: ``transmission_noise(D p, noise_i0,
+    seed=noise_seed(seed, scan), electronic_sigma=...) / D - p`` with ``D = noise_density`` (the
+    attenuation in 1/mm of density 1).  Case 1 (no positioning error) therefore gets exactly
+    transmission noise of its own projections, and every case at a seed gets the same noise, so
+    differences between cases are positioning error, not noise sampling (common random numbers,
+    as for the error draws).  The price: an error case's noise has the Poisson statistics of the
+    nominal ray through each pixel rather than of its shifted ray, which differ only where the
+    shift crosses an edge (a second-order effect on the metrics).  Calling ``transmission_noise``
+    on each case's own projections with one seed would not share the noise: numpy's Poisson
+    sampler uses a varying number of random numbers per draw, so the streams part as soon as the
+    expected counts differ.
+    """
+    from .noise import transmission_noise
+
+    density = np.float32(config.noise_density)
+    scaled = np.multiply(nominal_projections, density, dtype=np.float32)
+    noise = transmission_noise(scaled, config.noise_i0, seed=noise_seed(seed, scan),
+                               electronic_sigma=config.noise_electronic_sigma)
+    noise -= scaled
+    noise /= density
+    return noise
+
+
 class _Progress:
     """Maps per-task progress onto one overall bar (tasks x fractions)."""
 
@@ -530,7 +605,9 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
         raise ValueError(f"case {robot_cases[0]}: robot-derived errors need views the robots can reach; the full circle "
                          "takes the source over the table, so use trajectory = 'arc' (a short scan)")
     seeds = [config.seed + k for k in range(config.seeds)]
-    tasks = [(c, s) for c in cases for s in (seeds if not c.error_free else seeds[:1])]
+    noisy = config.noise_i0 is not None
+    # an error-free case is the gold standard itself, once; with noise it is the noise floor, per seed
+    tasks = [(c, s) for c in cases for s in (seeds if noisy or not c.error_free else seeds[:1])]
     tracker = _Progress(progress, len(tasks) + 1)
     started = time.perf_counter()
 
@@ -554,8 +631,18 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     if config.mtf:
         sine, slab, (z0, y0), mtf_geometry = _mtf_scan(config, nominal)
 
-    def mtf_of(actual_mtf_geometry, stage):
+    nominal_projections = {}  # scan -> the error-free projections the noise is drawn on (noisy runs)
+
+    def nominal_of(scan):
+        if scan not in nominal_projections:
+            nominal_projections[scan] = (project(nominal, None) if scan == "scan"
+                                         else sine.line_integrals(mtf_geometry, device=device))
+        return nominal_projections[scan]
+
+    def mtf_of(actual_mtf_geometry, stage, noise_seed_of=None):
         projections = sine.line_integrals(actual_mtf_geometry, device=device, progress=stage)
+        if noise_seed_of is not None:
+            projections += study_noise(nominal_of("mtf"), config, noise_seed_of, "mtf")
         rec = fdk(projections, mtf_geometry, slab, **recon_kwargs)
         full = np.zeros(sine.grid.shape, dtype=np.float32)
         full[z0 : z0 + slab.nz, y0 : y0 + slab.ny, :] = rec
@@ -565,6 +652,8 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     gold = _load_npz(gold_path, fingerprint) if resume else None
     if gold is None:
         gold_projections = project(nominal, tracker.stage)
+        if noisy:
+            nominal_projections["scan"] = gold_projections
         gold_volume = fdk(gold_projections, nominal, grid, **recon_kwargs)
         gold = {"volume": gold_volume}
         if sine is not None:
@@ -587,6 +676,8 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
             projections = project(actual, tracker.stage)
             if not np.all(np.isfinite(projections)):
                 raise RuntimeError(f"case {case.number}, seed {seed}: projections contain non-finite values")
+            if noisy:
+                projections += study_noise(nominal_of("scan"), config, seed)
             volume = fdk(projections, nominal, grid, **recon_kwargs)
             record = {
                 "case": case.number, "seed": seed,
@@ -596,7 +687,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
             }
             if sine is not None:
                 mtf_actual, _ = actual_geometry(case, mtf_geometry, seed)
-                result, _ = mtf_of(mtf_actual, None)
+                result, _ = mtf_of(mtf_actual, None, seed if noisy else None)
                 record["mtf"] = [float(v) for v in result.mtf]
                 record["mtf_raw"] = [float(v) for v in result.raw]
             record["seconds"] = time.perf_counter() - t0
@@ -657,7 +748,11 @@ def _unblurred_phantom(config: StudyConfig, grid: VolumeGrid, device):
 def _fingerprint(config: StudyConfig) -> str:
     import hashlib
 
-    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+    d = config.to_dict()
+    if config.noise_i0 is None:  # noise-free: the fingerprint from before the noise options, so those runs resume
+        for key in _NOISE_KEYS:
+            d.pop(key)
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _save_npz(path: str, fingerprint: str, arrays: dict) -> None:
@@ -742,7 +837,27 @@ def _summarise(config, cases, records, gold, grid, nominal, device, seconds) -> 
         "seconds": seconds,
         "mtf_frequencies_lp_per_mm": freqs,
         "gold_mtf": [float(v) for v in gold["mtf"]] if "mtf" in gold else None,
+        "noise": _noise_summary(config),
         "cases": out_cases,
+    }
+
+
+def _noise_summary(config: StudyConfig) -> dict | None:
+    """What results.json records about the projection noise (None: noise-free projections)."""
+    if config.noise_i0 is None:
+        return None
+    from .noise import DEFAULT_MIN_COUNTS
+
+    return {
+        "model": "transmission: counts = Poisson(i0 exp(-D p)) + Normal(0, electronic_sigma^2), "
+                 "noisy D p = -log(max(counts, min_counts) / i0), D = density_per_mm (cbct.noise.transmission_noise); "
+                 "drawn on the error-free projections and added to every case's (cbct.study.study_noise); "
+                 "the gold standard is noise-free",
+        "i0": float(config.noise_i0),
+        "electronic_sigma": float(config.noise_electronic_sigma),
+        "density_per_mm": float(config.noise_density),
+        "min_counts": DEFAULT_MIN_COUNTS,
+        "seeds": "study seed s -> cbct.study.noise_seed(s, 'scan') and noise_seed(s, 'mtf'), the same for every case",
     }
 
 
@@ -838,7 +953,8 @@ def _figures(out_dir, results, centre_slices, gold_volume, phantom_volume, grid)
         ax.set_ylim(0, 1.1)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        ax.set_title("MTF for each case (Fig. 5-1); dashed: predicted from the errors")
+        ax.set_title("MTF for each case (Fig. 5-1); dashed: predicted from the errors"
+                     + (" (ignoring noise)" if results.get("noise") else ""))
         fig.tight_layout()
         written["mtf"] = _save_figure(fig, out_dir, "mtf.png")
         plt.close(fig)
@@ -877,7 +993,12 @@ def report_markdown(results: dict, figures: dict) -> str:
         f"{cfg['seeds']} seed(s) per case (mean +- standard deviation); device {results['device']['description']}; "
         f"{results['seconds']:.0f} s in all."
     )
-    lines += ["", "## Table 5-2: errors against the error-free reconstruction (gold standard)", ""]
+    noise = results.get("noise")
+    if noise:
+        lines.append("")
+        lines.append(_noise_paragraph(noise))
+    lines += ["", "## Table 5-2: errors against the error-free reconstruction (gold standard"
+              + (", noise-free; case 1 is the noise floor)" if noise else ")"), ""]
     lines.append("| case | errors | RMSe (eq. 5.3) | RMS | e (%) | r (centre slice) |")
     lines.append("|---|---|---|---|---|---|")
     for c in results["cases"]:
@@ -907,6 +1028,12 @@ def report_markdown(results: dict, figures: dict) -> str:
             lines.append("|---|" + "---|" * len(freqs))
             for c in predicted:
                 lines.append(f"| {c['case']} | " + " | ".join(f"{v:.3f}" for v in c["mtf"]["predicted_from_errors"]) + " |")
+        if noise:
+            lines += ["", "With photon noise the measured MTF carries the noise too, and the prediction ignores it: "
+                      "eq. 5.1 takes the maximum and minimum of each noisy profile, which noise pushes apart, so noise "
+                      "raises the measured modulation (most where the true modulation is small) rather than lowering "
+                      "it. Case 1's MTF (no positioning error, noise alone) shows by how much; only losses well beyond "
+                      "that spread are the positioning error's."]
     lines += ["", "## Figures", ""]
     for key, title in (("mtf", "MTF vs spatial frequency (Fig. 5-1)"), ("profiles", "Line profiles (Fig. 5-3)"),
                        ("slices", "Centre slices, cases left to right (Fig. 5-4)"),
@@ -931,26 +1058,64 @@ def _pm(stats: dict, fmt: str = ".4g") -> str:
     return f"{stats['mean']:{fmt}}"
 
 
+def _noise_paragraph(noise: dict) -> str:
+    sigma = noise["electronic_sigma"]
+    return (f"Photon noise: every case's projections, case 1 included, carry transmission noise before FDK -- Poisson "
+            f"counts of i0 = {noise['i0']:g} photons per pixel without attenuation"
+            + (f" plus Gaussian electronic noise of sigma {sigma:g} counts" if sigma else "")
+            + f", then -log (counts below {noise['min_counts']:g} raised to it), with the phantom's density 1 "
+            f"attenuating {noise['density_per_mm']:g}/mm. At each seed every case carries the same noise (drawn on the "
+            "error-free projections, `cbct.study.study_noise`), so differences between cases are positioning error, "
+            "not noise sampling. The gold standard stays the noise-free, error-free reconstruction: case 1 is the noise "
+            "floor, and a positioning error is visible above quantum noise where its case clearly exceeds it.")
+
+
+def _is_error_free(c: dict) -> bool:
+    return c["kind"] == "uniform" and c["position_mm"] == 0 and c["orientation_deg"] == 0
+
+
 def _sentence(c: dict, results: dict) -> str:
     g = c["vs_gold"]
-    if c["kind"] == "uniform" and c["position_mm"] == 0 and c["orientation_deg"] == 0:
-        text = (f"Case {c['case']} ({c['name']}) is the gold standard itself (r = 1, RMSe 0); against the phantom "
-                f"it has r = {c['vs_phantom']['r']['mean']:.6f} and e = {c['vs_phantom']['relative_error_percent']['mean']:.2f}%, "
-                "the error of FDK and discretisation alone.")
-    else:
-        text = (f"Case {c['case']} ({c['description']}): r = {g['r']['mean']:.6f}, "
-                f"e = {g['relative_error_percent']['mean']:.3f}% of the gold standard")
+    noise = results.get("noise")
+    phantom = (f"against the phantom it has r = {c['vs_phantom']['r']['mean']:.6f} and "
+               f"e = {c['vs_phantom']['relative_error_percent']['mean']:.2f}%")
+    if _is_error_free(c) and noise:
+        text = (f"Case {c['case']} ({c['name']}) has no positioning error, only photon noise: it is the noise floor, "
+                f"r = {g['r']['mean']:.6f}, RMS {g['rms']['mean']:.4g} and e = {g['relative_error_percent']['mean']:.3f}% "
+                f"against the noise-free gold standard")
         if "mtf" in c and results.get("gold_mtf"):
-            drop = np.asarray(results["gold_mtf"]) - np.asarray(c["mtf"]["mean"])
-            text += f"; the MTF is at most {drop.max():.3f} below the error-free one"
-        text += "."
-    return text
+            shift = np.asarray(c["mtf"]["mean"]) - np.asarray(results["gold_mtf"])
+            text += f"; noise moves its MTF by {shift.min():+.3f} to {shift.max():+.3f} from the noise-free one"
+        return text + f"; {phantom}, the error of noise, FDK and discretisation."
+    if _is_error_free(c):
+        return (f"Case {c['case']} ({c['name']}) is the gold standard itself (r = 1, RMSe 0); {phantom}, "
+                "the error of FDK and discretisation alone.")
+    text = (f"Case {c['case']} ({c['description']}): r = {g['r']['mean']:.6f}, "
+            f"e = {g['relative_error_percent']['mean']:.3f}% of the gold standard")
+    if noise:
+        floor = next((f for f in results["cases"] if _is_error_free(f)), None)
+        if floor is None or not floor["vs_gold"]["rms"]["mean"] > 0:
+            text += " (with noise; run the error-free case 1 too for the noise floor)"
+        else:
+            rms, rms0 = g["rms"]["mean"], floor["vs_gold"]["rms"]["mean"]
+            alone = math.sqrt(max(rms**2 - rms0**2, 0.0))
+            text += (f"; its RMS {rms:.4g} is {rms / rms0:.3g}x the noise floor's {rms0:.4g} (case {floor['case']}): "
+                     f"adding in quadrature, the positioning error alone is about {alone:.3g}, "
+                     f"{alone / rms0:.2g}x the noise")
+    if "mtf" in c and results.get("gold_mtf"):
+        drop = np.asarray(results["gold_mtf"]) - np.asarray(c["mtf"]["mean"])
+        text += f"; the MTF is at most {drop.max():.3f} below the error-free one"
+        if noise:
+            text += " (noise included)"
+    return text + "."
 
 
 def _comparison(results: dict) -> list[str]:
     by_case = {c["case"]: c for c in results["cases"]}
     lines = ["Ours are on the Shepp-Logan phantom at the scale given above, theirs on a 512^3 cranial CT scan "
-             "with one realisation per case, so compare orderings and magnitudes, not digits.", ""]
+             "with one realisation per case, so compare orderings and magnitudes, not digits."
+             + (" Theirs are noise-free; ours include the photon noise (case 1's noise floor)." if results.get("noise") else ""),
+             ""]
     lines.append("| case | ours: e (%) | theirs: e (%) | ours: 1 - r | theirs: 1 - r |")
     lines.append("|---|---|---|---|---|")
     for n in sorted(by_case):
@@ -997,6 +1162,14 @@ def _comparison(results: dict) -> list[str]:
         if c and "mtf" in c and c["mtf"].get("predicted_from_errors") and freqs:
             k = int(np.argmin(np.abs(np.asarray(freqs) - 0.5)))
             notes.append("")
+            if results.get("noise"):
+                notes.append(f"Without noise the MTF loss is what the error distribution predicts with no reconstruction at "
+                             f"all; here, with photon noise, for case {n} at {freqs[k]:g} lp/mm the measured MTF is "
+                             f"{c['mtf']['mean'][k]:.3f} and the jitter prediction (which ignores noise) "
+                             f"{c['mtf']['predicted_from_errors'][k]:.3f}; case 1 shows what noise alone does to eq. 5.1 "
+                             "(the dissertation reports losses of about 0.1 through most of the band for cases 2-5, "
+                             "without noise).")
+                break
             notes.append(f"The MTF loss is what the error distribution predicts with no reconstruction at all: for case {n} at "
                          f"{freqs[k]:g} lp/mm the measured MTF is {c['mtf']['mean'][k]:.3f} and the jitter prediction "
                          f"{c['mtf']['predicted_from_errors'][k]:.3f} (the dissertation reports losses of about 0.1 "

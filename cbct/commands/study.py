@@ -26,6 +26,7 @@ OPTIONS = {
     "size": "--size", "voxel_size_mm": "--voxel-size", "views": "--views", "detector": "--detector",
     "seeds": "--seeds", "seed": "--seed", "cases": "--cases", "projector": "--projector", "ray_steps": "--ray-steps",
     "phantom_blur_mm": "--phantom-blur", "filter": "--filter", "device": "--device", "trajectory": "--trajectory",
+    "noise_i0": "--noise-i0", "noise_electronic_sigma": "--electronic-sigma", "noise_density": "--noise-density",
 }
 
 
@@ -35,6 +36,7 @@ def _name_option(message: str, given) -> str:
     if match is None or match.group(1) not in given:
         return message
     rest = message[match.end():].replace("projector='raymarch'", "--projector raymarch")
+    rest = re.sub(r"\bnoise_i0\b", "--noise-i0", rest)
     return f"{OPTIONS[match.group(1)]}: {rest}"
 
 
@@ -55,6 +57,13 @@ def add_arguments(p) -> None:
                         "(needs --projector raymarch)")
     p.add_argument("--filter", choices=["ram-lak", "shepp-logan", "cosine", "hamming", "hann"], help="FDK window")
     p.add_argument("--no-mtf", action="store_true", help="skip the sine-phantom MTF measurement")
+    p.add_argument("--noise-i0", type=float, dest="noise_i0", metavar="PHOTONS",
+                   help="photon noise: unattenuated photons per pixel of every case's projections, case 1 included "
+                        "(Poisson counts, then -log; the gold standard stays noise-free; default: no noise)")
+    p.add_argument("--electronic-sigma", type=float, dest="noise_electronic_sigma", metavar="COUNTS",
+                   help="--noise-i0: standard deviation of additive Gaussian detector noise, in counts (default 0)")
+    p.add_argument("--noise-density", type=float, dest="noise_density", metavar="PER_MM",
+                   help="--noise-i0: attenuation in 1/mm of phantom density 1 (the Shepp-Logan skull; default 0.02)")
     p.add_argument("--trajectory", choices=["circle", "arc"],
                    help="full circle (default) or the short-scan arc the robots reach (needed for robot-derived cases)")
     p.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if present)")
@@ -77,6 +86,7 @@ def run(args) -> int:
         "detector": tuple(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
         "cases": _cases(args.cases) if args.cases is not None else None, "projector": args.projector,
         "ray_steps": args.ray_steps, "phantom_blur_mm": args.phantom_blur_mm, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
+        "noise_i0": args.noise_i0, "noise_electronic_sigma": args.noise_electronic_sigma, "noise_density": args.noise_density,
     }
     if args.no_mtf:
         overrides["mtf"] = False
@@ -93,6 +103,8 @@ def run(args) -> int:
         raise ValueError(_name_option(str(exc), given)) from None
     if args.ray_steps is not None and config.projector != "raymarch":
         raise ValueError("--ray-steps: only used with --projector raymarch (the analytic projector's line integrals are exact)")
+    if args.noise_density is not None and config.noise_i0 is None:
+        raise ValueError("--noise-density: only used with --noise-i0 (photon noise)")
 
     out = args.out
     parent = os.path.dirname(os.path.abspath(out))
