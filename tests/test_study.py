@@ -1,6 +1,7 @@
 """The sensitivity study (``cbct study``): outputs, and the physics at the default size."""
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from cbct.cli import main
-from cbct.study import StudyCase, StudyConfig, load_config, predicted_jitter_mtf, run_study
+from cbct.study import METRIC_NAMES, StudyCase, StudyConfig, load_config, predicted_jitter_mtf, run_study
 
 
 def test_tiny_study_writes_every_output(tmp_path, capsys):
@@ -203,3 +204,166 @@ def test_robot_derived_case_on_the_reachable_arc(tmp_path):
     assert 0 < errors["source_error_rms_mm"]["mean"] < 0.5 and 0 < errors["detector_error_rms_mm"]["mean"] < 1.0
     assert 0 < by[7]["vs_gold"]["relative_error_percent"]["mean"]
     assert by[1]["vs_phantom"]["r"]["mean"] > 0.9  # the Parker-weighted short scan itself works
+
+
+# -- photon noise (noise_i0) --------------------------------------------------------------------
+
+TINY = dict(size=24, views=40, seeds=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """The tiny study noise-free, and with photon noise at i0 = 1e4 and 1e12 (a few seconds each)."""
+    runs = {}
+    for name, i0 in (("clean", None), ("noisy", 1e4), ("huge", 1e12)):
+        out = tmp_path_factory.mktemp(f"tiny-{name}")
+        runs[name] = (run_study(StudyConfig(**TINY, noise_i0=i0), str(out)), out)
+    return runs
+
+
+def _case1_rms(tmp_path, name, **noise):
+    config = StudyConfig(size=24, views=40, seeds=1, cases=(1,), mtf=False, **noise)
+    return run_study(config, str(tmp_path / name))["cases"][0]["vs_gold"]["rms"]["mean"], config
+
+
+def test_noise_floor_scales_as_one_over_sqrt_i0(tmp_path):
+    """Quantum noise: the variance of a line integral is 1 / counts, FDK is linear, so case 1's
+    RMS error against the noise-free gold standard halves when i0 quadruples; Gaussian
+    electronic noise of sigma^2 = i0 counts (about the counts here) doubles the variance; and the
+    level is that of FDK applied to Gaussian noise of the documented variance
+    ``expected_variance(D p, i0) / D^2`` (drawn here independently of the study's noise code)."""
+    from cbct import fdk, metrics
+    from cbct.noise import expected_variance
+    from cbct.study import _phantom, nominal_scan
+
+    rms1, config = _case1_rms(tmp_path, "a", noise_i0=1e4)
+    rms4, _ = _case1_rms(tmp_path, "b", noise_i0=4e4)
+    assert rms1 > 0 and rms1 / rms4 == pytest.approx(2.0, rel=0.1), (rms1, rms4)  # i0 ignored: 1; 1/i0 scaling: 4
+    rms_e, _ = _case1_rms(tmp_path, "c", noise_i0=1e4, noise_electronic_sigma=100.0)
+    assert 1.33 < rms_e / rms1 < 1.52, (rms_e, rms1)  # sqrt(1 + sigma^2 / counts), counts = i0 exp(-D p) ~ 0.94-1 i0
+
+    nominal, grid = nominal_scan(config)
+    phantom, _ = _phantom(config, grid, "cpu")
+    p = phantom.line_integrals(nominal, device="cpu").astype(np.float64)
+    density = config.noise_density
+    sd = np.sqrt(expected_variance(density * p, 1e4)) / density
+    noise = (np.random.default_rng(11).standard_normal(p.shape) * sd).astype(np.float32)
+    rec = fdk(noise, nominal, grid, filter=config.filter, device="cpu")
+    mask = metrics.fov_mask(grid, nominal, margin_px=1.0)
+    predicted = metrics.rms_error(rec, np.zeros_like(rec), mask=mask)
+    assert rms1 == pytest.approx(predicted, rel=0.05), (rms1, predicted)
+
+
+def test_huge_i0_matches_the_noise_free_study(tiny_runs):
+    clean, _ = tiny_runs["clean"]
+    huge, _ = tiny_runs["huge"]
+    assert clean["noise"] is None and clean["configuration"]["noise_i0"] is None
+    assert huge["noise"]["i0"] == 1e12
+    for c, h in zip(clean["cases"], huge["cases"]):
+        assert c["case"] == h["case"]
+        for k in METRIC_NAMES:
+            assert h["vs_phantom"][k]["mean"] == pytest.approx(c["vs_phantom"][k]["mean"], rel=1e-4, abs=1e-6), (c["case"], k)
+            if c["case"] != 1:
+                assert h["vs_gold"][k]["mean"] == pytest.approx(c["vs_gold"][k]["mean"], rel=1e-4, abs=1e-6), (c["case"], k)
+        np.testing.assert_allclose(h["mtf"]["mean"], c["mtf"]["mean"], atol=1e-3)
+    case1 = huge["cases"][0]["vs_gold"]
+    # the noise floor at 1e12 photons: tiny but present, for every seed
+    assert case1["r"]["n"] == 2 and case1["r"]["mean"] > 1 - 1e-7
+    assert 0 < case1["rms"]["mean"] < 1e-3 * clean["cases"][1]["vs_gold"]["rms"]["mean"]
+
+
+def test_noise_is_shared_by_every_case_and_reproducible(tiny_runs, tmp_path):
+    """Common random numbers: at a seed every case carries the same noise, so (FDK being linear)
+    a case's noisy minus noise-free reconstruction is case 1's noisy one minus the gold standard;
+    the noise differs between seeds; the same seed gives the same results."""
+    noisy, noisy_dir = tiny_runs["noisy"]
+    _, clean_dir = tiny_runs["clean"]
+
+    def centre(folder, case, seed):
+        with np.load(folder / "partial" / f"case{case}_seed{seed}.npz") as d:
+            return d["centre"].astype(np.float64)
+
+    gold = centre(clean_dir, 1, 0)  # the error-free case of the noise-free run is the gold standard
+    for seed in (0, 1):
+        floor = centre(noisy_dir, 1, seed) - gold
+        assert np.abs(floor).max() > 0.1
+        for case in (2, 3, 6):
+            np.testing.assert_allclose(centre(noisy_dir, case, seed) - centre(clean_dir, case, seed), floor, atol=1e-5)
+    assert np.abs((centre(noisy_dir, 1, 0) - gold) - (centre(noisy_dir, 1, 1) - gold)).max() > 0.1
+    assert [c["seeds"] for c in noisy["cases"]] == [[0, 1]] * 6
+    with open(noisy_dir / "results.csv", newline="") as fh:
+        assert len(list(csv.DictReader(fh))) == 6 * 2  # case 1 once per seed too
+    again = run_study(StudyConfig(**TINY, noise_i0=1e4), str(tmp_path / "again"))
+    assert json.dumps(again["cases"], sort_keys=True) == json.dumps(noisy["cases"], sort_keys=True)
+    from cbct.study import noise_seed
+
+    assert len({noise_seed(0), noise_seed(1), noise_seed(0, "mtf"), 0, 1}) == 5
+
+
+def test_noisy_resume_does_not_reuse_noise_free_results(tiny_runs, tmp_path):
+    clean_config = StudyConfig(size=24, views=40, seeds=1, cases=(1, 2), mtf=False)
+    run_study(clean_config, str(tmp_path))
+    noisy_config = dataclasses.replace(clean_config, noise_i0=1e4)
+    noisy = run_study(noisy_config, str(tmp_path), resume=True)
+    assert noisy["cases"][0]["vs_gold"]["rms"]["mean"] > 0  # not the noise-free case 1 (RMS 0)
+    fresh = run_study(noisy_config, str(tmp_path / "fresh"))
+    assert json.dumps(noisy["cases"], sort_keys=True) == json.dumps(fresh["cases"], sort_keys=True)
+    before = (tmp_path / "partial" / "case2_seed0.npz").read_bytes()
+    again = run_study(noisy_config, str(tmp_path), resume=True)
+    assert (tmp_path / "partial" / "case2_seed0.npz").read_bytes() == before  # noisy partials are reused
+    assert json.dumps(again["cases"], sort_keys=True) == json.dumps(fresh["cases"], sort_keys=True)
+    # another i0 or electronic sigma is another run
+    louder = run_study(dataclasses.replace(noisy_config, noise_electronic_sigma=100.0), str(tmp_path), resume=True)
+    assert louder["cases"][0]["vs_gold"]["rms"]["mean"] > 1.3 * noisy["cases"][0]["vs_gold"]["rms"]["mean"]
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--noise-i0", "0"], "--noise-i0"),
+    (["--noise-i0", "-100"], "--noise-i0"),
+    (["--noise-i0", "nan"], "--noise-i0"),
+    (["--noise-i0", "1e19"], "--noise-i0"),
+    (["--noise-i0", "1e4", "--electronic-sigma", "-1"], "--electronic-sigma"),
+    (["--electronic-sigma", "3"], "--electronic-sigma"),
+    (["--noise-i0", "1e4", "--noise-density", "0"], "--noise-density"),
+    (["--noise-density", "0.1"], "--noise-density"),
+])
+def test_bad_noise_options_are_one_line_errors(tmp_path, capsys, argv, option):
+    assert main(["study", "--size", "16", "--views", "8", *argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{option}: " in err[0], err
+    if argv == ["--electronic-sigma", "3"]:
+        assert "--noise-i0" in err[0]
+    assert not (tmp_path / "o").exists()  # refused before any work
+
+
+def test_noise_in_config_files_and_the_api(tmp_path):
+    cfg = tmp_path / "noisy.toml"
+    cfg.write_text("[study]\nsize = 24\nnoise_i0 = 5e4\nnoise_electronic_sigma = 2.5\n")
+    config = load_config(str(cfg))
+    assert (config.noise_i0, config.noise_electronic_sigma, config.noise_density) == (5e4, 2.5, 0.02)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[study]\nnoise_i0 = 0\n")
+    with pytest.raises(ValueError, match=r"bad.toml: noise_i0: expected"):
+        load_config(str(bad))
+    with pytest.raises(ValueError, match="noise_electronic_sigma: only used with noise_i0"):
+        StudyConfig(noise_electronic_sigma=1.0)
+    with pytest.raises(ValueError, match="noise_electronic_sigma: expected a non-negative"):
+        StudyConfig(noise_i0=1e4, noise_electronic_sigma=-1.0)
+    with pytest.raises(ValueError, match="noise_i0: expected"):
+        StudyConfig(noise_i0=True)
+
+
+def test_the_report_tells_of_the_noise(tiny_runs):
+    noisy, out = tiny_runs["noisy"]
+    report = (out / "report.md").read_text()
+    assert "Photon noise" in report and "i0 = 10000 photons per pixel" in report and "0.02/mm" in report
+    case1 = next(line for line in report.splitlines() if line.startswith("- Case 1 "))
+    assert "noise floor" in case1 and "gold standard itself" not in report
+    case2 = next(line for line in report.splitlines() if line.startswith("- Case 2 "))
+    assert "x the noise floor's" in case2
+    assert "the prediction ignores it" in report and "noise-free; case 1 is the noise floor" in report
+    results = json.loads((out / "results.json").read_text())
+    assert results["noise"]["i0"] == 1e4 and results["noise"]["electronic_sigma"] == 0.0
+    assert results["configuration"]["noise_i0"] == 1e4 and results["configuration"]["noise_electronic_sigma"] == 0.0
+    clean, clean_out = tiny_runs["clean"]
+    assert "gold standard itself" in (clean_out / "report.md").read_text()
