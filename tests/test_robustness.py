@@ -354,7 +354,8 @@ def _toml_scalar(v):
 
 
 STUDY_KEYS = ["size", "voxel_size_mm", "views", "detector", "seeds", "seed", "cases", "projector", "ray_steps",
-              "filter", "cutoff", "supersample", "mtf", "mtf_frequencies", "device", "phantom_volume", "bogus"]
+              "filter", "cutoff", "supersample", "mtf", "mtf_frequencies", "device", "phantom_volume", "noise_i0",
+              "noise_electronic_sigma", "noise_density", "bogus"]
 CASE_KEYS = ["number", "name", "kind", "position_um", "position_mm", "orientation_deg", "dh_residual_mm", "encoder",
              "unknown"]
 
