@@ -534,7 +534,9 @@ def study_noise(nominal_projections: np.ndarray, config: StudyConfig, seed: int,
     """Seed ``seed``'s transmission noise, in the phantom's line-integral units, that every case of
     a noisy study adds to its noise-free projections (``float32``, the shape of the stack).
 
-    It is drawn once, on the error-free projections: ``transmission_noise(D p, noise_i0,
+    It is drawn on the error-free projections ``p`` (the same bits whichever case asks for it;
+    recomputed per case x seed, about a second at the default size, rather than held for every
+    seed): ``transmission_noise(D p, noise_i0,
     seed=noise_seed(seed, scan), electronic_sigma=...) / D - p`` with ``D = noise_density`` (the
     attenuation in 1/mm of density 1).  Case 1 (no positioning error) therefore gets exactly
     transmission noise of its own projections, and every case at a seed gets the same noise, so
