@@ -119,6 +119,12 @@ def _check_finite(alg, name: str, given, flat) -> None:
         raise ValueError(f"{name}: contains non-finite values (NaN or Inf)")
 
 
+def _snapshot(x, device: str) -> np.ndarray:
+    """The volume for a callback: its own numpy copy (on the CPU ``numpy()`` is a view of the
+    array the next iterations overwrite)."""
+    return x.numpy().copy() if device == "cpu" else x.numpy()
+
+
 def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
     return IterativeResult(x if return_device else x.numpy(), np.asarray(residual_norms, dtype=np.float64))
 
@@ -220,7 +226,7 @@ def sirt(
         r, norm = residual()
         norms.append(norm)
         if callback is not None:
-            callback(k, x.numpy(), norm)
+            callback(k, _snapshot(x, device), norm)
         if progress is not None:
             progress(k, iterations)
     return _finish(x, norms, return_device)
@@ -308,7 +314,7 @@ def cgls(
         gamma = gamma_new
         norms.append(np.sqrt(max(alg.dot(r, r), 0.0)))
         if callback is not None:
-            callback(k, x.numpy(), norms[-1])
+            callback(k, _snapshot(x, device), norms[-1])
         if progress is not None:
             progress(k, iterations)
     return _finish(x, norms, return_device)

@@ -881,6 +881,9 @@ def test_iterative_reconstruction_of_few_views_and_bad_input():
     seen = []
     vol, norms = sirt(b, geometry, grid, iterations=60, lower=0.0, device="cpu", callback=lambda k, v, r: seen.append((k, r)))
     assert [k for k, _ in seen] == list(range(1, 61)) and np.allclose([r for _, r in seen], norms[1:])
+    snapshots = []
+    sirt(b, geometry, grid, iterations=2, device="cpu", callback=lambda k, v, r: snapshots.append(v))
+    assert not np.array_equal(snapshots[0], snapshots[1])  # each call gets its own copy, not a live view
     assert norms[-1] < 0.02 * norms[0] and vol.min() >= 0
     assert np.abs(vol - phantom).mean() < 0.1 * np.abs(phantom).mean()
     vol2, norms2 = cgls(b, geometry, grid, iterations=30, x0=vol, device="cpu")
