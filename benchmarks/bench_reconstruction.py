@@ -5,12 +5,16 @@ a 1014 x 374 detector of 0.388 x 0.776 mm, SID 647.7 mm, isocentre to detector 5
 ray-marching steps.  Rows (``python -m benchmarks --only reconstruction``):
 
 * ``backprojection/<kernel>``: voxel-driven FDK backprojection with the filtered stack already
-  on the device, for the ``columns`` (exact, default), ``texture`` (hardware bilinear) and
-  ``voxel`` (plain one-voxel-per-thread baseline) kernels; rate in GUPS = voxels x views / s.
+  on the device, for the ``columns`` (the scalar 8-voxel column kernel, the baseline),
+  ``columns-long`` (the CPU's 32-voxel kernel), ``texture`` (hardware bilinear), ``voxel``
+  (plain one-voxel-per-thread) and, on CUDA, the quad-stack kernels (``quads-wide`` is what
+  ``backprojector="columns"`` runs on CUDA, ``quads-half-wide`` is ``"half"``); rate in GUPS =
+  voxels x views / s.
 * ``backprojection accuracy``: the columns kernel against a float64 numpy bilinear reference on
   random voxels, and the texture kernel against the columns kernel (relative to the max).
 * ``filtering``: cosine weights + ramp filter + scaling of all views on the device.
-* ``fdk device->device`` and ``fdk host->host``: the whole algorithm.
+* ``fdk device->device`` and ``fdk host->host``: the whole algorithm with the default
+  backprojector; ``fdk device->device (half)`` with the float16 one.
 * ``forward/raymarch-<sampler>`` (G samples/s) and ``forward/siddon``.
 * the ladder 128^3 ... 1024^3 (2048^3 where the device has the memory) with the same views.
 
@@ -221,8 +225,13 @@ def run(quick: bool = False, device=None) -> list[dict]:
                       repeat=max(2, repeat // 2))
         rows.append({"name": "fdk host->host", "size": label, "seconds": t["seconds"],
                      "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-        # the same with the quad-stack backprojectors
-        for name in [k for k in ("quads-wide", "quads16-wide", "quads-half-wide") if on_gpu and k in kernels]:
+        # the public float16 option, and the quad-stack variants by their internal names
+        # ("columns" on CUDA is quads-wide: benchmarks/NOTES-gpu.md)
+        t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
+                                       backprojector="half"), device=device, repeat=repeat)
+        rows.append({"name": "fdk device->device (half)", "size": label, "seconds": t["seconds"],
+                     "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
+        for name in [k for k in ("quads16-wide", "quads16-half-wide") if on_gpu and k in kernels]:
             t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
