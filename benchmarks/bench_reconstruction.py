@@ -251,6 +251,17 @@ def run(quick: bool = False, device=None) -> list[dict]:
         t = time_call(once, device=device, repeat=max(2, repeat // 2))
         rows.append({"name": f"forward/raymarch-{sampler} ({steps} steps)", "size": label, "seconds": t["seconds"],
                      "rate": rays * steps / t["seconds"] / 1e9, "rate_unit": "G samples/s"})
+    if "forward" in parts:
+        # the step-length reading of the dissertation's "2048 steps": SDD / 2048 per step, so each
+        # ray samples only its chord through the volume (fewer samples than 2048 per chord)
+        step = float(np.median(geometry.source_to_detector_mm)) / steps
+        t = time_call(lambda: cbct.forward_project(vol_dev, geometry, grid, method="raymarch", step_mm=step,
+                                                   device=device, return_device=True,
+                                                   sampler="texture" if on_gpu else "exact"),
+                      device=device, repeat=max(2, repeat // 2))
+        rows.append({"name": f"forward/raymarch-{'texture' if on_gpu else 'exact'} (step SDD/{steps} = {step:.3g} mm)",
+                     "size": label, "seconds": t["seconds"], "rate": rays / t["seconds"] / 1e9,
+                     "rate_unit": "G rays/s"})
     if fwd:
         a = fwd.pop("exact").numpy()
         for sampler, out in fwd.items():

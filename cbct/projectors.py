@@ -134,6 +134,28 @@ def _edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
 
 
 # -- public API ------------------------------------------------------------------------------------
+def _ray_sampling(method: str, n_steps, step_mm, grid: VolumeGrid) -> tuple[int, float]:
+    """``(n_steps, step_mm)`` for the ray-marching kernels (``step_mm`` 0: ``n_steps`` steps per
+    ray); checks that only ``"raymarch"`` gets them and not both at once."""
+    if method == "siddon":
+        for name, value in (("n_steps", n_steps), ("step_mm", step_mm)):
+            if value is not None:
+                raise ValueError(f"{name}: only meaningful with method='raymarch'")
+        return 0, 0.0
+    if step_mm is not None:
+        if n_steps is not None:
+            raise ValueError("n_steps, step_mm: give one of them, not both")
+        if isinstance(step_mm, bool) or not isinstance(step_mm, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(step_mm) or step_mm <= 0:
+            raise ValueError(f"step_mm: expected a positive step length in mm, got {step_mm!r}")
+        return 1, float(step_mm)
+    if n_steps is None:
+        n_steps = 2 * max(grid.shape)
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
+    return int(n_steps), 0.0
+
+
 def forward_project(
     volume,
     geometry: Geometry,
@@ -141,6 +163,7 @@ def forward_project(
     *,
     method: str = "siddon",
     n_steps: int | None = None,
+    step_mm: float | None = None,
     device=None,
     progress: Progress = None,
     return_device: bool = False,
@@ -167,6 +190,10 @@ def forward_project(
     n_steps : int, optional
         Samples per ray for ``"raymarch"`` (default ``2 * max(grid.shape)``; the dissertation
         used 2048).  Not allowed with ``"siddon"``.
+    step_mm : float, optional
+        For ``"raymarch"`` instead of ``n_steps``: the longest step (mm); each ray takes
+        ``ceil(chord / step_mm)`` equal steps over its chord through the support, so short
+        chords take few samples (as TIGRE's and ASTRA's step-length sampling).
     device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
         Where the kernels run (None: CUDA if present, else CPU).  On the CPU, view chunks run on
         all cores.  On CUDA the whole volume is resident on the GPU; projections are produced
@@ -192,15 +219,7 @@ def forward_project(
     grid = _check_grid(grid)
     if method not in ("siddon", "raymarch"):
         raise ValueError(f"method: expected 'siddon' or 'raymarch', got {method!r}")
-    if method == "siddon":
-        if n_steps is not None:
-            raise ValueError("n_steps: only meaningful with method='raymarch'")
-    else:
-        if n_steps is None:
-            n_steps = 2 * max(grid.shape)
-        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-            raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
-        n_steps = int(n_steps)
+    n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
     if sampler not in ("exact", "texture", "texture-half"):
         raise ValueError(f"sampler: expected 'exact', 'texture' or 'texture-half', got {sampler!r}")
     if sampler != "exact" and method != "raymarch":
@@ -233,10 +252,10 @@ def forward_project(
             args = [vol, voxel_mm, src, pix0, u, v, a, out_offset, *whole, out]
             wp.launch(K.siddon_forward, dim=(b - a, nv, nu), inputs=args, device=device)
         elif sampler != "exact":
-            args = [texture, shape_xyz, voxel_mm, src, pix0, u, v, n_steps, a, out_offset, out]
+            args = [texture, shape_xyz, voxel_mm, src, pix0, u, v, n_steps, step_mm, a, out_offset, out]
             wp.launch(fast_projection.raymarch_forward_texture, dim=(b - a, nv, nu), inputs=args, device=device)
         else:
-            args = [vol, voxel_mm, src, pix0, u, v, n_steps, a, out_offset, *whole_samples, out]
+            args = [vol, voxel_mm, src, pix0, u, v, n_steps, step_mm, a, out_offset, *whole_samples, out]
             wp.launch(K.raymarch_forward, dim=(b - a, nv, nu), inputs=args, device=device)
 
     if device == "cpu":

@@ -1013,6 +1013,7 @@ def forward_project_streaming(
     out=None,
     method: str = "siddon",
     n_steps: int | None = None,
+    step_mm: float | None = None,
     device=None,
     progress: Progress = None,
     stats: dict | None = None,
@@ -1026,7 +1027,7 @@ def forward_project_streaming(
     volume : ``(nz, ny, nx)`` on ``grid``: a file name (raw float32 LE, HDF5 dataset ``volume``,
         TIFF stack), a numpy array or ``np.memmap``, an h5py dataset, or a
         :class:`cbct.io.BlockReader`.
-    geometry, grid, method, n_steps : as for :func:`cbct.forward_project`.
+    geometry, grid, method, n_steps, step_mm : as for :func:`cbct.forward_project`.
     memory_bytes : int, text such as ``"8GB"``, or None (no limit); bounds the memory this call
         allocates on the device and on the host (each).  When the volume does not fit, z-slabs
         are swept up and down for every chunk of views (bit-identical results, more passes).
@@ -1052,13 +1053,9 @@ def forward_project_streaming(
     grid = _check_grid(grid)
     if method not in ("siddon", "raymarch"):
         raise ValueError(f"method: expected 'siddon' or 'raymarch', got {method!r}")
-    if method == "siddon" and n_steps is not None:
-        raise ValueError("n_steps: only meaningful with method='raymarch'")
-    if method == "raymarch":
-        n_steps = 2 * max(grid.shape) if n_steps is None else n_steps
-        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-            raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
-        n_steps = int(n_steps)
+    from .projectors import _ray_sampling
+
+    n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
     device = resolve_device(device)
     wp = init_warp()
     if isinstance(volume, wp.array):
@@ -1073,7 +1070,7 @@ def forward_project_streaming(
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.streaming.forward_project_streaming", "method": method, "n_steps": n_steps,
+            "function": "cbct.streaming.forward_project_streaming", "method": method, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
             "memory_bytes": plan.budget_bytes})
     ledger = _Ledger(plan.budget_bytes, plan.separate_pools)
     K = _load_kernels(device)
@@ -1086,7 +1083,7 @@ def forward_project_streaming(
             if result is not None:
                 ledger.take("result", result.nbytes, "host")
             run = _ForwardRun(wp, K, plan, ledger, grid, _edge_index_geometry(geometry, grid, device), method,
-                              n_steps, (nv, nu))
+                              (n_steps, step_mm), (nv, nu))
             # progress counts every pass of a view through the volume (two per slab when slabs
             # are swept); the stage text counts the finished views
             total = n * (1 if plan.resident else 2 * len(plan.slabs))
@@ -1122,10 +1119,10 @@ def _check_finite_planes(block: np.ndarray, z_start: int, name: str) -> None:
 class _ForwardRun:
     """The launches of :func:`forward_project_streaming`."""
 
-    def __init__(self, wp, K, plan, ledger, grid, geom, method, n_steps, det_shape):
+    def __init__(self, wp, K, plan, ledger, grid, geom, method, sampling, det_shape):
         self.wp, self.K, self.plan, self.ledger, self.grid = wp, K, plan, ledger, grid
         self.src, self.pix0, self.u, self.v, self.voxel_mm = geom
-        self.method, self.n_steps = method, n_steps
+        self.method, (self.n_steps, self.step_mm) = method, sampling  # (n_steps, step_mm) of _ray_sampling
         self.nv, self.nu = det_shape
         self.device = plan.device
         self.staged = plan.separate_pools  # device buffers apart from host arrays (CUDA)
@@ -1149,7 +1146,8 @@ class _ForwardRun:
             else:
                 lo = -K.NO_BOUND if z_lo == 0 else z_lo
                 hi = K.NO_BOUND if z_hi == nz else z_hi
-                args = [volume, self.voxel_mm, self.src, self.pix0, self.u, self.v, self.n_steps, p, 0, nz, lo, hi,
+                args = [volume, self.voxel_mm, self.src, self.pix0, self.u, self.v, self.n_steps, self.step_mm, p, 0,
+                        nz, lo, hi,
                         z_lo, direction, first, last, acc, dest]
                 wp.launch(K.raymarch_forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)
 

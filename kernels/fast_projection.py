@@ -13,7 +13,7 @@ storage rounding of up to 2^-11 relative.
 
 import warp as wp
 
-from .projectors import _mm_length, _ray, _support_interval
+from .projectors import _mm_length, _ray, _ray_steps, _support_interval
 
 wp.set_module_options({"enable_backward": False})
 
@@ -28,6 +28,7 @@ def raymarch_forward_texture(
     u: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     n_steps: int,
+    step_mm: float,
     view_offset: int,
     out_offset: int,
     out: wp.array3d(dtype=float),
@@ -41,10 +42,11 @@ def raymarch_forward_texture(
     a_max = support[1]
     acc = float(0.0)
     if a_min < a_max:
-        step = (a_max - a_min) / float(n_steps)
+        n = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, voxel_mm))
+        step = (a_max - a_min) / float(n)
         p = s + (a_min + 0.5 * step) * d
         dp = step * d
-        for m in range(n_steps):
+        for m in range(n):
             acc += wp.texture_sample(volume, p, dtype=float)
             p = p + dp
         acc = acc * step

@@ -353,6 +353,15 @@ def trilinear(volume: wp.array3d(dtype=float), nz: int, volume_z0: int, p: wp.ve
 NO_BOUND = wp.constant(1 << 30)
 
 
+@wp.func
+def _ray_steps(n_steps: int, step_mm: float, chord_mm: float) -> int:
+    """Steps of one ray: ``n_steps``, or with ``step_mm > 0`` the fewest steps of at most
+    ``step_mm`` over its chord (at least one)."""
+    if step_mm > 0.0:
+        return wp.max(1, int(wp.ceil(chord_mm / step_mm)))
+    return n_steps
+
+
 @wp.kernel
 def raymarch_forward(
     volume: wp.array3d(dtype=float),
@@ -362,6 +371,7 @@ def raymarch_forward(
     u: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     n_steps: int,
+    step_mm: float,
     view_offset: int,
     out_offset: int,
     nz: int,
@@ -377,7 +387,8 @@ def raymarch_forward(
     """Line integral of the trilinear interpolant by the midpoint rule: ``n_steps`` equal
     steps over the ray's chord through the interpolant's support box (the voxel-edge box grown
     by half a voxel: ``[-0.5, n + 0.5]`` per axis in edge-index space), one sample at the centre
-    of each step.
+    of each step.  With ``step_mm > 0`` each ray takes ``ceil(chord_mm / step_mm)`` equal steps
+    instead (:func:`_ray_steps`).
 
     The grid has ``nz`` planes.  This launch adds the samples whose lower interpolation plane
     ``floor(z - 0.5)`` lies in ``[sample_lo, sample_hi)`` (``-NO_BOUND``/``NO_BOUND``: no
@@ -402,6 +413,7 @@ def raymarch_forward(
         acc = accum[k, j, i]
     step = float(0.0)
     if a_min < a_max:
+        n_steps = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, voxel_mm))
         step = (a_max - a_min) / float(n_steps)
         m_first = int(0)
         m_stop = n_steps

@@ -1030,3 +1030,25 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
     _replace_line(cfg, "iterations", "algorithm: sirt")
     assert main(["backproject", str(cfg), "--memory", "64KB"]) == 2
     assert "keeps the whole projection stack" in capsys.readouterr().err
+
+
+def test_project_step_mm_option(tmp_path, capsys):
+    """cbct project --method raymarch --step-mm gives forward_project(..., step_mm=) bit for bit;
+    misuse is a one-line error."""
+    cfg = _small_scan(tmp_path, size=12, n_views=6, nu=16, nv=12, extra="device: cpu\n")
+    config = load_config(cfg)
+    rng = np.random.default_rng(0)
+    volume = rng.uniform(0, 0.02, config.grid.shape).astype(np.float32)
+    io.write_volume(tmp_path / "vol.h5", volume, config.grid)
+    assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "--method", "raymarch", "--step-mm", "0.4",
+                 "-o", str(tmp_path / "p.h5"), "--quiet"]) == 0
+    from cbct.projectors import forward_project
+
+    expected = forward_project(volume, config.geometry, config.grid, method="raymarch", step_mm=0.4, device="cpu")
+    np.testing.assert_array_equal(io.read_projections(tmp_path / "p.h5")[0], expected)
+    for extra, message in ((["--step-mm", "0"], "--step-mm: expected a positive"),
+                           (["--step-mm", "0.4"], "only used with --method raymarch"),
+                           (["--method", "raymarch", "--steps", "9", "--step-mm", "0.4"], "not with --steps")):
+        assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "-o", str(tmp_path / "q.h5"), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err

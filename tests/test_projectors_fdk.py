@@ -968,3 +968,39 @@ def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding():
 
     with pytest.raises(ValueError, match="streaming path"):
         plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
+
+
+def test_raymarch_step_length_sampling():
+    """step_mm: each ray takes ceil(chord / step_mm) steps over its support chord.  The
+    axis-aligned central ray's chord through the support is (nx + 1) voxels, so a step a hair
+    longer than a fifth of it gives exactly the 5-step sum there; fine steps agree with fine
+    n_steps everywhere; the streaming path's slabs add up to the same bits; bad arguments name
+    themselves."""
+    from cbct.streaming import forward_project_streaming
+
+    grid = VolumeGrid((9, 10, 12), (1.0, 1.1, 0.9))
+    z, y, x = np.meshgrid(*grid.axes_mm()[::-1], indexing="ij")
+    vol = np.exp(-(x**2 + y**2 + z**2) / 20.0).astype(np.float32)
+    g = circular_geometry([0.0], 60.0, 100.0, 0.7, (9, 11))  # odd: the centre pixel's ray is the x axis
+    chord_mm = (grid.nx + 1) * grid.voxel_size_mm[0]  # (x, y, z) order
+    five = forward_project(vol, g, grid, method="raymarch", n_steps=5, device="cpu")
+    stepped = forward_project(vol, g, grid, method="raymarch", step_mm=chord_mm / 5 * 1.0001, device="cpu")
+    assert stepped[0, 4, 5] == pytest.approx(five[0, 4, 5], rel=1e-6)
+    six = forward_project(vol, g, grid, method="raymarch", step_mm=chord_mm / 5 * 0.9999, device="cpu")
+    assert six[0, 4, 5] == pytest.approx(forward_project(vol, g, grid, method="raymarch", n_steps=6, device="cpu")[0, 4, 5], rel=1e-6)
+    ring = circular_geometry(np.linspace(0, 2 * np.pi, 7, endpoint=False), 60.0, 100.0, 1.2, (14, 18))
+    fine = forward_project(vol, ring, grid, method="raymarch", n_steps=3000, device="cpu")
+    for sampler in ("exact", "texture"):
+        got = forward_project(vol, ring, grid, method="raymarch", step_mm=0.02, sampler=sampler, device="cpu")
+        assert np.abs(got - fine).max() <= 1e-4 * fine.max(), sampler
+    whole = forward_project(vol, ring, grid, method="raymarch", step_mm=0.3, device="cpu")
+    stats = {}
+    streamed = forward_project_streaming(np.asfortranarray(vol), ring, grid, method="raymarch", step_mm=0.3,
+                                         memory_bytes=280_000, device="cpu", stats=stats)  # not in place: slabs
+    assert len(stats["plan"]["slabs"]) >= 2 and np.array_equal(streamed, whole)
+    for kwargs, message in (({"step_mm": 0.0}, "step_mm"), ({"step_mm": 0.5, "n_steps": 10}, "not both"),
+                            ({"step_mm": float("nan")}, "step_mm")):
+        with pytest.raises(ValueError, match=message):
+            forward_project(vol, ring, grid, method="raymarch", device="cpu", **kwargs)
+    with pytest.raises(ValueError, match="step_mm: only meaningful"):
+        forward_project(vol, ring, grid, method="siddon", step_mm=0.5, device="cpu")

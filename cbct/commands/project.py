@@ -30,6 +30,7 @@ file is the same for any ``--memory``.  The output's metadata records ``noise_i0
 
 from __future__ import annotations
 
+import math
 import os
 
 from ._common import add_common, add_memory, analytic_phantom, choose_device, describe_output, memory_budget, provenance, say
@@ -53,6 +54,9 @@ def add_arguments(parser) -> None:
                         help="exact intersection lengths (siddon, default) or trilinear ray marching")
     parser.add_argument("--steps", type=int, default=None,
                         help="samples per ray for --method raymarch (default: the projector's)")
+    parser.add_argument("--step-mm", type=float, default=None, metavar="MM",
+                        help="--method raymarch: longest step (mm) instead of --steps; each ray takes "
+                             "ceil(chord / MM) steps over its chord through the volume")
     parser.add_argument("--noise-i0", type=float, default=None, metavar="PHOTONS",
                         help="add transmission noise: unattenuated photons per pixel (Poisson counts of i0*exp(-p), "
                              "then -log(max(counts, 1)/i0))")
@@ -75,8 +79,8 @@ def _check_phantom_options(args) -> None:
             raise ValueError("volume: give a volume file or --phantom shepp-logan|ball")
     elif args.volume is not None:
         raise ValueError(f"--phantom: give either a volume file ({args.volume}) or --phantom, not both")
-    if args.phantom is not None and args.method != "siddon" or args.phantom is not None and args.steps is not None:
-        raise ValueError("--method/--steps: not used with --phantom (its line integrals are exact)")
+    if args.phantom is not None and (args.method != "siddon" or args.steps is not None or args.step_mm is not None):
+        raise ValueError("--method/--steps/--step-mm: not used with --phantom (its line integrals are exact)")
 
 
 def _noise_options(args) -> dict | None:
@@ -151,6 +155,11 @@ def run(args) -> int:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
     if args.steps is not None and args.method != "raymarch":
         raise ValueError("--steps: only used with --method raymarch")
+    if args.step_mm is not None:
+        if not (math.isfinite(args.step_mm) and args.step_mm > 0):
+            raise ValueError(f"--step-mm: expected a positive step length in mm, got {args.step_mm}")
+        if args.method != "raymarch" or args.steps is not None:
+            raise ValueError("--step-mm: only used with --method raymarch, and not with --steps")
 
     head = cfg.geometry_summary()
     for note in cfg.notes:
@@ -226,6 +235,8 @@ def run(args) -> int:
             kwargs = {"method": args.method, "device": device, "memory_bytes": project_budget}
             if args.steps is not None:
                 kwargs["n_steps"] = args.steps
+            if args.step_mm is not None:
+                kwargs["step_mm"] = args.step_mm
             attrs = provenance("project", args, cfg.text, device=device, seed=seed)
             if noise is not None:
                 attrs.update(_noise_attrs(noise))
