@@ -970,7 +970,8 @@ def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding():
         plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
 
 
-def test_raymarch_step_length_sampling():
+@pytest.mark.parametrize("device", DEVICES)
+def test_raymarch_step_length_sampling(device):
     """step_mm: each ray takes ceil(chord / step_mm) steps over its support chord.  The
     axis-aligned central ray's chord through the support is (nx + 1) voxels, so a step a hair
     longer than a fifth of it gives exactly the 5-step sum there; fine steps agree with fine
@@ -990,11 +991,10 @@ def test_raymarch_step_length_sampling():
     assert six[0, 4, 5] == pytest.approx(forward_project(vol, g, grid, method="raymarch", n_steps=6, device="cpu")[0, 4, 5], rel=1e-6)
     ring = circular_geometry(np.linspace(0, 2 * np.pi, 7, endpoint=False), 60.0, 100.0, 1.2, (14, 18))
     fine = forward_project(vol, ring, grid, method="raymarch", n_steps=3000, device="cpu")
-    for device in DEVICES:
-        for sampler in ("exact", "texture"):
-            got = forward_project(vol, ring, grid, method="raymarch", step_mm=0.02, sampler=sampler, device=device)
-            tol = 5e-3 if (sampler == "texture" and device != "cpu") else 1e-4  # 8-bit texture weights on CUDA
-            assert np.abs(got - fine).max() <= tol * fine.max(), (device, sampler)
+    for sampler in ("exact", "texture"):
+        got = forward_project(vol, ring, grid, method="raymarch", step_mm=0.02, sampler=sampler, device=device)
+        tol = 5e-3 if (sampler == "texture" and device != "cpu") else 1e-4  # 8-bit texture weights on CUDA
+        assert np.abs(got - fine).max() <= tol * fine.max(), (device, sampler)
     whole = forward_project(vol, ring, grid, method="raymarch", step_mm=0.3, device="cpu")
     stats = {}
     streamed = forward_project_streaming(np.asfortranarray(vol), ring, grid, method="raymarch", step_mm=0.3,
