@@ -950,7 +950,8 @@ def test_iterative_bad_input_is_named_before_any_iteration():
     assert not zero.any() and zero_norms.tolist() == [0.0]  # A^T b = 0: nothing to fit
 
 
-def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding():
+@pytest.mark.parametrize("device", DEVICES)
+def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding(device):
     """'half' (float16 copies of the filtered views, the fastest CUDA kernel) against the
     float64 bilinear reference: within float16's rounding, above float32's (so it really is
     the half-precision path); the streaming path, which budgets other kernels, refuses it."""
@@ -960,10 +961,9 @@ def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding():
     filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
     weights = rng.uniform(0.5, 1.5, g.n_views)
     ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
-    for device in DEVICES:
-        got = fdk_backproject(filtered, g, grid, view_weights=weights, device=device, backprojector="half")
-        error = np.abs(got - ref).max() / np.abs(ref).max()
-        assert 2e-5 < error <= 1e-3, (device, error)
+    got = fdk_backproject(filtered, g, grid, view_weights=weights, device=device, backprojector="half")
+    error = np.abs(got - ref).max() / np.abs(ref).max()
+    assert 2e-5 < error <= 1e-3, (device, error)
     from cbct.streaming import plan_fdk
 
     with pytest.raises(ValueError, match="streaming path"):
