@@ -323,6 +323,20 @@ def concatenate(geometries: Iterable[Geometry]) -> Geometry:
     )
 
 
+def _check_geometry(geometry) -> Geometry:
+    """``geometry`` if it is a :class:`Geometry`, else a ``ValueError`` naming the argument."""
+    if not isinstance(geometry, Geometry):
+        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    return geometry
+
+
+def _check_grid(grid) -> VolumeGrid:
+    """``grid`` if it is a :class:`VolumeGrid`, else a ``ValueError`` naming the argument."""
+    if not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a cbct.VolumeGrid, got {type(grid).__name__}")
+    return grid
+
+
 def _pair(name: str, value, what: str) -> np.ndarray:
     """A scalar or two finite numbers as a float64 array of 2; errors name ``name``."""
     try:

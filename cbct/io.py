@@ -76,7 +76,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .geometry import Geometry, VolumeGrid
+from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
 
 __all__ = [
     "atomic_write",
@@ -662,7 +662,7 @@ def read_projections_h5(path, *, geometry: bool = True):
 def write_volume_h5(path, volume, grid: VolumeGrid, *, compression=None, compression_level=None, attrs=None) -> None:
     """Write a volume ``(nz, ny, nx)`` with its grid to HDF5 (layout in the module doc)."""
     volume = _real("volume", volume)
-    _check_grid_arg(grid).check_volume(volume)
+    _check_grid(grid).check_volume(volume)
     with _h5_writer(path, grid.shape, lambda f, kw: _h5_volume_dataset(f, grid, kw), compression, compression_level,
                     attrs) as out:
         for start in range(0, grid.nz, 16):
@@ -826,15 +826,8 @@ def _real(name: str, array) -> np.ndarray:
     return array
 
 
-def _check_grid_arg(grid) -> VolumeGrid:
-    if not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a cbct.VolumeGrid, got {type(grid).__name__}")
-    return grid
-
-
 def _check_projections(projections, geometry: Geometry) -> None:
-    if not isinstance(geometry, Geometry):
-        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    _check_geometry(geometry)
     _real("projections", projections)
     if projections.ndim != 3 or projections.shape != (geometry.n_views, *geometry.shape):
         raise ValueError(
@@ -860,7 +853,7 @@ def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None
     ``compression`` (``"gzip"``/True for HDF5, deflate for TIFF) is ignored for raw files.
     """
     volume = _real("volume", volume)
-    _check_grid_arg(grid).check_volume(volume)
+    _check_grid(grid).check_volume(volume)
     if file_format(path) == "tiff":  # in memory already: no staging file
         meta = _grid_metadata(grid) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
         write_tiff_stack(path, volume, metadata=meta, compression="deflate" if compression else None)

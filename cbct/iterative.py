@@ -125,6 +125,24 @@ def _snapshot(x, device: str) -> np.ndarray:
     return x.numpy().copy() if device == "cpu" else x.numpy()
 
 
+def _setup(projections, b, x0, geometry, grid, device):
+    """The vector algebra, the start ``x`` (checked finite, like ``b``) and the operators
+    ``A`` (Siddon forward projection) and ``A^T`` (its matched backprojection) on ``device``,
+    both taking and returning ``wp.array`` objects."""
+    alg = _Algebra(device)
+    x = _start(x0, grid, device)
+    _check_finite(alg, "projections", projections, b.flatten())
+    _check_finite(alg, "x0", x0, x.flatten())
+
+    def A(vol):
+        return forward_project(vol, geometry, grid, device=device, return_device=True)
+
+    def At(proj):
+        return backproject(proj, geometry, grid, device=device, return_device=True)
+
+    return alg, x, A, At
+
+
 def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
     return IterativeResult(x if return_device else x.numpy(), np.asarray(residual_norms, dtype=np.float64))
 
@@ -187,22 +205,13 @@ def sirt(
     if lo > hi:
         raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
     wp = init_warp()
-    alg = _Algebra(device)
-    x = _start(x0, grid, device)
+    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device)
     xf, bf = x.flatten(), b.flatten()
-    _check_finite(alg, "projections", projections, bf)
-    _check_finite(alg, "x0", x0, xf)
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     f32 = np.finfo(np.float32)
     lo32, hi32 = float(max(lo, -f32.max)), float(min(hi, f32.max))
     if lower is not None or upper is not None:
         alg.launch(alg.K.clip, n_vox, lo32, hi32, xf)
-
-    def A(vol):
-        return forward_project(vol, geometry, grid, device=device, return_device=True)
-
-    def At(proj):
-        return backproject(proj, geometry, grid, device=device, return_device=True)
 
     # R = 1 / (A 1): inverse ray lengths through the volume; C = 1 / (A^T 1): inverse sensitivities.
     # A ray (or voxel) shorter than 1e-6 of a voxel's size counts as missing it.
@@ -274,18 +283,9 @@ def cgls(
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
     wp = init_warp()
-    alg = _Algebra(device)
-    x = _start(x0, grid, device)
+    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device)
     xf, bf = x.flatten(), b.flatten()
-    _check_finite(alg, "projections", projections, bf)
-    _check_finite(alg, "x0", x0, xf)
     n_vox, n_pix = xf.shape[0], bf.shape[0]
-
-    def A(vol):
-        return forward_project(vol, geometry, grid, device=device, return_device=True)
-
-    def At(proj):
-        return backproject(proj, geometry, grid, device=device, return_device=True)
 
     r = A(x).flatten()
     alg.launch(alg.K.residual, n_pix, bf, r, r)  # r = b - A x0

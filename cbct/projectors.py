@@ -22,7 +22,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
-from .geometry import Geometry, VolumeGrid
+from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid  # noqa: F401 (shared with fdk, streaming)
 
 __all__ = ["forward_project", "backproject"]
 
@@ -33,18 +33,6 @@ Progress = Optional[Callable[[int, int], None]]
 
 
 # -- input checking (shared with cbct.fdk) ---------------------------------------------------------
-def _check_geometry(geometry) -> Geometry:
-    if not isinstance(geometry, Geometry):
-        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
-    return geometry
-
-
-def _check_grid(grid) -> VolumeGrid:
-    if not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a cbct.VolumeGrid, got {type(grid).__name__}")
-    return grid
-
-
 def _is_warp_array(x) -> bool:
     wp = init_warp()
     return isinstance(x, wp.array)

@@ -143,11 +143,14 @@ def parse_memory(value, what: str = "memory") -> int:
     return int(size)
 
 
-def format_bytes(n: int | float) -> str:
-    """``1536 -> "1.5 KiB"`` (binary units)."""
+def format_bytes(n: int | float, round_up: bool = False) -> str:
+    """``1536 -> "1.5 KiB"`` (binary units); ``round_up``: never below ``n`` (for a budget a
+    message asks for, which must then be enough)."""
     n = float(n)
     for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
         if abs(n) < 1024 or unit == "TiB":
+            if round_up:
+                n = math.ceil(n) if unit == "B" else math.ceil(n * 10) / 10
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1024
     return f"{n:.1f} TiB"  # pragma: no cover
@@ -194,7 +197,7 @@ def _floor_to(n: int, multiple: int) -> int:
 
 
 def _too_small(budget: int, need: int, what: str, remedy: str = "give a larger budget") -> ValueError:
-    exc = ValueError(f"memory: {format_bytes(budget)} is too small: {what} needs at least {_format_bytes_up(need)}; {remedy}")
+    exc = ValueError(f"memory: {format_bytes(budget)} is too small: {what} needs at least {format_bytes(need, round_up=True)}; {remedy}")
     exc.need_bytes = int(need)
     return exc
 
@@ -339,10 +342,10 @@ def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=
         # may still miss the next one, so also give the smallest budget that plans at all
         smallest = _smallest_budget(attempt, budget)
         need = getattr(exc, "need_bytes", None)
-        if smallest is None or need is None or _format_bytes_up(smallest) == _format_bytes_up(need):
+        if smallest is None or need is None or format_bytes(smallest, round_up=True) == format_bytes(need, round_up=True):
             raise
         what, remedy = str(exc).split("; ", 1)
-        raise ValueError(f"{what} (the whole run at least {_format_bytes_up(smallest)}); {remedy}") from None
+        raise ValueError(f"{what} (the whole run at least {format_bytes(smallest, round_up=True)}); {remedy}") from None
 
 
 def _smallest_budget(attempt, refused: int) -> int | None:
@@ -366,15 +369,6 @@ def _smallest_budget(attempt, refused: int) -> int | None:
         except ValueError:
             lo = mid
     return hi
-
-
-def _format_bytes_up(n: int) -> str:
-    """:func:`format_bytes` rounded up, so that the budget it names is never too small."""
-    n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if n < 1024 or unit == "TiB":
-            return f"{math.ceil(n):.0f} {unit}" if unit == "B" else f"{math.ceil(n * 10) / 10:.1f} {unit}"
-        n /= 1024
 
 
 def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz, plane, align, fixed, view_raw,

@@ -452,7 +452,7 @@ def _bilinear_backprojection_numpy(filtered, geometry, grid, weights):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("kernel", ["columns", "texture", "voxel"])
+@pytest.mark.parametrize("kernel", ["columns", "half", "texture", "voxel"])
 def test_backprojection_kernels_match_an_independent_bilinear_reference(device, kernel):
     rng = np.random.default_rng(7)
     g = random_geometry(rng, n=5, shape=(17, 23), distance=70.0)
@@ -462,9 +462,14 @@ def test_backprojection_kernels_match_an_independent_bilinear_reference(device, 
     weights = rng.uniform(0.5, 1.5, g.n_views)
     ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
     got = fdk_backproject(filtered, g, grid, view_weights=weights, device=device, backprojector=kernel)
-    # the CUDA texture unit interpolates with 8-bit weights: error ~ 1/256 of pixel differences
-    tol = 1e-2 if (kernel == "texture" and device != "cpu") else 2e-5
-    assert np.abs(got - ref).max() <= tol * np.abs(ref).max()
+    # the CUDA texture unit interpolates with 8-bit weights: error ~ 1/256 of pixel differences;
+    # "half" samples float16 copies of the views: within float16's rounding, above float32's
+    # (so it really is the half-precision path)
+    tol = 1e-2 if (kernel == "texture" and device != "cpu") else 1e-3 if kernel == "half" else 2e-5
+    error = np.abs(got - ref).max() / np.abs(ref).max()
+    assert error <= tol
+    if kernel == "half":
+        assert error > 2e-5
 
 
 def _cpu_backprojection(filtered, g, grid, weights, cpu_tuned=True, device="cpu"):
@@ -950,24 +955,13 @@ def test_iterative_bad_input_is_named_before_any_iteration():
     assert not zero.any() and zero_norms.tolist() == [0.0]  # A^T b = 0: nothing to fit
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_half_backprojector_is_the_float16_quad_kernel_within_its_rounding(device):
-    """'half' (float16 copies of the filtered views, the fastest CUDA kernel) against the
-    float64 bilinear reference: within float16's rounding, above float32's (so it really is
-    the half-precision path); the streaming path, which budgets other kernels, refuses it."""
-    rng = np.random.default_rng(7)
-    g = random_geometry(rng, n=5, shape=(17, 23), distance=70.0)
-    grid = VolumeGrid((13, 11, 12), (1.1, 0.9, 1.3), origin_mm=(-6.0, -4.0, -7.5))
-    filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
-    weights = rng.uniform(0.5, 1.5, g.n_views)
-    ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
-    got = fdk_backproject(filtered, g, grid, view_weights=weights, device=device, backprojector="half")
-    error = np.abs(got - ref).max() / np.abs(ref).max()
-    assert 2e-5 < error <= 1e-3, (device, error)
+def test_streaming_refuses_the_half_backprojector():
+    """The streaming planner books the other kernels' memory, not the float16 quads'."""
     from cbct.streaming import plan_fdk
 
+    g = random_geometry(np.random.default_rng(7), n=5, shape=(17, 23), distance=70.0)
     with pytest.raises(ValueError, match="streaming path"):
-        plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
+        plan_fdk(g, VolumeGrid((13, 11, 12), 1.0), memory_bytes="1GB", device="cpu", backprojector="half")
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -76,6 +76,20 @@ def cli_device(value, source: str = "--device") -> str:
         raise ValueError(f"{source}: {message}") from None
 
 
+def run_with_option_names(run, args, option_of: dict, tail=lambda text: text) -> int:
+    """``run(args)``, with a ``ValueError`` that starts with a Python parameter name in
+    ``option_of`` (``"n_fit: ..."``) renamed to its command-line option (``"--fit-poses: ..."``);
+    ``tail`` may rename names in the rest of the message too."""
+    try:
+        return run(args)
+    except ValueError as exc:
+        message = str(exc)
+        name = message.split(":", 1)[0]
+        if name in option_of:
+            raise ValueError(option_of[name] + tail(message[len(name):])) from None
+        raise
+
+
 def choose_device(args, cfg) -> str:
     """``--device`` if given, else the config's ``device`` key, resolved (errors name the source)."""
     if args.device is not None:

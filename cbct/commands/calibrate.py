@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+from ._common import run_with_option_names
+
 HELP = (
     "Kinematic calibration of the UTR or PA-10 (dissertation chapter 2): simulate the 50-pose "
     "FaroArm experiment (40 poses fit, 10 validate) and print the errors before and after "
@@ -48,14 +50,7 @@ def run(args) -> int:
             raise ValueError(f"--write-measurements: output folder {folder} does not exist")
         if os.path.isdir(args.write_measurements):
             raise ValueError(f"--write-measurements: {args.write_measurements} is a folder, expected a file name")
-    try:
-        return _run(args)
-    except ValueError as exc:
-        message = str(exc)
-        name = message.split(":", 1)[0]
-        if name in _OPTION_OF:
-            raise ValueError(_OPTION_OF[name] + message[len(name):].replace("n_poses", "--poses")) from None
-        raise
+    return run_with_option_names(_run, args, _OPTION_OF, tail=lambda text: text.replace("n_poses", "--poses"))
 
 
 # Python parameter names in the calibration's messages -> the options that set them

@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from ._common import run_with_option_names
+
 HELP = (
     "Order views for the shortest imaging time. From imaging views (--views POSES, the SPEC pose "
     "file: 12 numbers per line, source, detector centre, u, v in mm) planned through the robots' "
@@ -72,14 +74,7 @@ def run(args) -> int:
         path = getattr(args, option)
         if path is not None and not os.path.isfile(path):
             raise ValueError(f"--{option}: {path}: " + ("file does not exist" if not os.path.exists(path) else "is not a file"))
-    try:
-        return _run(args)
-    except ValueError as exc:
-        message = str(exc)
-        name = message.split(":", 1)[0]
-        if name in _OPTION_OF:
-            raise ValueError(_OPTION_OF[name] + message[len(name):]) from None
-        raise
+    return run_with_option_names(_run, args, _OPTION_OF)
 
 
 def _run(args) -> int:
