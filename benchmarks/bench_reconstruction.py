@@ -66,7 +66,9 @@ VARIANTS = {
 # float32 or float16 quads, element-wise or wide loads; timed on CUDA only (on the CPU the
 # columns-long kernel is the one used)
 QUAD_VARIANTS = {name: (name, None) for name in ("quads", "quads16", "quads-half", "quads16-half", "quads-wide",
-                                                 "quads16-wide", "quads-half-wide", "quads16-half-wide")}
+                                                 "quads16-wide", "quads-half-wide", "quads16-half-wide",
+                                                 "quads-wide-clamp", "quads-half-wide-clamp",
+                                                 "quads16-half-wide-clamp", "quads-half2", "quads16-half2")}
 VARIANTS.update(QUAD_VARIANTS)
 
 
@@ -193,7 +195,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
         tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
                                       translation=[3.0, -2.0, 5.0])
-        tilted_kernels = [k for k in ("columns", "quads-wide", "quads16-wide", "quads-half-wide", "quads16-half-wide")
+        tilted_kernels = [k for k in ("columns", "quads-wide", "quads-half-wide", "quads-wide-clamp", "quads-half2")
                           if k in kernels]
         t_rows, t_vols, _, t_weights = _backprojection_rows(tilted, grid, device, filtered, tilted_kernels,
                                                             label + " tilted", repeat)
@@ -231,7 +233,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                                        backprojector="half"), device=device, repeat=repeat)
         rows.append({"name": "fdk device->device (half)", "size": label, "seconds": t["seconds"],
                      "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-        for name in [k for k in ("quads16-wide", "quads16-half-wide") if on_gpu and k in kernels]:
+        for name in [k for k in ("quads-wide-clamp", "quads-half-wide-clamp", "quads-half2") if on_gpu and k in kernels]:
             t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],

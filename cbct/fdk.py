@@ -804,10 +804,16 @@ def _zero_negligible_z_steps(matrices: np.ndarray, shape: tuple[int, int, int]) 
 
 # internal kernel names of _Backprojector (benchmarked against the public ones):
 # the quad-stack column kernels of kernels.quad_backprojection, name -> (voxels per column,
-# half-precision quads, wide loads)
-_QUAD_KERNELS = {"quads": (8, False, False), "quads16": (16, False, False), "quads-half": (8, True, False),
-                 "quads16-half": (16, True, False), "quads-wide": (8, False, True), "quads16-wide": (16, False, True),
-                 "quads-half-wide": (8, True, True), "quads16-half-wide": (16, True, True)}
+# half-precision quads, wide loads, rows clamped instead of tested, f16x2 row interpolation)
+_QUAD_KERNELS = {"quads": (8, False, False, False, False), "quads16": (16, False, False, False, False),
+                 "quads-half": (8, True, False, False, False), "quads16-half": (16, True, False, False, False),
+                 "quads-wide": (8, False, True, False, False), "quads16-wide": (16, False, True, False, False),
+                 "quads-half-wide": (8, True, True, False, False),
+                 "quads16-half-wide": (16, True, True, False, False),
+                 "quads-wide-clamp": (8, False, True, True, False),
+                 "quads-half-wide-clamp": (8, True, True, True, False),
+                 "quads16-half-wide-clamp": (16, True, True, True, False),
+                 "quads-half2": (8, True, True, True, True), "quads16-half2": (16, True, True, True, True)}
 
 
 # What "columns" runs on CUDA unless told otherwise: float32 quads of the filtered stack, one
@@ -884,8 +890,9 @@ class _Backprojector:
 
             self.wp.load_module(quad, device=device)
             self.quad = quad
-            self.quad_column, self.quad_half, wide = _QUAD_KERNELS[kernel]
-            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half, wide)
+            self.quad_column, self.quad_half, wide, clamped, self.quad_packed = _QUAD_KERNELS[kernel]
+            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half, wide, clamped,
+                                                             self.quad_packed)
         if kernel != "voxel":
             from kernels import fast_backprojection as fast
 
@@ -922,7 +929,8 @@ class _Backprojector:
             if self.kernel in _QUAD_KERNELS and filtered.dtype == wp.float32:
                 n, nv2, nu2 = filtered.shape
                 quads = wp.empty((n, nv2 - 1, nu2 - 1), dtype=wp.vec4h if self.quad_half else wp.vec4, device=device)
-                make = self.quad.half_quads_from_padded if self.quad_half else self.quad.quads_from_padded
+                make = (self.quad.packed_quads_from_padded if self.quad_packed else
+                        self.quad.half_quads_from_padded if self.quad_half else self.quad.quads_from_padded)
                 wp.launch(make, dim=quads.shape, inputs=[filtered, quads], device=device)
                 return quads
             if self.kernel == "texture" and not isinstance(filtered, wp.Texture3D):

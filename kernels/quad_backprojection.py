@@ -72,6 +72,85 @@ return wp::vec_t<4, wp::float32>(wp::half_to_float(q[0]), wp::half_to_float(q[1]
 """
 
 
+_RAW_LOAD_HALF = _ADDRESS + """
+#if defined(__CUDA_ARCH__)
+const uint2 raw = __ldg(reinterpret_cast<const uint2*>(p));
+return wp::vec_t<2, wp::uint32>(raw.x, raw.y);
+#else
+const wp::uint32* q = reinterpret_cast<const wp::uint32*>(p);
+return wp::vec_t<2, wp::uint32>(q[0], q[1]);
+#endif
+"""
+
+_HALVES_TO_FLOAT = """
+const wp::uint32 words[2] = {raw[0], raw[1]};
+const wp::half* q = reinterpret_cast<const wp::half*>(words);
+return wp::vec_t<4, wp::float32>(wp::half_to_float(q[0]), wp::half_to_float(q[1]), wp::half_to_float(q[2]),
+                                 wp::half_to_float(q[3]));
+"""
+
+
+# Packed variant: the quad stored as two column pairs, word 0 = (p(r, c), p(r + 1, c)), word 1 =
+# (p(r, c + 1), p(r + 1, c + 1)), so that the interpolation along the detector row is one
+# f16x2 subtract and one f16x2 FMA for both rows at once; the result is widened to float32
+# and interpolated between the rows there.  (The CPU build emulates the f16x2 rounding.)
+_PACKED_LERP = """
+#if defined(__CUDA_ARCH__)
+unsigned int diff, pair;
+asm("sub.rn.f16x2 %0, %1, %2;" : "=r"(diff) : "r"(raw[1]), "r"(raw[0]));
+asm("fma.rn.f16x2 %0, %1, %2, %3;" : "=r"(pair) : "r"(fc2), "r"(diff), "r"(raw[0]));
+const wp::half* h = reinterpret_cast<const wp::half*>(&pair);
+const float top = wp::half_to_float(h[0]);
+const float bottom = wp::half_to_float(h[1]);
+#else
+const wp::uint32 words[2] = {raw[0], raw[1]};
+const wp::half* q = reinterpret_cast<const wp::half*>(words);
+const wp::half* f = reinterpret_cast<const wp::half*>(&fc2);
+const float fch = wp::half_to_float(f[0]);
+float pair[2];
+for (int i = 0; i < 2; ++i) {
+    const float d = wp::half_to_float(wp::float_to_half(wp::half_to_float(q[2 + i]) - wp::half_to_float(q[i])));
+    pair[i] = wp::half_to_float(wp::float_to_half(fmaf(fch, d, wp::half_to_float(q[i]))));
+}
+const float top = pair[0];
+const float bottom = pair[1];
+#endif
+return top + fr * (bottom - top);
+"""
+
+_PACK_FRACTION = """
+const wp::half h = wp::float_to_half(x);
+const unsigned short bits = *reinterpret_cast<const unsigned short*>(&h);
+return (wp::uint32(bits) << 16) | wp::uint32(bits);
+"""
+
+
+@wp.func_native(_PACKED_LERP)
+def packed_lerp(raw: wp.vec2ui, fc2: wp.uint32, fr: float) -> float:
+    """Bilinear value of a packed quad (see ``_PACKED_LERP``): ``fc2`` the column fraction as
+    f16x2 (:func:`pack_fraction`), ``fr`` the row fraction."""
+    ...
+
+
+@wp.func_native(_PACK_FRACTION)
+def pack_fraction(x: float) -> wp.uint32:
+    """``x`` rounded to float16, in both halves of a 32-bit word (an f16x2 operand)."""
+    ...
+
+
+@wp.func_native(_RAW_LOAD_HALF)
+def load_half_quad_raw(a: wp.array3d(dtype=wp.vec4h), k: int, r: int, c: int) -> wp.vec2ui:
+    """The bits of ``a[k, r, c]`` by one 8-byte load (converted later, so that a column's loads
+    are all issued before the first result is used)."""
+    ...
+
+
+@wp.func_native(_HALVES_TO_FLOAT)
+def halves_to_float(raw: wp.vec2ui) -> wp.vec4:
+    """The four float16 of :func:`load_half_quad_raw` as float32."""
+    ...
+
+
 @wp.func_native(_WIDE_LOAD)
 def load_quad(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
     """``a[k, r, c]`` by one 16-byte load (quads, and the matrix rows as a 3-D array of vec4)."""
@@ -103,16 +182,34 @@ def half_quads_from_padded(
                               wp.float16(padded[k, r + 1, c]), wp.float16(padded[k, r + 1, c + 1]))
 
 
+@wp.kernel
+def packed_quads_from_padded(
+    padded: wp.array3d(dtype=wp.float32),
+    quads: wp.array3d(dtype=wp.vec4h),
+):
+    k, r, c = wp.tid()
+    quads[k, r, c] = wp.vec4h(wp.float16(padded[k, r, c]), wp.float16(padded[k, r + 1, c]),
+                              wp.float16(padded[k, r, c + 1]), wp.float16(padded[k, r + 1, c + 1]))
+
+
 @functools.lru_cache(maxsize=None)
-def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False):
+def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False, clamped: bool = False,
+                             packed: bool = False):
     """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``;
     ``wide``: quads and matrix rows are read by one wide load each (``matrices`` then is a
-    ``(n_views, 3, 1)`` array of vec4).
+    ``(n_views, 3, 1)`` array of vec4); ``clamped``: on the constant-depth path the row is
+    clamped into the zero border instead of tested, so the column's loads carry no branch and
+    can all be in flight at once (a row below the stack samples the top border row with weight
+    0, one past it the bottom border row with weight 1: exactly zero either way); ``packed``
+    (with ``half``, ``wide``, ``clamped``): the quads of :func:`packed_quads_from_padded`,
+    interpolated along the row in f16x2 arithmetic on the constant-depth path.
 
     Launch with ``dim = n_columns * tiles_y * tiles_x * TILE_X * TILE_Y`` (1-D) where
     ``n_columns = ceil((z_stop - z_start) / column)``, ``tiles_x = ceil(nx / TILE_X)``,
     ``tiles_y = ceil(ny / TILE_Y)``."""
     quad_type = wp.vec4h if half else wp.vec4
+
+    assert not packed or (half and wide and clamped), "packed quads need half, wide and clamped"
 
     @wp.func
     def fetch(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
@@ -170,6 +267,7 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
         # (0, nu + 1) x (0, nv + 1) there, where int() is the floor
         cu = float(quads.shape[2])  # nu + 1
         cv = float(quads.shape[1])  # nv + 1
+        last_row = quads.shape[1] - 1  # nv: its quads' second row is the bottom border
 
         acc = wp.vector(dtype=wp.float32, length=column)
         for k in range(wp.static(column)):
@@ -193,7 +291,40 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
                     scale = weight * inv_w * inv_w
                     rp = p1 * inv_w + 1.0
                     drp = m1[2] * inv_w
-                    for k in range(wp.static(column)):
+                    if wp.static(packed):
+                        raw = wp.matrix(dtype=wp.uint32, shape=(column, 2))
+                        fractions = wp.vector(dtype=wp.float32, length=column)
+                        for k in range(wp.static(column)):
+                            ri = wp.min(wp.max(int(rp), 0), last_row)
+                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
+                            raw[k] = load_half_quad_raw(quads, view, ri, ci)
+                            rp = rp + drp
+                        fc2 = pack_fraction(fc)
+                        for k in range(wp.static(column)):
+                            acc[k] = acc[k] + scale * packed_lerp(raw[k], fc2, fractions[k])
+                    elif wp.static(clamped and half and wide):
+                        # every load of the column first (raw bits), then the arithmetic: the
+                        # loads are all in flight at once
+                        raw = wp.matrix(dtype=wp.uint32, shape=(column, 2))
+                        fractions = wp.vector(dtype=wp.float32, length=column)
+                        for k in range(wp.static(column)):
+                            ri = wp.min(wp.max(int(rp), 0), last_row)
+                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
+                            raw[k] = load_half_quad_raw(quads, view, ri, ci)
+                            rp = rp + drp
+                        for k in range(wp.static(column)):
+                            acc[k] = acc[k] + scale * lerp4(halves_to_float(raw[k]), fc, fractions[k])
+                    elif wp.static(clamped):
+                        samples = wp.matrix(dtype=wp.float32, shape=(column, 4))
+                        fractions = wp.vector(dtype=wp.float32, length=column)
+                        for k in range(wp.static(column)):
+                            ri = wp.min(wp.max(int(rp), 0), last_row)
+                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
+                            samples[k] = fetch(quads, view, ri, ci)
+                            rp = rp + drp
+                        for k in range(wp.static(column)):
+                            acc[k] = acc[k] + scale * lerp4(samples[k], fc, fractions[k])
+                    for k in range(wp.static(0 if clamped else column)):
                         if rp > 0.0 and rp < cv:
                             ri = int(rp)
                             acc[k] = acc[k] + scale * lerp4(fetch(quads, view, ri, ci), fc, rp - float(ri))
@@ -206,7 +337,10 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
                     if cp > 0.0 and cp < cu and rp > 0.0 and rp < cv:
                         ci = int(cp)
                         ri = int(rp)
-                        value = lerp4(fetch(quads, view, ri, ci), cp - float(ci), rp - float(ri))
+                        q = fetch(quads, view, ri, ci)
+                        if wp.static(packed):  # stored as column pairs
+                            q = wp.vec4(q[0], q[2], q[1], q[3])
+                        value = lerp4(q, cp - float(ci), rp - float(ri))
                         acc[k] = acc[k] + weight * inv_w * inv_w * value
                     p0 = p0 + m0[2]
                     p1 = p1 + m1[2]

@@ -534,7 +534,7 @@ def test_cpu_column_kernels_match_the_bilinear_reference_on_both_paths(monkeypat
 @pytest.mark.parametrize("device", DEVICES)
 def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
     """The quad-stack column kernels (8 and 16 voxels per thread, float32 and float16 quads,
-    element-wise and wide loads)
+    element-wise and wide loads, rows tested or clamped into the border)
     on circular views (constant column and depth along z) and tilted random poses in one
     call, in two view chunks, with a grid whose planes are not a multiple of the column length
     and whose x, y are not multiples of the 32 x 8 thread tiles, against the float64 reference."""
@@ -543,12 +543,13 @@ def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
     rng = np.random.default_rng(29)
     g = cbct.concatenate([circular_geometry(rng.uniform(0, 2 * np.pi, 4), 90.0, 150.0, (2.0, 1.6), (21, 25)),
                           random_geometry(rng, n=4, shape=(21, 25), distance=90.0)])
-    grid = VolumeGrid((37, 11, 35), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -4.0))
+    grid = VolumeGrid((37, 11, 35), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -14.0))
+    # (the grid's planes project above the detector's first row and past its last one)
     filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
     weights = rng.uniform(0.5, 1.5, g.n_views)
     ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
     m = _voxel_matrices(g, grid)
-    for name, (column, half, wide) in _QUAD_KERNELS.items():
+    for name, (column, half, wide, clamped, packed) in _QUAD_KERNELS.items():
         bp = _Backprojector(grid, device, name)
         bp.add(filtered[:3], m[:3], weights[:3])
         bp.add(filtered[3:], m[3:], weights[3:])
