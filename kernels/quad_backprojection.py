@@ -197,19 +197,23 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
                              packed: bool = False):
     """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``;
     ``wide``: quads and matrix rows are read by one wide load each (``matrices`` then is a
-    ``(n_views, 3, 1)`` array of vec4); ``clamped``: on the constant-depth path the row is
-    clamped into the zero border instead of tested, so the column's loads carry no branch and
-    can all be in flight at once (a row below the stack samples the top border row with weight
-    0, one past it the bottom border row with weight 1: exactly zero either way); ``packed``
-    (with ``half``, ``wide``, ``clamped``): the quads of :func:`packed_quads_from_padded`,
-    interpolated along the row in f16x2 arithmetic on the constant-depth path.
+    ``(n_views, 3, 1)`` array of vec4); ``clamped``: sample coordinates are clamped into the
+    zero border instead of tested, so a column's loads carry no branch and are all issued
+    before the first is used (a row or column before the stack samples its first border line
+    with weight 0, one past it the last border line with weight 1: exactly zero either way; on
+    the general path only for views whose depth is positive along the whole column, else the
+    tested loop runs); ``packed`` (with ``half``, ``wide``, ``clamped``): the quads of
+    :func:`packed_quads_from_padded`, interpolated along the detector row in f16x2 arithmetic.
 
     Launch with ``dim = n_columns * tiles_y * tiles_x * TILE_X * TILE_Y`` (1-D) where
     ``n_columns = ceil((z_stop - z_start) / column)``, ``tiles_x = ceil(nx / TILE_X)``,
     ``tiles_y = ceil(ny / TILE_Y)``."""
-    quad_type = wp.vec4h if half else wp.vec4
-
     assert not packed or (half and wide and clamped), "packed quads need half, wide and clamped"
+    quad_type = wp.vec4h if half else wp.vec4
+    # what a sample's load leaves in registers until it is interpolated: the float16 bits
+    # (two words) for wide half loads, else four float32
+    raw_words, raw_dtype = (2, wp.uint32) if half and wide else (4, wp.float32)
+    raw_type = wp.types.vector(length=raw_words, dtype=raw_dtype)
 
     @wp.func
     def fetch(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
@@ -220,6 +224,13 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
         else:
             q = quads[k, r, c]
             return wp.vec4(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+    @wp.func
+    def fetch_raw(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
+        if wp.static(wide and half):
+            return load_half_quad_raw(quads, k, r, c)
+        else:
+            return fetch(quads, k, r, c)
 
     @wp.func
     def row_of(matrices: wp.array3d(dtype=wp.vec4), view: int, r: int):
@@ -233,6 +244,15 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
         top = q[0] + fc * (q[1] - q[0])
         bottom = q[2] + fc * (q[3] - q[2])
         return top + fr * (bottom - top)
+
+    @wp.func
+    def interpolate(raw: raw_type, fc: float, fr: float):
+        if wp.static(packed):
+            return packed_lerp(raw, pack_fraction(fc), fr)
+        elif wp.static(wide and half):
+            return lerp4(halves_to_float(raw), fc, fr)
+        else:
+            return lerp4(raw, fc, fr)
 
     @wp.kernel(module="unique", module_options={"fast_math": True, "enable_backward": False})
     def backproject_quads(
@@ -267,6 +287,7 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
         # (0, nu + 1) x (0, nv + 1) there, where int() is the floor
         cu = float(quads.shape[2])  # nu + 1
         cv = float(quads.shape[1])  # nv + 1
+        last_col = quads.shape[2] - 1  # nu: its quads' second column is the right border
         last_row = quads.shape[1] - 1  # nv: its quads' second row is the bottom border
 
         acc = wp.vector(dtype=wp.float32, length=column)
@@ -291,44 +312,43 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
                     scale = weight * inv_w * inv_w
                     rp = p1 * inv_w + 1.0
                     drp = m1[2] * inv_w
-                    if wp.static(packed):
-                        raw = wp.matrix(dtype=wp.uint32, shape=(column, 2))
-                        fractions = wp.vector(dtype=wp.float32, length=column)
+                    if wp.static(clamped):
+                        # every load of the column first, then the arithmetic
+                        raws = wp.matrix(dtype=raw_dtype, shape=(column, raw_words))
+                        row_fractions = wp.vector(dtype=wp.float32, length=column)
                         for k in range(wp.static(column)):
                             ri = wp.min(wp.max(int(rp), 0), last_row)
-                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
-                            raw[k] = load_half_quad_raw(quads, view, ri, ci)
-                            rp = rp + drp
-                        fc2 = pack_fraction(fc)
-                        for k in range(wp.static(column)):
-                            acc[k] = acc[k] + scale * packed_lerp(raw[k], fc2, fractions[k])
-                    elif wp.static(clamped and half and wide):
-                        # every load of the column first (raw bits), then the arithmetic: the
-                        # loads are all in flight at once
-                        raw = wp.matrix(dtype=wp.uint32, shape=(column, 2))
-                        fractions = wp.vector(dtype=wp.float32, length=column)
-                        for k in range(wp.static(column)):
-                            ri = wp.min(wp.max(int(rp), 0), last_row)
-                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
-                            raw[k] = load_half_quad_raw(quads, view, ri, ci)
+                            row_fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
+                            raws[k] = fetch_raw(quads, view, ri, ci)
                             rp = rp + drp
                         for k in range(wp.static(column)):
-                            acc[k] = acc[k] + scale * lerp4(halves_to_float(raw[k]), fc, fractions[k])
-                    elif wp.static(clamped):
-                        samples = wp.matrix(dtype=wp.float32, shape=(column, 4))
-                        fractions = wp.vector(dtype=wp.float32, length=column)
+                            acc[k] = acc[k] + scale * interpolate(raws[k], fc, row_fractions[k])
+                    else:
                         for k in range(wp.static(column)):
-                            ri = wp.min(wp.max(int(rp), 0), last_row)
-                            fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
-                            samples[k] = fetch(quads, view, ri, ci)
+                            if rp > 0.0 and rp < cv:
+                                ri = int(rp)
+                                acc[k] = acc[k] + scale * lerp4(fetch(quads, view, ri, ci), fc, rp - float(ri))
                             rp = rp + drp
-                        for k in range(wp.static(column)):
-                            acc[k] = acc[k] + scale * lerp4(samples[k], fc, fractions[k])
-                    for k in range(wp.static(0 if clamped else column)):
-                        if rp > 0.0 and rp < cv:
-                            ri = int(rp)
-                            acc[k] = acc[k] + scale * lerp4(fetch(quads, view, ri, ci), fc, rp - float(ri))
-                        rp = rp + drp
+            elif wp.static(clamped) and p2 > 0.0 and p2 + float(wp.static(column - 1)) * m2[2] > 0.0:
+                raws = wp.matrix(dtype=raw_dtype, shape=(column, raw_words))
+                col_fractions = wp.vector(dtype=wp.float32, length=column)
+                row_fractions = wp.vector(dtype=wp.float32, length=column)
+                scales = wp.vector(dtype=wp.float32, length=column)
+                for k in range(wp.static(column)):
+                    inv_w = 1.0 / p2
+                    cp = p0 * inv_w + 1.0
+                    rp = p1 * inv_w + 1.0
+                    ci = wp.min(wp.max(int(cp), 0), last_col)
+                    ri = wp.min(wp.max(int(rp), 0), last_row)
+                    col_fractions[k] = wp.clamp(cp - float(ci), 0.0, 1.0)
+                    row_fractions[k] = wp.clamp(rp - float(ri), 0.0, 1.0)
+                    scales[k] = weight * inv_w * inv_w
+                    raws[k] = fetch_raw(quads, view, ri, ci)
+                    p0 = p0 + m0[2]
+                    p1 = p1 + m1[2]
+                    p2 = p2 + m2[2]
+                for k in range(wp.static(column)):
+                    acc[k] = acc[k] + scales[k] * interpolate(raws[k], col_fractions[k], row_fractions[k])
             else:
                 for k in range(wp.static(column)):
                     inv_w = 1.0 / p2
