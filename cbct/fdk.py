@@ -819,8 +819,8 @@ _QUAD_KERNELS = {"quads": (8, False, False, False, False), "quads16": (16, False
 # What "columns" runs on CUDA unless told otherwise: float32 quads of the filtered stack, one
 # 16-byte load per sample (H100, 512^3 x 360 views of 1014 x 374: 78 ms and FDK on the device in
 # 83 ms, max error 1.6e-4 of the float64 reference, vs 125 ms / 151 ms for the scalar column
-# kernel; benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False and the
-# streaming path.
+# kernel; benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False.  (The
+# streaming planner books the quad stack of each view chunk: cbct.streaming._kernel_copy_bytes.)
 CUDA_COLUMNS_KERNEL = "quads-wide"
 # "half": float16 quads (8-byte loads): 55 ms, FDK 70 ms, max error 3.3e-4 on the same card
 HALF_KERNEL = "quads-half-wide"

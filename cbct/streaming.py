@@ -269,10 +269,18 @@ def _device_filter_bytes(nv: int, nu: int, short: bool) -> int:
     return per
 
 
-def _streaming_cpu_tuned(backprojector: str, device: str):
-    """``cpu_tuned`` for the streaming backprojector: None (the default kernel) on the CPU,
-    False (the scalar column kernel, whose memory the planner books) for "columns" on CUDA."""
-    return False if backprojector == "columns" and device != "cpu" else None
+def _kernel_copy_bytes(backprojector: str, device: str, nv: int, nu: int) -> int:
+    """Bytes per view of the copy of a chunk the backprojection kernel samples besides the
+    bordered views: the quad stack of the quad kernels (16 bytes per quad, 8 for float16;
+    :mod:`kernels.quad_backprojection`), the 3-D texture, else nothing."""
+    from .fdk import _QUAD_KERNELS, _resolve_kernel
+
+    kernel = _resolve_kernel(backprojector, device, None)
+    if kernel in _QUAD_KERNELS:
+        return (nv + 1) * (nu + 1) * (8 if _QUAD_KERNELS[kernel][1] else 16)
+    if kernel == "texture":
+        return (nv + 2) * (nu + 2) * 4
+    return 0
 
 
 def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None, backprojector: str = "columns",
@@ -289,39 +297,41 @@ def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=
     """
     from .fdk import BACKPROJECTORS, _slab_alignment
 
-    streamed = [k for k in BACKPROJECTORS if k != "half"]  # the planner books these kernels' memory
-    if backprojector not in streamed:
-        raise ValueError(f"backprojector: expected one of {', '.join(streamed)} for the streaming path, got {backprojector!r}")
+    if backprojector not in BACKPROJECTORS:
+        raise ValueError(f"backprojector: expected one of {', '.join(BACKPROJECTORS)}, got {backprojector!r}")
     device = resolve_device(device)
     budget = None if memory_bytes is None else parse_memory(memory_bytes)
     n, (nv, nu) = geometry.n_views, geometry.shape
     nz, ny, nx = grid.shape
     cuda = device != "cpu" if separate_pools is None else bool(separate_pools)
-    device_filter = cuda and backprojector in ("columns", "texture")
+    device_filter = cuda and backprojector != "voxel"
     padded = backprojector != "voxel"
     view_store = (nv + 2) * (nu + 2) * 4 if padded else nv * nu * 4
     view_raw = nv * nu * 4
     plane = ny * nx * 4
     volume_bytes = nz * plane
-    align = min(_slab_alignment(backprojector, device, _streaming_cpu_tuned(backprojector, device)), nz)
+    align = min(_slab_alignment(backprojector, device), nz)
     fixed = _FIXED_BYTES + _PER_VIEW_FIXED_BYTES * n
     store_bytes = n * view_store
     host_filter = _host_filter_bytes(nv, nu, short_scan)
-    texture = backprojector == "texture"
+    kernel_copy = _kernel_copy_bytes(backprojector, device, nv, nu)
 
     if budget is None:
         chunk = min(n, _views_per_pixels(nv * nu))
         store = "device" if cuda else "host"
         slabs = ((0, nz),)
-        peak = {"host": fixed + store_bytes * (not cuda) + chunk * (view_raw + host_filter) + volume_bytes,
-                "device": (store_bytes + chunk * _device_filter_bytes(nv, nu, short_scan) + volume_bytes) if cuda else 0}
+        copy = chunk * kernel_copy
+        peak = {"host": fixed + store_bytes * (not cuda) + max(chunk * (view_raw + host_filter), copy * (not cuda))
+                + volume_bytes,
+                "device": (store_bytes + max(chunk * _device_filter_bytes(nv, nu, short_scan), copy) + volume_bytes)
+                if cuda else 0}
         return FdkPlan(None, device, cuda, backprojector, device_filter, store, store_bytes, chunk, chunk, nz, slabs,
                        nz, result_in_memory, peak)
 
     planner = _plan_fdk_cuda if cuda else _plan_fdk_cpu
     args = dict(budget=budget, device=device, backprojector=backprojector, device_filter=device_filter, n=n, nv=nv,
                 nu=nu, nz=nz, plane=plane, align=align, fixed=fixed, view_raw=view_raw, view_store=view_store,
-                store_bytes=store_bytes, host_filter=host_filter, texture=texture, short=short_scan,
+                store_bytes=store_bytes, host_filter=host_filter, kernel_copy=kernel_copy, short=short_scan,
                 result_in_memory=result_in_memory)
     def attempt(budget):
         # the filtered views stay in memory (on the device for CUDA) when that leaves room, else spill
@@ -372,7 +382,7 @@ def _smallest_budget(attempt, refused: int) -> int | None:
 
 
 def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz, plane, align, fixed, view_raw,
-                  view_store, store_bytes, host_filter, texture, short, result_in_memory, store) -> FdkPlan:
+                  view_store, store_bytes, host_filter, kernel_copy, short, result_in_memory, store) -> FdkPlan:
     """CPU: one pool for everything."""
     ny_nx = plane // 4
     volume_bytes = nz * plane
@@ -383,12 +393,15 @@ def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz
         raise _too_small(budget, resident + per_view_filter, what, _TO_FILE if result_in_memory else "give a larger budget")
     filter_chunk = int(min(n, (budget - resident) // per_view_filter))
     avail = budget - resident
-    chunk_cost = view_store if store == "disk" else 0
+    chunk_cost = (view_store if store == "disk" else 0) + kernel_copy
     if result_in_memory:
-        bp_chunk = n if store == "host" else int(min(n, avail // view_store))
+        bp_chunk = n if chunk_cost == 0 else int(min(n, avail // chunk_cost))
+        if bp_chunk < 1:
+            raise _too_small(budget, resident + chunk_cost, "backprojecting one view besides the returned volume",
+                             _TO_FILE)
         slab_planes = nz
     else:
-        bp_chunk = n if store == "host" else int(min(n, max(1, (avail // 8) // view_store)))
+        bp_chunk = n if chunk_cost == 0 else int(min(n, max(1, (avail // 8) // chunk_cost)))
         if chunk_cost:  # the view chunk shrinks (to one view) before the slab drops below `align` planes
             bp_chunk = int(max(1, min(bp_chunk, (avail - align * plane) // chunk_cost)))
         slab_planes = min(nz, _floor_to((avail - bp_chunk * chunk_cost) // plane, align))
@@ -403,7 +416,7 @@ def _plan_fdk_cpu(*, budget, device, backprojector, device_filter, n, nv, nu, nz
 
 
 def _plan_fdk_cuda(*, budget, device, backprojector, device_filter, n, nv, nu, nz, plane, align, fixed, view_raw,
-                   view_store, store_bytes, host_filter, texture, short, result_in_memory, store) -> FdkPlan:
+                   view_store, store_bytes, host_filter, kernel_copy, short, result_in_memory, store) -> FdkPlan:
     """CUDA: the budget bounds the device pool and the host pool, each."""
     ny_nx = plane // 4
     volume_bytes = nz * plane
@@ -423,7 +436,7 @@ def _plan_fdk_cuda(*, budget, device, backprojector, device_filter, n, nv, nu, n
         raise _too_small(budget, host_resident + host_per_view, what, _TO_FILE if result_in_memory else "give a larger budget")
     filter_chunk = int(min(n, (budget - dev_resident) // max(1, dev_per_view), (budget - host_resident) // host_per_view))
     # phase 2 (backprojection): slab + chunk on the device; chunk, staging or result on the host
-    dev_chunk_cost = (view_store if store != "device" else 0) + (view_store if texture else 0)
+    dev_chunk_cost = (view_store if store != "device" else 0) + kernel_copy
     host_chunk_cost = view_store if store == "disk" else 0
     avail_dev = budget - dev_resident
     bp_chunk = n if dev_chunk_cost == 0 else int(min(n, max(1, (avail_dev // 8) // dev_chunk_cost)))
@@ -828,10 +841,10 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
     nz, ny, nx = grid.shape
     n = len(weights)
     view_shape = store["view_shape"]
-    view_bytes = int(np.prod(view_shape)) * 4
     padded = plan.backprojector != "voxel"
     chunk = plan.backprojection_chunk
     cuda = plan.separate_pools
+    kernel_copy = _kernel_copy_bytes(plan.backprojector, device, view_shape[0] - 2, view_shape[1] - 2) if padded else 0
     # buffers reused by every slab
     slab_buffer = None
     if not (result is not None and not cuda):
@@ -856,10 +869,7 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
         else:
             volume = slab_buffer[: z1 - z0]
             volume.zero_()
-        # the scalar column kernel on CUDA (cpu_tuned=False): the plan books its chunk memory
-        # (the quad kernels' stacks take two to four times more)
-        bp = _Backprojector(grid, device, plan.backprojector, z_range=(z0, z1), volume=volume,
-                            cpu_tuned=_streaming_cpu_tuned(plan.backprojector, device))
+        bp = _Backprojector(grid, device, plan.backprojector, z_range=(z0, z1), volume=volume)
         for a in range(0, n, chunk):
             b = min(a + chunk, n)
             if store["where"] == "device":
@@ -872,7 +882,8 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
             if chunk_device is not None:
                 wp.copy(chunk_device[: b - a], views)
                 views = chunk_device[: b - a]
-            with ledger.hold("texture", (b - a) * view_bytes if plan.backprojector == "texture" else 0, "device"):
+            # the kernel's copy of the chunk (quads or texture): the plan books it
+            with ledger.hold("kernel copy", (b - a) * kernel_copy, "device" if cuda else "host"):
                 bp.add(views, mats[a:b], weights[a:b], padded=padded)
             step(b - a, f"backprojected {b}/{n} views" + (f" into slab {s + 1}/{n_slabs}" if n_slabs > 1 else ""))
         _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda)

@@ -956,13 +956,32 @@ def test_iterative_bad_input_is_named_before_any_iteration():
     assert not zero.any() and zero_norms.tolist() == [0.0]  # A^T b = 0: nothing to fit
 
 
-def test_streaming_refuses_the_half_backprojector():
-    """The streaming planner books the other kernels' memory, not the float16 quads'."""
-    from cbct.streaming import plan_fdk
+def test_streaming_plans_book_the_quad_stacks():
+    """The streaming planner books the quad kernels' copy of each view chunk: 8 bytes per quad
+    for "half", 16 for the float32 quads that "columns" runs on CUDA, nothing for the CPU's
+    column kernel; with the stack in memory, a budget with room for a few views' quads gives
+    a chunk of that many views (the CPU's columns take the whole stack at once)."""
+    from cbct.streaming import _kernel_copy_bytes, plan_fdk
 
-    g = random_geometry(np.random.default_rng(7), n=5, shape=(17, 23), distance=70.0)
-    with pytest.raises(ValueError, match="streaming path"):
-        plan_fdk(g, VolumeGrid((13, 11, 12), 1.0), memory_bytes="1GB", device="cpu", backprojector="half")
+    quads = 18 * 24  # (nv + 1) x (nu + 1)
+    assert [_kernel_copy_bytes(k, d, 17, 23) for k, d in (("half", "cpu"), ("columns", "cpu"), ("half", "cuda"),
+                                                           ("columns", "cuda"), ("voxel", "cuda"))] == \
+        [8 * quads, 0, 8 * quads, 16 * quads, 0]
+    g = random_geometry(np.random.default_rng(7), n=40, shape=(17, 23), distance=70.0)
+    grid = VolumeGrid((13, 11, 12), 1.0)
+    roomy = plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
+    assert roomy.store == "host" and roomy.backprojection_chunk == 40
+    from cbct import streaming
+
+    # what stays resident: the fixed allowance, the filtered stack and the returned volume
+    resident = (streaming._FIXED_BYTES + streaming._PER_VIEW_FIXED_BYTES * 40 + 40 * 19 * 25 * 4
+                + grid.n_voxels * 4)
+    for views in (12, 13, 30):
+        budget = resident + views * 8 * quads + 5
+        plan = plan_fdk(g, grid, memory_bytes=budget, device="cpu", backprojector="half")
+        assert plan.store == "host" and plan.backprojection_chunk == views
+        assert max(plan.estimated_peak.values()) <= budget
+        assert plan_fdk(g, grid, memory_bytes=budget, device="cpu", backprojector="columns").backprojection_chunk == 40
 
 
 @pytest.mark.parametrize("device", DEVICES)

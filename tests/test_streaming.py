@@ -53,7 +53,8 @@ PROJECTIONS = RNG.random((GEOMETRY.n_views, *GEOMETRY.shape), dtype=np.float32)
 
 @pytest.fixture(scope="module")
 def reference():
-    return {k: cbct.fdk(PROJECTIONS, GEOMETRY, GRID, device="cpu", backprojector=k) for k in ("columns", "voxel", "texture")}
+    return {k: cbct.fdk(PROJECTIONS, GEOMETRY, GRID, device="cpu", backprojector=k)
+            for k in ("columns", "voxel", "texture", "half")}
 
 
 def _warm_up():
@@ -62,7 +63,8 @@ def _warm_up():
 
 
 # -- FDK ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("kernel, budget", [("columns", 400_000), ("voxel", 350_000), ("texture", 360_000)])
+@pytest.mark.parametrize("kernel, budget", [("columns", 400_000), ("voxel", 350_000), ("texture", 360_000),
+                                            ("half", 360_000)])
 def test_fdk_streaming_with_a_tiny_budget_is_bit_identical_to_the_in_memory_fdk(tmp_path, reference, kernel, budget):
     # the budgets force: filtered views on disk, several slabs, several chunks of each kind
     _warm_up()
@@ -85,8 +87,11 @@ def test_fdk_streaming_with_a_tiny_budget_is_bit_identical_to_the_in_memory_fdk(
     volume = np.concatenate([pieces[s] for s in starts])
     assert np.array_equal(bits(volume), bits(reference[kernel]))
     # the booked peak respects the budget, and so do numpy's real allocations plus Warp's slab
+    # and the kernel's copy of a chunk (texture, or the float16 quads of "half")
     assert stats["peak_host_bytes"] <= budget
-    warp_bytes = plan["slab_planes"] * GRID.ny * GRID.nx * 4
+    copy_per_view = {"texture": (GEOMETRY.nv + 2) * (GEOMETRY.nu + 2) * 4,
+                     "half": (GEOMETRY.nv + 1) * (GEOMETRY.nu + 1) * 8}.get(kernel, 0)
+    warp_bytes = plan["slab_planes"] * GRID.ny * GRID.nx * 4 + plan["backprojection_chunk"] * copy_per_view
     assert traced_peak + warp_bytes <= budget, (traced_peak, warp_bytes)
     assert os.listdir(tmp_path) == ["proj.raw"]  # the spill file is anonymous
 
