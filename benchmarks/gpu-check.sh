@@ -5,6 +5,7 @@
 #   bash benchmarks/gpu-check.sh ladder phantoms    # the 512^3 problem again + the 128^3..2048^3 ladder; phantoms
 #   bash benchmarks/gpu-check.sh scale              # out-of-core 2048^3 FDK under a 16 GB budget
 #   bash benchmarks/gpu-check.sh probe              # which tile-FFT lengths / block sizes compile
+#   bash benchmarks/gpu-check.sh texture            # the texture unit's 3-D / 2-D filtering rates
 #   bash benchmarks/gpu-check.sh study              # the sensitivity study at the dissertation's sizes (issue 7)
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
 #   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
@@ -33,10 +34,12 @@ for step in $steps; do
                    --json "$out/gpu-reconstruction-ladder.json" 2>&1 | tee "$out/bench-ladder.log" | tail -30 ;;
         study) timeout "$limit" python3 -m cbct.cli study --full --seeds 1 --device cuda --quiet --out "$out/study-full" \
                    2>&1 | tee "$out/study-full.log" | tail -20 ;;
+        texture) timeout "$limit" python3 -m benchmarks.probe_texture_rate --json "$out/gpu-probe-texture.json" 2>&1 \
+                   | tee "$out/probe-texture.log" | tail -10 ;;
         probe) timeout "$limit" python3 -m benchmarks.probe_tile_fft --json "$out/gpu-probe-tile-fft.json" 2>&1 \
                    | tee "$out/probe-tile-fft.log" | tail -40 ;;
         phantoms|scale) timeout "$limit" python3 -m benchmarks --only "$step" --device cuda \
                    --json "$out/gpu-$step.json" 2>&1 | tee "$out/bench-$step.log" | tail -20 ;;
-        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, study)"; exit 2 ;;
+        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, texture, study)"; exit 2 ;;
     esac
 done
