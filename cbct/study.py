@@ -273,6 +273,8 @@ class StudyConfig:
         if not _positive_number(self.noise_density):
             raise ValueError(f"noise_density: expected the attenuation in 1/mm of phantom density 1, a number > 0, "
                              f"got {self.noise_density!r}")
+        if self.noise_density != DEFAULT_NOISE_DENSITY and self.noise_i0 is None:
+            raise ValueError("noise_density: only used with noise_i0 (photon noise); set noise_i0 too")
         if self.cases is not None and not (isinstance(self.cases, (tuple, list))
                                            and all(_positive_int(c) for c in self.cases)):
             raise ValueError(f"cases: expected case numbers, got {self.cases!r}")

@@ -347,6 +347,11 @@ def test_noise_in_config_files_and_the_api(tmp_path):
         load_config(str(bad))
     with pytest.raises(ValueError, match="noise_electronic_sigma: only used with noise_i0"):
         StudyConfig(noise_electronic_sigma=1.0)
+    lone = tmp_path / "lone.toml"
+    lone.write_text("[study]\nnoise_density = 0.03\n")  # would be ignored without noise_i0
+    with pytest.raises(ValueError, match=r"lone.toml: noise_density: only used with noise_i0"):
+        load_config(str(lone))
+    assert StudyConfig(noise_i0=1e4, noise_density=0.03).noise_density == 0.03
     with pytest.raises(ValueError, match="noise_electronic_sigma: expected a non-negative"):
         StudyConfig(noise_i0=1e4, noise_electronic_sigma=-1.0)
     with pytest.raises(ValueError, match="noise_i0: expected"):
