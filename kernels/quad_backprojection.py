@@ -20,6 +20,15 @@ column index and its weight, and ``weight / w^2`` are computed once per column a
 only the row moves: the same sum, fewer operations.  The branch is on per-view data, the same
 for every thread of a launch, so it never diverges.
 
+Variants (:func:`backproject_quads_kernel`): ``clamped`` clamps each sample's row (and, on the
+general path, column) into the zero border instead of testing it, so the column's loads carry
+no branch and are all issued before the first result is used (sm_90 SASS of the float16
+kernel: 22 instructions per sample instead of 26, and no per-sample branch); ``packed`` stores
+the float16 quad as two column pairs and interpolates along the detector row in f16x2
+arithmetic (one subtract and one FMA for both rows; 18 instructions per sample), which adds
+one float16 rounding of the row-interpolated pair (about 2.4x the float16 kernel's error: on a
+128^3 x 90-view problem 5.7e-4 vs 2.4e-4 of the float64 reference, on the CPU's emulation).
+
 Threads are mapped to 32 x 8 tiles of (x, y) so a warp samples a compact patch of the detector
 whatever the view direction (consecutive x alone spread over the detector when the rays run
 along y).
