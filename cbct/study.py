@@ -875,11 +875,16 @@ def _write_outputs(out_dir, config, results, records, centre_slices, gold_volume
     buf = io.StringIO()
     writer = csv.writer(buf)
     freqs = results["mtf_frequencies_lp_per_mm"] or []
-    header = ["case", "seed"] + [f"{ref}_{k}" for ref in ("vs_gold", "vs_phantom") for k in METRIC_NAMES]
+    # the noise level of every row (empty: noise-free projections), so pooled CSVs stay apart
+    noise = results.get("noise") or {}
+    noise_cells = [repr(noise["i0"]) if noise else "", repr(noise["electronic_sigma"]) if noise else ""]
+    header = ["case", "seed", "noise_i0", "noise_electronic_sigma"]
+    header += [f"{ref}_{k}" for ref in ("vs_gold", "vs_phantom") for k in METRIC_NAMES]
     header += [f"mtf_{f:g}" for f in freqs]
     writer.writerow(header)
     for r in records:
-        row = [r["case"], r["seed"]] + [repr(r[ref][k]) for ref in ("vs_gold", "vs_phantom") for k in METRIC_NAMES]
+        row = [r["case"], r["seed"]] + noise_cells
+        row += [repr(r[ref][k]) for ref in ("vs_gold", "vs_phantom") for k in METRIC_NAMES]
         row += [repr(v) for v in r.get("mtf", [])]
         writer.writerow(row)
     with atomic_write(os.path.join(out_dir, "results.csv"), "w") as fh:

@@ -34,6 +34,7 @@ def test_tiny_study_writes_every_output(tmp_path, capsys):
     with open(out / "results.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 1 + 5 * 2  # case 1 once, the others once per seed
+    assert {(row["noise_i0"], row["noise_electronic_sigma"]) for row in rows} == {("", "")}  # noise-free
     # eq. 5.3 = conventional RMS / sqrt(number of voxels compared), row by row
     for row in rows:
         assert math.isclose(float(row["vs_gold_rms"]), 0.0) == math.isclose(float(row["vs_gold_rms_eq53"]), 0.0)
@@ -292,7 +293,9 @@ def test_noise_is_shared_by_every_case_and_reproducible(tiny_runs, tmp_path):
     assert np.abs((centre(noisy_dir, 1, 0) - gold) - (centre(noisy_dir, 1, 1) - gold)).max() > 0.1
     assert [c["seeds"] for c in noisy["cases"]] == [[0, 1]] * 6
     with open(noisy_dir / "results.csv", newline="") as fh:
-        assert len(list(csv.DictReader(fh))) == 6 * 2  # case 1 once per seed too
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 6 * 2  # case 1 once per seed too
+    assert {(float(row["noise_i0"]), float(row["noise_electronic_sigma"])) for row in rows} == {(1e4, 0.0)}
     again = run_study(StudyConfig(**TINY, noise_i0=1e4), str(tmp_path / "again"))
     assert json.dumps(again["cases"], sort_keys=True) == json.dumps(noisy["cases"], sort_keys=True)
     from cbct.study import noise_seed
