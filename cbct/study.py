@@ -983,6 +983,20 @@ TABLE_5_2 = {1: (0.0, 0.0, 1.0), 2: (3.6997, 0.392, 0.999485), 3: (6.48125, 0.79
              4: (4.82475, 0.551, 0.999077), 5: (6.95376, 0.985, 0.998001), 6: (18.7668, 5.412, 0.980662)}
 
 
+def ordering_verdict(a: dict, b: dict, strict: bool = True) -> str:
+    """Whether the mean of ``a`` is below (``strict``) or at most (not ``strict``) the mean of
+    ``b``, for summaries ``{"mean", "std", "n"}`` over seeds: ``"holds"``, ``"does not hold"``,
+    or, when both have several seeds and the means differ by no more than two standard errors
+    of their difference, ``"is within the seeds' spread (2 s.e. = ...)"``: the seeds cannot
+    tell the order apart."""
+    diff = b["mean"] - a["mean"]
+    if a.get("n", 1) > 1 and b.get("n", 1) > 1:
+        se = float(np.sqrt(a["std"] ** 2 / a["n"] + b["std"] ** 2 / b["n"]))
+        if abs(diff) <= 2 * se and se > 0:
+            return f"is within the seeds' spread (2 s.e. = {2 * se:.3g})"
+    return "holds" if (diff > 0 if strict else diff >= 0) else "does not hold"
+
+
 def report_markdown(results: dict, figures: dict) -> str:
     """The study report: a Table 5-2-style table, the figures, a sentence per case, and how
     the numbers compare with the dissertation's."""
@@ -1134,17 +1148,19 @@ def _comparison(results: dict) -> list[str]:
             lines.append(f"| {n} | {g['relative_error_percent']['mean']:.3f} | {e_theirs:.3f} | "
                          f"{1 - g['r']['mean']:.2e} | {1 - r_theirs:.2e} |")
     checks = []
-    e = {n: by_case[n]["vs_gold"]["relative_error_percent"]["mean"] for n in by_case}
+    stats = {n: by_case[n]["vs_gold"]["relative_error_percent"] for n in by_case}
+    e = {n: stats[n]["mean"] for n in by_case}
 
-    def verdict(a, b, claim):
+    def verdict(a, b, claim, strict=True):
         if a in e and b in e:
-            checks.append(f"- {claim}: case {a} {e[a]:.3f}% vs case {b} {e[b]:.3f}% -> "
-                          f"{'holds' if e[a] < e[b] else 'does not hold'} here (it holds in Table 5-2).")
+            outcome = ordering_verdict(stats[a], stats[b], strict)
+            checks.append(f"- {claim}: case {a} {e[a]:.3f}% vs case {b} {e[b]:.3f}% -> {outcome} here "
+                          "(it holds in Table 5-2).")
 
     verdict(2, 3, "More position error is worse (2 < 3)")
     verdict(4, 5, "More position error is worse (4 < 5)")
-    verdict(2, 4, "Adding orientation error does not help (2 < 4)")
-    verdict(3, 5, "Adding orientation error does not help (3 < 5)")
+    verdict(2, 4, "Adding orientation error does not help (2 <= 4)", strict=False)
+    verdict(3, 5, "Adding orientation error does not help (3 <= 5)", strict=False)
     verdict(4, 3, "Going from 500 to 1000 um costs more than adding 0.1 deg (4 < 3)")
     if 6 in e:
         worst = max(e, key=e.get)

@@ -96,6 +96,25 @@ def test_study_config_file_and_bad_input(tmp_path, capsys):
         StudyCase(9, "bad", detector_lever_mm=-5.0)
 
 
+def test_ordering_verdict_weighs_the_seed_spread():
+    """The report's ordering checks: a difference beyond two standard errors of the difference
+    of the means decides; within them the seeds cannot tell; one seed decides by the means;
+    equal means satisfy a non-strict claim only."""
+    from cbct.study import ordering_verdict
+
+    def summary(mean, std, n):
+        return {"mean": mean, "std": std, "n": n}
+
+    # se = sqrt(0.1^2 / 4 + 0.1^2 / 4) = 0.0707: a 0.2 gap is beyond 2 se (0.141), 0.1 is not
+    assert ordering_verdict(summary(1.0, 0.1, 4), summary(1.2, 0.1, 4)) == "holds"
+    assert ordering_verdict(summary(1.2, 0.1, 4), summary(1.0, 0.1, 4)) == "does not hold"
+    assert ordering_verdict(summary(1.0, 0.1, 4), summary(1.1, 0.1, 4)).startswith("is within the seeds' spread")
+    assert "2 s.e. = 0.141" in ordering_verdict(summary(1.0, 0.1, 4), summary(1.1, 0.1, 4))
+    assert ordering_verdict(summary(1.0, 0.0, 1), summary(1.0001, 0.0, 1)) == "holds"
+    assert ordering_verdict(summary(1.0, 0.0, 1), summary(1.0, 0.0, 1)) == "does not hold"
+    assert ordering_verdict(summary(1.0, 0.0, 1), summary(1.0, 0.0, 1), strict=False) == "holds"
+
+
 def test_jitter_prediction_is_a_product_of_sincs():
     from cbct.study import nominal_scan
 
