@@ -69,18 +69,6 @@ return wp::vec_t<4, wp::float32>(q[0], q[1], q[2], q[3]);
 #endif
 """
 
-_WIDE_LOAD_HALF = _ADDRESS + """
-#if defined(__CUDA_ARCH__)
-const uint2 raw = __ldg(reinterpret_cast<const uint2*>(p));
-const wp::half* q = reinterpret_cast<const wp::half*>(&raw);
-#else
-const wp::half* q = reinterpret_cast<const wp::half*>(p);
-#endif
-return wp::vec_t<4, wp::float32>(wp::half_to_float(q[0]), wp::half_to_float(q[1]), wp::half_to_float(q[2]),
-                                 wp::half_to_float(q[3]));
-"""
-
-
 _RAW_LOAD_HALF = _ADDRESS + """
 #if defined(__CUDA_ARCH__)
 const uint2 raw = __ldg(reinterpret_cast<const uint2*>(p));
@@ -166,12 +154,6 @@ def load_quad(a: wp.array3d(dtype=wp.vec4), k: int, r: int, c: int) -> wp.vec4:
     ...
 
 
-@wp.func_native(_WIDE_LOAD_HALF)
-def load_half_quad(a: wp.array3d(dtype=wp.vec4h), k: int, r: int, c: int) -> wp.vec4:
-    """``a[k, r, c]`` as float32 by one 8-byte load."""
-    ...
-
-
 @wp.kernel
 def quads_from_padded(
     padded: wp.array3d(dtype=wp.float32),  # (n_views, nv + 2, nu + 2), zero border
@@ -227,7 +209,7 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
     @wp.func
     def fetch(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
         if wp.static(wide and half):
-            return load_half_quad(quads, k, r, c)
+            return halves_to_float(load_half_quad_raw(quads, k, r, c))
         elif wp.static(wide):
             return load_quad(quads, k, r, c)
         else:

@@ -961,6 +961,7 @@ def test_streaming_plans_book_the_quad_stacks():
     for "half", 16 for the float32 quads that "columns" runs on CUDA, nothing for the CPU's
     column kernel; with the stack in memory, a budget with room for a few views' quads gives
     a chunk of that many views (the CPU's columns take the whole stack at once)."""
+    from cbct import streaming
     from cbct.streaming import _kernel_copy_bytes, plan_fdk
 
     quads = 18 * 24  # (nv + 1) x (nu + 1)
@@ -971,8 +972,6 @@ def test_streaming_plans_book_the_quad_stacks():
     grid = VolumeGrid((13, 11, 12), 1.0)
     roomy = plan_fdk(g, grid, memory_bytes="1GB", device="cpu", backprojector="half")
     assert roomy.store == "host" and roomy.backprojection_chunk == 40
-    from cbct import streaming
-
     # what stays resident: the fixed allowance, the filtered stack and the returned volume
     resident = (streaming._FIXED_BYTES + streaming._PER_VIEW_FIXED_BYTES * 40 + 40 * 19 * 25 * 4
                 + grid.n_voxels * 4)
