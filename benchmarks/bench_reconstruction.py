@@ -264,12 +264,35 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append({"name": f"forward/raymarch-{'texture' if on_gpu else 'exact'} (step SDD/{steps} = {step:.3g} mm)",
                      "size": label, "seconds": t["seconds"], "rate": rays / t["seconds"] / 1e9,
                      "rate_unit": "G rays/s"})
+    # Joseph-type: the samples on planes of each ray's dominant axis (2048 planes across the
+    # support: the ray-marcher's samples for rays through both faces normal to that axis)
+    for sampler in ("exact", "half") if "forward" in parts else ():
+        def once(sampler=sampler):
+            fwd["joseph-" + sampler] = cbct.forward_project(vol_dev, geometry, grid, method="joseph", n_steps=steps,
+                                                            device=device, return_device=True, sampler=sampler)
+        t = time_call(once, device=device, repeat=max(2, repeat // 2))
+        rows.append({"name": f"forward/joseph-{sampler} ({steps} planes)", "size": label, "seconds": t["seconds"],
+                     "rate": rays / t["seconds"] / 1e9, "rate_unit": "G rays/s"})
     if fwd:
         a = fwd.pop("exact").numpy()
+        joseph = fwd.pop("joseph-exact", None)
+        joseph_half = fwd.pop("joseph-half", None)
         for sampler, out in fwd.items():
             b = out.numpy()
             rows.append({"name": f"forward accuracy/{sampler} vs exact raymarch", "size": label, "seconds": None,
                          "rate": float(np.abs(a - b).max() / np.abs(a).max()), "rate_unit": "max rel. error"})
+        if joseph is not None:
+            b = joseph.numpy()
+            diff = np.abs(a - b) / np.abs(a).max()
+            rows.append({"name": "forward difference/joseph-exact vs exact raymarch", "size": label, "seconds": None,
+                         "rate": float(diff.max()), "rate_unit": "max rel. difference",
+                         "note": f"sampling, not error: {100 * float((diff <= 1e-5).mean()):.1f}% of rays within 1e-5 "
+                                 "(the rays through both faces normal to their axis); the others take the planes "
+                                 "their chord crosses"})
+            if joseph_half is not None:
+                rows.append({"name": "forward accuracy/joseph-half vs joseph-exact", "size": label, "seconds": None,
+                             "rate": float(np.abs(joseph_half.numpy() - b).max() / np.abs(b).max()),
+                             "rate_unit": "max rel. error"})
         del a
     del fwd
     if "forward" in parts:

@@ -121,15 +121,54 @@ def _edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
     )
 
 
+def _plane_axes(geometry: Geometry, grid: VolumeGrid, points: int = 17) -> list[int]:
+    """The axes (0: x, 1: y, 2: z) that are some ray's dominant one (largest direction component
+    in voxel units), judged on a ``points x points`` lattice of each view's detector (corners and
+    edges included).  A ray whose own axis was missed (a sliver between lattice points) is
+    sampled on the best axis found instead: the same integral at a coarser spacing."""
+    nv, nu = geometry.shape
+    size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
+    fu = np.linspace(-(nu - 1) / 2.0, (nu - 1) / 2.0, points)
+    fv = np.linspace(-(nv - 1) / 2.0, (nv - 1) / 2.0, points)
+    pixels = (geometry.detector[:, None, None, :] + fu[None, None, :, None] * geometry.u[:, None, None, :]
+              + fv[None, :, None, None] * geometry.v[:, None, None, :])
+    directions = np.abs(pixels - geometry.source[:, None, None, :]) / size
+    return sorted(set(np.unique(np.argmax(directions, axis=-1)).tolist()))
+
+
+def _plane_copies(vol, grid: VolumeGrid, axes: list[int], half: bool, device: str):
+    """The zero-bordered plane copies of :mod:`kernels.joseph_projection` for ``axes`` (a
+    one-element placeholder for the others) and the ``present`` flags."""
+    wp = init_warp()
+    from kernels.joseph_projection import joseph_kernels
+
+    pad_planes, forward = joseph_kernels(half)
+    dtype = wp.float16 if half else wp.float32
+    nz, ny, nx = grid.shape
+    shapes = {0: (nx + 2, nz + 2, ny + 2), 1: (ny + 2, nz + 2, nx + 2), 2: (nz + 2, ny + 2, nx + 2)}
+    copies = []
+    for axis in range(3):
+        if axis in axes:
+            copy = wp.zeros(shapes[axis], dtype=dtype, device=device)
+            wp.launch(pad_planes, dim=grid.shape, inputs=[vol, axis, copy], device=device)
+        else:
+            copy = wp.zeros((1, 1, 1), dtype=dtype, device=device)
+        copies.append(copy)
+    present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
+    return forward, copies, present
+
+
 # -- public API ------------------------------------------------------------------------------------
 def _ray_sampling(method: str, n_steps, step_mm, grid: VolumeGrid) -> tuple[int, float]:
     """``(n_steps, step_mm)`` for the ray-marching kernels (``step_mm`` 0: ``n_steps`` steps per
-    ray); checks that only ``"raymarch"`` gets them and not both at once."""
+    ray); checks that ``"siddon"`` gets neither, ``"joseph"`` no ``step_mm``, and not both at once."""
     if method == "siddon":
         for name, value in (("n_steps", n_steps), ("step_mm", step_mm)):
             if value is not None:
-                raise ValueError(f"{name}: only meaningful with method='raymarch'")
+                raise ValueError(f"{name}: only meaningful with method='raymarch' or 'joseph'")
         return 0, 0.0
+    if method == "joseph" and step_mm is not None:
+        raise ValueError("step_mm: only meaningful with method='raymarch' (joseph takes n_steps planes per axis)")
     if step_mm is not None:
         if n_steps is not None:
             raise ValueError("n_steps, step_mm: give one of them, not both")
@@ -175,9 +214,18 @@ def forward_project(
         the volume) by the midpoint rule with ``n_steps`` equal steps over the ray's chord
         through the interpolant's support, the voxel-edge box grown by half a voxel on every
         side; one sample at the middle of each step.
+        ``"joseph"``: the same integrand and rule with the samples on planes of each ray's
+        dominant axis ``A`` (largest direction component in voxel units): ``n_steps`` equal
+        steps over the support along ``A``, one sample where each step's middle plane meets the
+        ray (:mod:`kernels.joseph_projection`).  A ray entering and leaving through the two
+        faces normal to ``A`` gets exactly ``"raymarch"``'s samples; a ray clipped by another
+        face gets the planes its chord crosses.  Builds a zero-bordered copy of the volume per
+        dominant axis in use (two for a circular scan about z), so it needs up to three more
+        volumes of device memory (half of that with ``sampler="half"``).
     n_steps : int, optional
-        Samples per ray for ``"raymarch"`` (default ``2 * max(grid.shape)``; the dissertation
-        used 2048).  Not allowed with ``"siddon"``.
+        Samples per ray for ``"raymarch"``, planes across the support per axis for
+        ``"joseph"`` (default ``2 * max(grid.shape)``; the dissertation used 2048).  Not allowed
+        with ``"siddon"``.
     step_mm : float, optional
         For ``"raymarch"`` instead of ``n_steps``: the longest step (mm); each ray takes
         ``ceil(chord / step_mm)`` equal steps over its chord through the support, so short
@@ -190,11 +238,13 @@ def forward_project(
         Called after each chunk of views.
     return_device : bool
         Return a ``wp.array`` on ``device`` instead of a numpy array.
-    sampler : ``"exact"``, ``"texture"`` or ``"texture-half"``
+    sampler : ``"exact"``, ``"texture"``, ``"texture-half"`` or ``"half"``
         For ``"raymarch"``: trilinear interpolation in float32 arithmetic (default), or the
         texture unit's trilinear filter (:mod:`kernels.fast_projection`; on CUDA its weights
         have 8 fractional bits, so it is faster but approximate); ``"texture-half"`` stores the
         texture's voxels as float16 (a further 2^-11 relative rounding of each voxel).
+        For ``"joseph"``: ``"exact"`` (float32 copies) or ``"half"`` (float16 copies: each
+        voxel rounded to 2^-11 relative, the weights still exact float32).
 
     Returns
     -------
@@ -205,18 +255,21 @@ def forward_project(
     wp = init_warp()
     geometry = _check_geometry(geometry)
     grid = _check_grid(grid)
-    if method not in ("siddon", "raymarch"):
-        raise ValueError(f"method: expected 'siddon' or 'raymarch', got {method!r}")
+    if method not in ("siddon", "raymarch", "joseph"):
+        raise ValueError(f"method: expected 'siddon', 'raymarch' or 'joseph', got {method!r}")
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
-    if sampler not in ("exact", "texture", "texture-half"):
-        raise ValueError(f"sampler: expected 'exact', 'texture' or 'texture-half', got {sampler!r}")
-    if sampler != "exact" and method != "raymarch":
-        raise ValueError(f"sampler: {sampler!r} is only for method='raymarch'")
+    samplers = {"siddon": ("exact",), "raymarch": ("exact", "texture", "texture-half"), "joseph": ("exact", "half")}
+    if sampler not in samplers[method]:
+        raise ValueError(f"sampler: expected {' or '.join(repr(x) for x in samplers[method])} with "
+                         f"method={method!r}, got {sampler!r}")
     device = resolve_device(device)
     K = _load_kernels(device)
     vol = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
     src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
-    if sampler != "exact":
+    if method == "joseph":
+        joseph, copies, present = _plane_copies(vol, grid, _plane_axes(geometry, grid), sampler == "half", device)
+        shape_i = wp.vec3i(grid.nx, grid.ny, grid.nz)
+    elif sampler != "exact":
         from kernels import fast_projection
 
         wp.load_module(fast_projection, device=device)
@@ -239,6 +292,9 @@ def forward_project(
         if method == "siddon":
             args = [vol, voxel_mm, src, pix0, u, v, a, out_offset, *whole, out]
             wp.launch(K.siddon_forward, dim=(b - a, nv, nu), inputs=args, device=device)
+        elif method == "joseph":
+            args = [*copies, present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a, out_offset, out]
+            wp.launch(joseph, dim=(b - a, nv, nu), inputs=args, device=device)
         elif sampler != "exact":
             args = [texture, shape_xyz, voxel_mm, src, pix0, u, v, n_steps, step_mm, a, out_offset, out]
             wp.launch(fast_projection.raymarch_forward_texture, dim=(b - a, nv, nu), inputs=args, device=device)

@@ -711,7 +711,7 @@ def test_bad_input_raises_clear_value_errors():
         (lambda: fdk(proj[:, :4], g, grid), r"projections: expected shape"),
         (lambda: forward_project(np.full(grid.shape, np.nan), g, grid), "volume: contains non-finite"),
         (lambda: fdk(np.where(proj == 0, np.inf, proj), g, grid), "projections: contains non-finite"),
-        (lambda: forward_project(vol, g, grid, method="joseph"), "method: expected"),
+        (lambda: forward_project(vol, g, grid, method="distance-driven"), "method: expected"),
         (lambda: forward_project(vol, g, grid, method="raymarch", n_steps=0), "n_steps: expected a positive"),
         (lambda: forward_project(vol, g, grid, n_steps=10), "n_steps: only meaningful"),
         (lambda: fdk(proj, g, grid, filter="butterworth"), "filter: expected one of"),
@@ -774,6 +774,87 @@ def test_texture_raymarch_matches_the_exact_raymarch(device):
     half = forward_project(x, g, grid, method="raymarch", n_steps=64, device=device, sampler="texture-half")
     assert np.abs(half - exact).max() <= (1e-2 if device != "cpu" else 5e-4) * np.abs(exact).max()
     assert np.abs(half - tex).max() > 0  # the rounding is really there
+
+
+def _joseph_numpy(volume, geometry, grid, n_steps):
+    """Independent float64 Joseph sum: each ray's dominant axis (voxel units), its samples where
+    the planes ``-0.5 + (m + 0.5) (n_A + 1) / n_steps`` cross its chord through the support box
+    ``[-0.5, n + 0.5]`` (edge-index units), trilinear values from scipy (zero outside)."""
+    from scipy.ndimage import map_coordinates
+
+    size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
+    lower = np.asarray(grid.bounds_mm[0], dtype=np.float64)
+    n_xyz = np.array(grid.shape[::-1], dtype=np.float64)
+    padded = np.pad(volume.astype(np.float64), 1)
+    out = np.zeros((geometry.n_views, *geometry.shape))
+    for k in range(geometry.n_views):
+        s = (geometry.source[k] - lower) / size
+        d = ((geometry.pixel_centres(k) - lower) / size - s).reshape(-1, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a0 = (-0.5 - s) / d
+            a1 = (n_xyz + 0.5 - s) / d
+        a_min = np.maximum(np.nanmax(np.minimum(a0, a1), axis=1), 0.0)
+        a_max = np.nanmin(np.maximum(a0, a1), axis=1)
+        axis = np.argmax(np.abs(d), axis=1)
+        rows = np.arange(len(d))
+        d_axis = d[rows, axis]
+        h = (n_xyz[axis] + 1) / n_steps
+        planes = -0.5 + (np.arange(n_steps)[None, :] + 0.5) * h[:, None]  # (rays, n_steps)
+        a = (planes - s[axis][:, None]) / d_axis[:, None]
+        inside = (a >= a_min[:, None]) & (a <= a_max[:, None])
+        points = s[None, None, :] + a[..., None] * d[:, None, :]  # (rays, n_steps, xyz)
+        coords = points[..., ::-1] - 0.5 + 1.0  # (z, y, x) array indices in the padded volume
+        values = map_coordinates(padded, coords.reshape(-1, 3).T, order=1, mode="nearest").reshape(a.shape)
+        sums = np.where(inside, values, 0.0).sum(axis=1) * h / np.abs(d_axis)
+        out[k] = (sums * np.linalg.norm(d * size, axis=1)).reshape(geometry.shape)
+    return out
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_joseph_matches_an_independent_plane_sampling_reference(device):
+    rng = np.random.default_rng(8)
+    g = random_geometry(rng, n=5, shape=(9, 11), distance=40.0)
+    grid = VolumeGrid((10, 12, 9), (1.2, 0.8, 1.0), origin_mm=(-5.0, -3.0, -4.0))
+    axes = set(np.argmax(np.abs((g.pixel_centres(0).reshape(-1, 3) - g.source[0]) / grid.voxel_size_mm), axis=1))
+    for k in range(1, g.n_views):
+        axes |= set(np.argmax(np.abs((g.pixel_centres(k).reshape(-1, 3) - g.source[k]) / grid.voxel_size_mm), axis=1))
+    assert axes == {0, 1, 2}  # every plane axis is exercised
+    x = rng.random(grid.shape).astype(np.float32)
+    reference = _joseph_numpy(x, g, grid, 40)
+    got = forward_project(x, g, grid, method="joseph", n_steps=40, device=device)
+    assert np.abs(got - reference).max() <= 2e-6 * np.abs(reference).max()
+    assert (reference > 0).mean() > 0.5  # most rays hit the volume
+    # float16 copies: each voxel rounded to 11 significant bits, the weights exact
+    half = forward_project(x, g, grid, method="joseph", n_steps=40, device=device, sampler="half")
+    assert 0 < np.abs(half - reference).max() <= 5e-4 * np.abs(reference).max()
+
+
+def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly():
+    # a distant source looking along +x, its rays all inside the y/z faces' shadow: every ray
+    # enters and leaves through the x faces, so the plane samples are the ray-marcher's
+    grid = VolumeGrid((15, 13, 11), (1.0, 0.9, 1.1))
+    far = 400.0
+    g = Geometry.from_vectors([[-far, 0.3, -0.2]], [[far, 0.3, -0.2]], [[0.0, 0.9, 0.0]], [[0.0, 0.0, 0.8]], (7, 9))
+    rng = np.random.default_rng(2)
+    x = rng.random(grid.shape).astype(np.float32)
+    march = forward_project(x, g, grid, method="raymarch", n_steps=48, device="cpu")
+    joseph = forward_project(x, g, grid, method="joseph", n_steps=48, device="cpu")
+    reference = _joseph_numpy(x, g, grid, 48)
+    assert np.abs(joseph - reference).max() <= 1e-6 * reference.max()
+    # the ray-marcher's float32 positions s + a d lose more to the distant source: 2.7e-6
+    assert np.abs(march - reference).max() <= 1e-5 * reference.max()
+    # a constant volume: the interpolant is c inside [0.5, n - 0.5] and ramps to 0 over the
+    # outer half voxel, so an axis-parallel ray integrates c * n * voxel; with n + 1 = 12 and
+    # 48 steps the ramps' kinks fall on step boundaries and the midpoint rule is exact
+    axial = Geometry.from_vectors([[-far, 0.0, 0.0]], [[far, 0.0, 0.0]], [[0.0, 0.9, 0.0]], [[0.0, 0.0, 0.8]], (1, 1))
+    ones = np.full(grid.shape, 0.25, dtype=np.float32)
+    got = forward_project(ones, axial, grid, method="joseph", n_steps=48, device="cpu")
+    assert got[0, 0, 0] == pytest.approx(0.25 * 11 * 1.0, rel=1e-6)  # nx = 11 voxels of 1.0 mm
+    for kwargs, message in (({"step_mm": 0.5}, "step_mm: only meaningful with method='raymarch'"),
+                            ({"sampler": "texture"}, "sampler: expected 'exact' or 'half' with method='joseph'"),
+                            ({"n_steps": 0}, "n_steps")):
+        with pytest.raises(ValueError, match=message):
+            forward_project(x, g, grid, method="joseph", device="cpu", **kwargs)
 
 
 def test_device_filter_falls_back_to_the_host_when_its_kernels_fail(monkeypatch):
