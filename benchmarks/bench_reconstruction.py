@@ -266,7 +266,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                      "rate_unit": "G rays/s"})
     # Joseph-type: the samples on planes of each ray's dominant axis (2048 planes across the
     # support: the ray-marcher's samples for rays through both faces normal to that axis)
-    for sampler in ("exact", "half") if "forward" in parts else ():
+    for sampler in ("exact", "half", "quads", "half-quads") if "forward" in parts else ():
         def once(sampler=sampler):
             fwd["joseph-" + sampler] = cbct.forward_project(vol_dev, geometry, grid, method="joseph", n_steps=steps,
                                                             device=device, return_device=True, sampler=sampler)
@@ -276,7 +276,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     if fwd:
         a = fwd.pop("exact").numpy()
         joseph = fwd.pop("joseph-exact", None)
-        joseph_half = fwd.pop("joseph-half", None)
+        joseph_rest = {name: fwd.pop(name) for name in [n for n in fwd if n.startswith("joseph-")]}
         for sampler, out in fwd.items():
             b = out.numpy()
             rows.append({"name": f"forward accuracy/{sampler} vs exact raymarch", "size": label, "seconds": None,
@@ -289,9 +289,9 @@ def run(quick: bool = False, device=None) -> list[dict]:
                          "note": f"sampling, not error: {100 * float((diff <= 1e-5).mean()):.1f}% of rays within 1e-5 "
                                  "(the rays through both faces normal to their axis); the others take the planes "
                                  "their chord crosses"})
-            if joseph_half is not None:
-                rows.append({"name": "forward accuracy/joseph-half vs joseph-exact", "size": label, "seconds": None,
-                             "rate": float(np.abs(joseph_half.numpy() - b).max() / np.abs(b).max()),
+            for name, out in joseph_rest.items():
+                rows.append({"name": f"forward accuracy/{name} vs joseph-exact", "size": label, "seconds": None,
+                             "rate": float(np.abs(out.numpy() - b).max() / np.abs(b).max()),
                              "rate_unit": "max rel. error"})
         del a
     del fwd

@@ -136,23 +136,36 @@ def _plane_axes(geometry: Geometry, grid: VolumeGrid, points: int = 17) -> list[
     return sorted(set(np.unique(np.argmax(directions, axis=-1)).tolist()))
 
 
-def _plane_copies(vol, grid: VolumeGrid, axes: list[int], half: bool, device: str):
+# forward_project(method="joseph") samplers: (float16 values, quad copies)
+_JOSEPH_SAMPLERS = {"exact": (False, False), "half": (True, False), "quads": (False, True), "half-quads": (True, True)}
+
+
+def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: str):
     """The zero-bordered plane copies of :mod:`kernels.joseph_projection` for ``axes`` (a
-    one-element placeholder for the others) and the ``present`` flags."""
+    one-element placeholder for the others), the kernel and the ``present`` flags."""
     wp = init_warp()
+    from kernels import quad_backprojection as quad
     from kernels.joseph_projection import joseph_kernels
 
-    pad_planes, forward = joseph_kernels(half)
-    dtype = wp.float16 if half else wp.float32
+    half, quads = _JOSEPH_SAMPLERS[sampler]
+    pad_planes, forward = joseph_kernels(half, quads)
+    dtype = wp.float32 if quads else (wp.float16 if half else wp.float32)
+    copy_dtype = (wp.vec4h if half else wp.vec4) if quads else dtype
     nz, ny, nx = grid.shape
     shapes = {0: (nx + 2, nz + 2, ny + 2), 1: (ny + 2, nz + 2, nx + 2), 2: (nz + 2, ny + 2, nx + 2)}
     copies = []
     for axis in range(3):
-        if axis in axes:
-            copy = wp.zeros(shapes[axis], dtype=dtype, device=device)
-            wp.launch(pad_planes, dim=grid.shape, inputs=[vol, axis, copy], device=device)
-        else:
-            copy = wp.zeros((1, 1, 1), dtype=dtype, device=device)
+        if axis not in axes:
+            copies.append(wp.zeros((1, 1, 1), dtype=copy_dtype, device=device))
+            continue
+        copy = wp.zeros(shapes[axis], dtype=dtype, device=device)
+        wp.launch(pad_planes, dim=grid.shape, inputs=[vol, axis, copy], device=device)
+        if quads:
+            planes, rows, columns = shapes[axis]
+            padded, copy = copy, wp.empty((planes, rows - 1, columns - 1), dtype=copy_dtype, device=device)
+            wp.launch(quad.half_quads_from_padded if half else quad.quads_from_padded, dim=copy.shape,
+                      inputs=[padded, copy], device=device)
+            del padded
         copies.append(copy)
     present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
     return forward, copies, present
@@ -243,8 +256,10 @@ def forward_project(
         texture unit's trilinear filter (:mod:`kernels.fast_projection`; on CUDA its weights
         have 8 fractional bits, so it is faster but approximate); ``"texture-half"`` stores the
         texture's voxels as float16 (a further 2^-11 relative rounding of each voxel).
-        For ``"joseph"``: ``"exact"`` (float32 copies) or ``"half"`` (float16 copies: each
-        voxel rounded to 2^-11 relative, the weights still exact float32).
+        For ``"joseph"``: ``"exact"`` (float32 copies), ``"half"`` (float16 copies: each
+        voxel rounded to 2^-11 relative, the weights still exact float32), ``"quads"`` /
+        ``"half-quads"`` (the same values as quads of in-plane neighbours: one wide load per
+        plane instead of four scalar ones, for four times the copies' memory).
 
     Returns
     -------
@@ -258,7 +273,7 @@ def forward_project(
     if method not in ("siddon", "raymarch", "joseph"):
         raise ValueError(f"method: expected 'siddon', 'raymarch' or 'joseph', got {method!r}")
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
-    samplers = {"siddon": ("exact",), "raymarch": ("exact", "texture", "texture-half"), "joseph": ("exact", "half")}
+    samplers = {"siddon": ("exact",), "raymarch": ("exact", "texture", "texture-half"), "joseph": tuple(_JOSEPH_SAMPLERS)}
     if sampler not in samplers[method]:
         raise ValueError(f"sampler: expected {' or '.join(repr(x) for x in samplers[method])} with "
                          f"method={method!r}, got {sampler!r}")
@@ -267,7 +282,7 @@ def forward_project(
     vol = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
     src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
     if method == "joseph":
-        joseph, copies, present = _plane_copies(vol, grid, _plane_axes(geometry, grid), sampler == "half", device)
+        joseph, copies, present = _plane_copies(vol, grid, _plane_axes(geometry, grid), sampler, device)
         shape_i = wp.vec3i(grid.nx, grid.ny, grid.nz)
     elif sampler != "exact":
         from kernels import fast_projection

@@ -18,6 +18,11 @@ holds voxel ``(c0, c1, c2)`` in the ``(fast, middle, slow)`` axes of the plane a
 ``(y, z, x)``; y planes: ``(x, z, y)``; z planes: ``(x, y, z)``), with a one-voxel zero border,
 so a sample reads its eight neighbours without a bounds test.  The weights are exact float32
 (no texture unit); the ``float16`` copy rounds each voxel to 2^-11 relative.
+
+``quads``: the copy holds, per plane, quads of the four in-plane neighbours
+(``kernels.quad_backprojection.quads_from_padded`` with planes for views), so a sample is two
+wide loads (16 bytes, 8 for float16), one per plane, instead of eight scalar ones, for four
+times the memory.
 """
 
 import functools
@@ -25,21 +30,26 @@ import functools
 import warp as wp
 
 from .projectors import _mm_length, _ray, _support_interval
+from .quad_backprojection import halves_to_float, load_half_quad_raw, load_quad
 
 wp.set_module_options({"enable_backward": False})
 
 
 @functools.cache
-def joseph_kernels(half: bool = False):
-    """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``."""
+def joseph_kernels(half: bool = False, quads: bool = False):
+    """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``; with
+    ``quads`` the forward kernel reads quad copies (``pad_planes`` still makes the scalar
+    float32 copy they are built from)."""
     value_type = wp.float16 if half else wp.float32
+    pad_type = wp.float32 if quads else value_type
+    copy_type = (wp.vec4h if half else wp.vec4) if quads else value_type
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
-    def pad_planes(volume: wp.array3d(dtype=wp.float32), axis: int, copy: wp.array3d(dtype=value_type)):
+    def pad_planes(volume: wp.array3d(dtype=wp.float32), axis: int, copy: wp.array3d(dtype=pad_type)):
         """Voxel ``volume[z, y, x]`` into the zero-bordered plane copy of ``axis`` (0: x, 1: y, 2: z
         planes); ``copy`` must be zeroed, of shape ``(n_slow + 2, n_mid + 2, n_fast + 2)``."""
         z, y, x = wp.tid()
-        value = value_type(volume[z, y, x])
+        value = pad_type(volume[z, y, x])
         if axis == 0:
             copy[x + 1, z + 1, y + 1] = value
         elif axis == 1:
@@ -48,8 +58,22 @@ def joseph_kernels(half: bool = False):
             copy[z + 1, y + 1, x + 1] = value
 
     @wp.func
-    def corner(copy: wp.array3d(dtype=value_type), c2: int, c1: int, c0: int) -> float:
+    def corner(copy: wp.array3d(dtype=copy_type), c2: int, c1: int, c0: int) -> float:
         return float(copy[c2, c1, c0])
+
+    @wp.func
+    def quad(copy: wp.array3d(dtype=copy_type), c2: int, c1: int, c0: int) -> wp.vec4:
+        if wp.static(half):
+            return halves_to_float(load_half_quad_raw(copy, c2, c1, c0))
+        else:
+            return load_quad(copy, c2, c1, c0)
+
+    @wp.func
+    def bilinear(q: wp.vec4, t0: float, t1: float) -> float:
+        # q: (c1, c0), (c1, c0 + 1), (c1 + 1, c0), (c1 + 1, c0 + 1)
+        near = q[0] + t0 * (q[1] - q[0])
+        far = q[2] + t0 * (q[3] - q[2])
+        return near + t1 * (far - near)
 
     @wp.func
     def lower_cell(c: float, n: int) -> int:
@@ -58,7 +82,7 @@ def joseph_kernels(half: bool = False):
         return wp.clamp(int(wp.floor(c - 0.5)), -1, n - 1)
 
     @wp.func
-    def trilinear_padded(copy: wp.array3d(dtype=value_type), c0: float, c1: float, c2: float,
+    def trilinear_padded(copy: wp.array3d(dtype=copy_type), c0: float, c1: float, c2: float,
                          n0: int, n1: int, n2: int) -> float:
         i0 = lower_cell(c0, n0)
         i1 = lower_cell(c1, n1)
@@ -70,24 +94,28 @@ def joseph_kernels(half: bool = False):
         a = i0 + 1
         b = i1 + 1
         c = i2 + 1
-        v000 = corner(copy, c, b, a)
-        v001 = corner(copy, c, b, a + 1)
-        v010 = corner(copy, c, b + 1, a)
-        v011 = corner(copy, c, b + 1, a + 1)
-        v100 = corner(copy, c + 1, b, a)
-        v101 = corner(copy, c + 1, b, a + 1)
-        v110 = corner(copy, c + 1, b + 1, a)
-        v111 = corner(copy, c + 1, b + 1, a + 1)
-        r00 = v000 + t0 * (v001 - v000)
-        r01 = v010 + t0 * (v011 - v010)
-        r10 = v100 + t0 * (v101 - v100)
-        r11 = v110 + t0 * (v111 - v110)
-        p0 = r00 + t1 * (r01 - r00)
-        p1 = r10 + t1 * (r11 - r10)
-        return p0 + t2 * (p1 - p0)
+        if wp.static(quads):
+            p0 = bilinear(quad(copy, c, b, a), t0, t1)
+            return p0 + t2 * (bilinear(quad(copy, c + 1, b, a), t0, t1) - p0)
+        else:
+            v000 = corner(copy, c, b, a)
+            v001 = corner(copy, c, b, a + 1)
+            v010 = corner(copy, c, b + 1, a)
+            v011 = corner(copy, c, b + 1, a + 1)
+            v100 = corner(copy, c + 1, b, a)
+            v101 = corner(copy, c + 1, b, a + 1)
+            v110 = corner(copy, c + 1, b + 1, a)
+            v111 = corner(copy, c + 1, b + 1, a + 1)
+            r00 = v000 + t0 * (v001 - v000)
+            r01 = v010 + t0 * (v011 - v010)
+            r10 = v100 + t0 * (v101 - v100)
+            r11 = v110 + t0 * (v111 - v110)
+            p0 = r00 + t1 * (r01 - r00)
+            p1 = r10 + t1 * (r11 - r10)
+            return p0 + t2 * (p1 - p0)
 
     @wp.func
-    def march(copy: wp.array3d(dtype=value_type), s0: float, s1: float, s2: float, d0: float, d1: float,
+    def march(copy: wp.array3d(dtype=copy_type), s0: float, s1: float, s2: float, d0: float, d1: float,
               d2: float, n0: int, n1: int, n2: int, a_min: float, a_max: float, n_steps: int) -> float:
         """Parametric-weighted sum of the samples on the planes of axis 2 inside ``[a_min, a_max]``."""
         h = float(n2 + 1) / float(n_steps)
@@ -107,9 +135,11 @@ def joseph_kernels(half: bool = False):
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def joseph_forward(
-        copy_x: wp.array3d(dtype=value_type),  # x planes: (nx + 2, nz + 2, ny + 2), or a placeholder
-        copy_y: wp.array3d(dtype=value_type),  # y planes: (ny + 2, nz + 2, nx + 2), or a placeholder
-        copy_z: wp.array3d(dtype=value_type),  # z planes: (nz + 2, ny + 2, nx + 2), or a placeholder
+        # x planes: (nx + 2, nz + 2, ny + 2); y: (ny + 2, nz + 2, nx + 2); z: (nz + 2, ny + 2, nx + 2)
+        # (quads: one row and column fewer); a placeholder where an axis is not used
+        copy_x: wp.array3d(dtype=copy_type),
+        copy_y: wp.array3d(dtype=copy_type),
+        copy_z: wp.array3d(dtype=copy_type),
         present: wp.vec3,  # 1.0 where that axis's copy is given, else 0.0
         shape: wp.vec3i,  # (nx, ny, nz)
         voxel_mm: wp.vec3,
