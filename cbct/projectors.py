@@ -144,24 +144,27 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
     """The zero-bordered plane copies of :mod:`kernels.joseph_projection` for ``axes`` (a
     one-element placeholder for the others), the kernel and the ``present`` flags."""
     wp = init_warp()
+    from kernels import joseph_projection
     from kernels import quad_backprojection as quad
-    from kernels.joseph_projection import joseph_kernels
 
     half, quads = _JOSEPH_SAMPLERS[sampler]
-    pad_planes, forward = joseph_kernels(half, quads)
+    pad_planes, forward = joseph_projection.joseph_kernels(half, quads)
     dtype = wp.float32 if quads else (wp.float16 if half else wp.float32)
     copy_dtype = (wp.vec4h if half else wp.vec4) if quads else dtype
     nz, ny, nx = grid.shape
-    shapes = {0: (nx + 2, nz + 2, ny + 2), 1: (ny + 2, nz + 2, nx + 2), 2: (nz + 2, ny + 2, nx + 2)}
+    two = 2 * joseph_projection.BORDER
+    shapes = {0: (nx + two, nz + two, ny + two), 1: (ny + two, nz + two, nx + two), 2: (nz + two, ny + two, nx + two)}
     copies = []
     for axis in range(3):
         if axis not in axes:
             copies.append(wp.zeros((1, 1, 1), dtype=copy_dtype, device=device))
             continue
+        planes, rows, columns = shapes[axis]
+        if rows * columns * 16 >= 1 << 32:  # the kernels' in-plane offsets are 32-bit
+            raise ValueError(f"grid: planes of {rows - two} x {columns - two} voxels are too large for method='joseph'")
         copy = wp.zeros(shapes[axis], dtype=dtype, device=device)
         wp.launch(pad_planes, dim=grid.shape, inputs=[vol, axis, copy], device=device)
         if quads:
-            planes, rows, columns = shapes[axis]
             padded, copy = copy, wp.empty((planes, rows - 1, columns - 1), dtype=copy_dtype, device=device)
             wp.launch(quad.half_quads_from_padded if half else quad.quads_from_padded, dim=copy.shape,
                       inputs=[padded, copy], device=device)

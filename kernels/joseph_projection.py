@@ -13,10 +13,13 @@ clipped by the other faces gets the planes its chord crosses (fewer, at the same
 Why planes: every thread of a launch samples the same plane at the same step (rays of one view
 enter through the same face), so the volume can be stored with the plane axis slowest and the
 in-plane axis along the detector row fastest, and neighbouring threads (neighbouring pixels of a
-row) read neighbouring addresses.  ``pad_planes`` makes that copy: ``copy[c2 + 1, c1 + 1, c0 + 1]``
+row) read neighbouring addresses.  ``pad_planes`` makes that copy: ``copy[c2 + 2, c1 + 2, c0 + 2]``
 holds voxel ``(c0, c1, c2)`` in the ``(fast, middle, slow)`` axes of the plane axis (x planes:
-``(y, z, x)``; y planes: ``(x, z, y)``; z planes: ``(x, y, z)``), with a one-voxel zero border,
-so a sample reads its eight neighbours without a bounds test.  The weights are exact float32
+``(y, z, x)``; y planes: ``(x, z, y)``; z planes: ``(x, y, z)``), with a two-voxel zero border
+(one for the support's half voxel, one for float rounding at the chord's ends), so a sample
+reads its eight neighbours without a bounds test or clamp, by one address computation
+(:func:`load_cell` and friends: the in-plane neighbour is the next element, the next row and
+plane a stride away).  The weights are exact float32
 (no texture unit); the ``float16`` copy rounds each voxel to 2^-11 relative.
 
 ``quads``: the copy holds, per plane, quads of the four in-plane neighbours
@@ -30,93 +33,159 @@ import functools
 import warp as wp
 
 from .projectors import _mm_length, _ray, _support_interval
-from .quad_backprojection import halves_to_float, load_half_quad_raw, load_quad
 
 wp.set_module_options({"enable_backward": False})
+
+# Zero voxels around the copy on every side: the support's half voxel needs one (the interpolant
+# reaches voxel -1 and n), and float rounding at the chord's ends may step a hair beyond it.
+BORDER = 2
+
+vec8 = wp.types.vector(length=8, dtype=wp.float32)
+
+# The cell's eight voxels in the order (plane, row, column) = (c, b, a), (c, b, a + 1),
+# (c, b + 1, a), (c, b + 1, a + 1), then the same in plane c + 1.  The plane offset is 64-bit (a
+# 1024^3 copy is 4 GB), the offset within a plane 32-bit (a plane's bytes, strides[0], must fit
+# 32 bits: checked by the caller).
+_CELL_ADDRESS = """
+// indices are >= 0 (the border), so unsigned arithmetic: no sign extension in the 64-bit part
+const unsigned long long plane = static_cast<unsigned int>(a.strides[0]);
+const unsigned int row = static_cast<unsigned int>(a.strides[1]);
+const char* p = reinterpret_cast<const char*>(a.data) + static_cast<unsigned int>(c) * plane
+                + (static_cast<unsigned int>(b) * row + static_cast<unsigned int>(col) * static_cast<unsigned int>(a.strides[2]));
+"""
+
+_LOAD_CELL = _CELL_ADDRESS + """
+const float* v0 = reinterpret_cast<const float*>(p);
+const float* v1 = reinterpret_cast<const float*>(p + row);
+const float* v2 = reinterpret_cast<const float*>(p + plane);
+const float* v3 = reinterpret_cast<const float*>(p + plane + row);
+#if defined(__CUDA_ARCH__)
+wp::vec_t<8, wp::float32> r;
+r.c[0] = __ldg(v0);
+r.c[1] = __ldg(v0 + 1);
+r.c[2] = __ldg(v1);
+r.c[3] = __ldg(v1 + 1);
+r.c[4] = __ldg(v2);
+r.c[5] = __ldg(v2 + 1);
+r.c[6] = __ldg(v3);
+r.c[7] = __ldg(v3 + 1);
+return r;
+#else
+wp::vec_t<8, wp::float32> r;
+r.c[0] = v0[0];
+r.c[1] = v0[1];
+r.c[2] = v1[0];
+r.c[3] = v1[1];
+r.c[4] = v2[0];
+r.c[5] = v2[1];
+r.c[6] = v3[0];
+r.c[7] = v3[1];
+return r;
+#endif
+"""
+
+_LOAD_CELL_HALF = _CELL_ADDRESS + """
+const wp::half* v0 = reinterpret_cast<const wp::half*>(p);
+const wp::half* v1 = reinterpret_cast<const wp::half*>(p + row);
+const wp::half* v2 = reinterpret_cast<const wp::half*>(p + plane);
+const wp::half* v3 = reinterpret_cast<const wp::half*>(p + plane + row);
+wp::vec_t<8, wp::float32> r;
+r.c[0] = wp::half_to_float(v0[0]);
+r.c[1] = wp::half_to_float(v0[1]);
+r.c[2] = wp::half_to_float(v1[0]);
+r.c[3] = wp::half_to_float(v1[1]);
+r.c[4] = wp::half_to_float(v2[0]);
+r.c[5] = wp::half_to_float(v2[1]);
+r.c[6] = wp::half_to_float(v3[0]);
+r.c[7] = wp::half_to_float(v3[1]);
+return r;
+"""
+
+# quads: element (c, b, a) holds voxels (b, a), (b, a + 1), (b + 1, a), (b + 1, a + 1) of plane c
+_LOAD_CELL_QUADS = _CELL_ADDRESS + """
+#if defined(__CUDA_ARCH__)
+const float4 q0 = __ldg(reinterpret_cast<const float4*>(p));
+const float4 q1 = __ldg(reinterpret_cast<const float4*>(p + plane));
+const float q[8] = {q0.x, q0.y, q0.z, q0.w, q1.x, q1.y, q1.z, q1.w};
+#else
+const float* q0 = reinterpret_cast<const float*>(p);
+const float* q1 = reinterpret_cast<const float*>(p + plane);
+const float q[8] = {q0[0], q0[1], q0[2], q0[3], q1[0], q1[1], q1[2], q1[3]};
+#endif
+wp::vec_t<8, wp::float32> r;
+for (int i = 0; i < 8; ++i) r.c[i] = q[i];
+return r;
+"""
+
+_LOAD_CELL_HALF_QUADS = _CELL_ADDRESS + """
+#if defined(__CUDA_ARCH__)
+const uint2 r0 = __ldg(reinterpret_cast<const uint2*>(p));
+const uint2 r1 = __ldg(reinterpret_cast<const uint2*>(p + plane));
+const wp::uint32 words[4] = {r0.x, r0.y, r1.x, r1.y};
+#else
+const wp::uint32* r0 = reinterpret_cast<const wp::uint32*>(p);
+const wp::uint32* r1 = reinterpret_cast<const wp::uint32*>(p + plane);
+const wp::uint32 words[4] = {r0[0], r0[1], r1[0], r1[1]};
+#endif
+const wp::half* h = reinterpret_cast<const wp::half*>(words);
+wp::vec_t<8, wp::float32> r;
+for (int i = 0; i < 8; ++i) r.c[i] = wp::half_to_float(h[i]);
+return r;
+"""
+
+
+@wp.func_native(_LOAD_CELL)
+def load_cell(a: wp.array3d(dtype=wp.float32), c: int, b: int, col: int) -> vec8:
+    """The eight voxels of the cell whose lowest corner is ``a[c, b, col]`` (contiguous rows)."""
+    ...
+
+
+@wp.func_native(_LOAD_CELL_HALF)
+def load_cell_half(a: wp.array3d(dtype=wp.float16), c: int, b: int, col: int) -> vec8:
+    """:func:`load_cell` of a float16 copy, as float32."""
+    ...
+
+
+@wp.func_native(_LOAD_CELL_QUADS)
+def load_cell_quads(a: wp.array3d(dtype=wp.vec4), c: int, b: int, col: int) -> vec8:
+    """The cell from quads ``a[c, b, col]`` and ``a[c + 1, b, col]``: two 16-byte loads."""
+    ...
+
+
+@wp.func_native(_LOAD_CELL_HALF_QUADS)
+def load_cell_half_quads(a: wp.array3d(dtype=wp.vec4h), c: int, b: int, col: int) -> vec8:
+    """:func:`load_cell_quads` of float16 quads (two 8-byte loads), as float32."""
+    ...
 
 
 @functools.cache
 def joseph_kernels(half: bool = False, quads: bool = False):
     """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``; with
     ``quads`` the forward kernel reads quad copies (``pad_planes`` still makes the scalar
-    float32 copy they are built from)."""
+    float32 copy they are built from: ``kernels.quad_backprojection.quads_from_padded`` /
+    ``half_quads_from_padded`` with planes for views)."""
     value_type = wp.float16 if half else wp.float32
     pad_type = wp.float32 if quads else value_type
     copy_type = (wp.vec4h if half else wp.vec4) if quads else value_type
+    cell_loader = {(False, False): load_cell, (True, False): load_cell_half, (False, True): load_cell_quads,
+                   (True, True): load_cell_half_quads}[(half, quads)]
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def pad_planes(volume: wp.array3d(dtype=wp.float32), axis: int, copy: wp.array3d(dtype=pad_type)):
         """Voxel ``volume[z, y, x]`` into the zero-bordered plane copy of ``axis`` (0: x, 1: y, 2: z
-        planes); ``copy`` must be zeroed, of shape ``(n_slow + 2, n_mid + 2, n_fast + 2)``."""
+        planes); ``copy`` must be zeroed, of shape ``(n_slow, n_mid, n_fast) + 2 BORDER``."""
         z, y, x = wp.tid()
         value = pad_type(volume[z, y, x])
         if axis == 0:
-            copy[x + 1, z + 1, y + 1] = value
+            copy[x + BORDER, z + BORDER, y + BORDER] = value
         elif axis == 1:
-            copy[y + 1, z + 1, x + 1] = value
+            copy[y + BORDER, z + BORDER, x + BORDER] = value
         else:
-            copy[z + 1, y + 1, x + 1] = value
-
-    @wp.func
-    def corner(copy: wp.array3d(dtype=copy_type), c2: int, c1: int, c0: int) -> float:
-        return float(copy[c2, c1, c0])
-
-    @wp.func
-    def quad(copy: wp.array3d(dtype=copy_type), c2: int, c1: int, c0: int) -> wp.vec4:
-        if wp.static(half):
-            return halves_to_float(load_half_quad_raw(copy, c2, c1, c0))
-        else:
-            return load_quad(copy, c2, c1, c0)
-
-    @wp.func
-    def bilinear(q: wp.vec4, t0: float, t1: float) -> float:
-        # q: (c1, c0), (c1, c0 + 1), (c1 + 1, c0), (c1 + 1, c0 + 1)
-        near = q[0] + t0 * (q[1] - q[0])
-        far = q[2] + t0 * (q[3] - q[2])
-        return near + t1 * (far - near)
-
-    @wp.func
-    def lower_cell(c: float, n: int) -> int:
-        # the interpolation cell's lower voxel, clamped to the support (float rounding at the
-        # chord's ends can put a sample a hair outside; the zero border then weighs it ~0)
-        return wp.clamp(int(wp.floor(c - 0.5)), -1, n - 1)
-
-    @wp.func
-    def trilinear_padded(copy: wp.array3d(dtype=copy_type), c0: float, c1: float, c2: float,
-                         n0: int, n1: int, n2: int) -> float:
-        i0 = lower_cell(c0, n0)
-        i1 = lower_cell(c1, n1)
-        i2 = lower_cell(c2, n2)
-        t0 = c0 - 0.5 - float(i0)
-        t1 = c1 - 0.5 - float(i1)
-        t2 = c2 - 0.5 - float(i2)
-        # stored one voxel in: voxel i at i + 1
-        a = i0 + 1
-        b = i1 + 1
-        c = i2 + 1
-        if wp.static(quads):
-            p0 = bilinear(quad(copy, c, b, a), t0, t1)
-            return p0 + t2 * (bilinear(quad(copy, c + 1, b, a), t0, t1) - p0)
-        else:
-            v000 = corner(copy, c, b, a)
-            v001 = corner(copy, c, b, a + 1)
-            v010 = corner(copy, c, b + 1, a)
-            v011 = corner(copy, c, b + 1, a + 1)
-            v100 = corner(copy, c + 1, b, a)
-            v101 = corner(copy, c + 1, b, a + 1)
-            v110 = corner(copy, c + 1, b + 1, a)
-            v111 = corner(copy, c + 1, b + 1, a + 1)
-            r00 = v000 + t0 * (v001 - v000)
-            r01 = v010 + t0 * (v011 - v010)
-            r10 = v100 + t0 * (v101 - v100)
-            r11 = v110 + t0 * (v111 - v110)
-            p0 = r00 + t1 * (r01 - r00)
-            p1 = r10 + t1 * (r11 - r10)
-            return p0 + t2 * (p1 - p0)
+            copy[z + BORDER, y + BORDER, x + BORDER] = value
 
     @wp.func
     def march(copy: wp.array3d(dtype=copy_type), s0: float, s1: float, s2: float, d0: float, d1: float,
-              d2: float, n0: int, n1: int, n2: int, a_min: float, a_max: float, n_steps: int) -> float:
+              d2: float, n2: int, a_min: float, a_max: float, n_steps: int) -> float:
         """Parametric-weighted sum of the samples on the planes of axis 2 inside ``[a_min, a_max]``."""
         h = float(n2 + 1) / float(n_steps)
         z_a = s2 + a_min * d2
@@ -126,16 +195,39 @@ def joseph_kernels(half: bool = False, quads: bool = False):
         m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
         m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
         inv = 1.0 / d2
+        # sample m on plane c2 = -0.5 + (m + 0.5) h, at a = (c2 - s2) / d2; its cell coordinates
+        # in the copy (position - 0.5 + BORDER, so the cell is floor()) are linear in m: e + m g
+        a0 = (0.5 * h - 0.5 - s2) * inv
+        e0 = s0 - 0.5 + float(BORDER) + a0 * d0
+        e1 = s1 - 0.5 + float(BORDER) + a0 * d1
+        e2 = 0.5 * h - 1.0 + float(BORDER)
+        g0 = h * inv * d0
+        g1 = h * inv * d1
         acc = float(0.0)
         for m in range(m_lo, m_hi + 1):
-            c2 = -0.5 + (float(m) + 0.5) * h
-            a = (c2 - s2) * inv
-            acc += trilinear_padded(copy, s0 + a * d0, s1 + a * d1, c2, n0, n1, n2)
+            mf = float(m)
+            x = e0 + mf * g0
+            y = e1 + mf * g1
+            z = e2 + mf * h
+            fx = wp.floor(x)
+            fy = wp.floor(y)
+            fz = wp.floor(z)
+            t0 = x - fx
+            t1 = y - fy
+            t2 = z - fz
+            v = cell_loader(copy, int(fz), int(fy), int(fx))
+            r00 = v[0] + t0 * (v[1] - v[0])
+            r01 = v[2] + t0 * (v[3] - v[2])
+            r10 = v[4] + t0 * (v[5] - v[4])
+            r11 = v[6] + t0 * (v[7] - v[6])
+            p0 = r00 + t1 * (r01 - r00)
+            p1 = r10 + t1 * (r11 - r10)
+            acc += p0 + t2 * (p1 - p0)
         return acc * h * wp.abs(inv)
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def joseph_forward(
-        # x planes: (nx + 2, nz + 2, ny + 2); y: (ny + 2, nz + 2, nx + 2); z: (nz + 2, ny + 2, nx + 2)
+        # x planes: (nx, nz, ny) + 2 BORDER; y: (ny, nz, nx) + 2 BORDER; z: (nz, ny, nx) + 2 BORDER
         # (quads: one row and column fewer); a placeholder where an axis is not used
         copy_x: wp.array3d(dtype=copy_type),
         copy_y: wp.array3d(dtype=copy_type),
@@ -159,10 +251,7 @@ def joseph_kernels(half: bool = False, quads: bool = False):
         view = view_offset + k
         s = source[view]
         d = _ray(source, pixel0, u, v, view, j, i)
-        nx = shape[0]
-        ny = shape[1]
-        nz = shape[2]
-        support = _support_interval(s, d, wp.vec3(float(nx), float(ny), float(nz)))
+        support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
         acc = float(0.0)
         if support[0] < support[1]:
             # a copy that is not given scores -1: never chosen while another is
@@ -170,11 +259,11 @@ def joseph_kernels(half: bool = False, quads: bool = False):
             score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
             score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
             if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
-                acc = march(copy_x, s[1], s[2], s[0], d[1], d[2], d[0], ny, nz, nx, support[0], support[1], n_steps)
+                acc = march(copy_x, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0], support[1], n_steps)
             elif score_y >= score_z and d[1] != 0.0:
-                acc = march(copy_y, s[0], s[2], s[1], d[0], d[2], d[1], nx, nz, ny, support[0], support[1], n_steps)
+                acc = march(copy_y, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0], support[1], n_steps)
             elif d[2] != 0.0:
-                acc = march(copy_z, s[0], s[1], s[2], d[0], d[1], d[2], nx, ny, nz, support[0], support[1], n_steps)
+                acc = march(copy_z, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0], support[1], n_steps)
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     return pad_planes, joseph_forward
