@@ -266,7 +266,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
                      "rate_unit": "G rays/s"})
     # Joseph-type: the samples on planes of each ray's dominant axis (2048 planes across the
     # support: the ray-marcher's samples for rays through both faces normal to that axis)
-    for sampler in ("exact", "half", "quads", "half-quads") if "forward" in parts else ():
+    joseph_samplers = ("exact", "half", "quads", "half-quads") + (("texture-quads", "texture-half-quads") if on_gpu else ())
+    for sampler in joseph_samplers if "forward" in parts else ():
         def once(sampler=sampler):
             fwd["joseph-" + sampler] = cbct.forward_project(vol_dev, geometry, grid, method="joseph", n_steps=steps,
                                                             device=device, return_device=True, sampler=sampler)

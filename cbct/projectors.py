@@ -136,8 +136,10 @@ def _plane_axes(geometry: Geometry, grid: VolumeGrid, points: int = 17) -> list[
     return sorted(set(np.unique(np.argmax(directions, axis=-1)).tolist()))
 
 
-# forward_project(method="joseph") samplers: (float16 values, quad copies)
-_JOSEPH_SAMPLERS = {"exact": (False, False), "half": (True, False), "quads": (False, True), "half-quads": (True, True)}
+# forward_project(method="joseph") samplers: (float16 values, quad copies, every other sample from the texture)
+_JOSEPH_SAMPLERS = {"exact": (False, False, False), "half": (True, False, False), "quads": (False, True, False),
+                    "half-quads": (True, True, False), "texture-quads": (False, True, True),
+                    "texture-half-quads": (True, True, True)}
 
 
 def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: str):
@@ -147,8 +149,8 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
     from kernels import joseph_projection
     from kernels import quad_backprojection as quad
 
-    half, quads = _JOSEPH_SAMPLERS[sampler]
-    pad_planes, forward = joseph_projection.joseph_kernels(half, quads)
+    half, quads, texture = _JOSEPH_SAMPLERS[sampler]
+    pad_planes, forward = joseph_projection.joseph_kernels(half, quads, texture)
     dtype = wp.float32 if quads else (wp.float16 if half else wp.float32)
     copy_dtype = (wp.vec4h if half else wp.vec4) if quads else dtype
     nz, ny, nx = grid.shape
@@ -171,6 +173,16 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
             del padded
         copies.append(copy)
     present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
+    if texture:
+        texels = vol
+        if half:
+            from kernels import fast_projection
+
+            texels = wp.empty(vol.shape, dtype=wp.float16, device=device)
+            wp.launch(fast_projection.to_half, dim=vol.shape, inputs=[vol, texels], device=device)
+        copies.insert(0, wp.Texture3D(texels, filter_mode=wp.TextureFilterMode.LINEAR,
+                                      address_mode=wp.TextureAddressMode.BORDER, normalized_coords=False,
+                                      device=device))
     return forward, copies, present
 
 
@@ -262,7 +274,11 @@ def forward_project(
         For ``"joseph"``: ``"exact"`` (float32 copies), ``"half"`` (float16 copies: each
         voxel rounded to 2^-11 relative, the weights still exact float32), ``"quads"`` /
         ``"half-quads"`` (the same values as quads of in-plane neighbours: one wide load per
-        plane instead of four scalar ones, for four times the copies' memory).
+        plane instead of four scalar ones, for four times the copies' memory);
+        ``"texture-quads"`` / ``"texture-half-quads"``: every other sample from the texture
+        unit's trilinear filter of the volume (float32 / float16 texels), the others from the
+        quads, so the texture unit and the arithmetic units share the work (approximate: half
+        the samples carry the texture's 8-bit weights on CUDA).
 
     Returns
     -------
@@ -278,7 +294,7 @@ def forward_project(
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
     samplers = {"siddon": ("exact",), "raymarch": ("exact", "texture", "texture-half"), "joseph": tuple(_JOSEPH_SAMPLERS)}
     if sampler not in samplers[method]:
-        raise ValueError(f"sampler: expected {' or '.join(repr(x) for x in samplers[method])} with "
+        raise ValueError(f"sampler: expected one of {', '.join(repr(x) for x in samplers[method])} with "
                          f"method={method!r}, got {sampler!r}")
     device = resolve_device(device)
     K = _load_kernels(device)

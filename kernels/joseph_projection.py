@@ -159,11 +159,16 @@ def load_cell_half_quads(a: wp.array3d(dtype=wp.vec4h), c: int, b: int, col: int
 
 
 @functools.cache
-def joseph_kernels(half: bool = False, quads: bool = False):
+def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = False):
     """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``; with
     ``quads`` the forward kernel reads quad copies (``pad_planes`` still makes the scalar
     float32 copy they are built from: ``kernels.quad_backprojection.quads_from_padded`` /
-    ``half_quads_from_padded`` with planes for views)."""
+    ``half_quads_from_padded`` with planes for views).
+
+    ``texture``: the forward kernel takes the volume's 3-D texture as well (first argument) and
+    takes every other sample (m - m_lo even) from the texture unit's trilinear filter, the
+    others from the copy: the texture unit and the arithmetic units then share the work (the
+    texture's samples carry its 8-bit weights, so the sum is approximate)."""
     value_type = wp.float16 if half else wp.float32
     pad_type = wp.float32 if quads else value_type
     copy_type = (wp.vec4h if half else wp.vec4) if quads else value_type
@@ -182,6 +187,24 @@ def joseph_kernels(half: bool = False, quads: bool = False):
             copy[y + BORDER, z + BORDER, x + BORDER] = value
         else:
             copy[z + BORDER, y + BORDER, x + BORDER] = value
+
+    @wp.func
+    def soft_sample(copy: wp.array3d(dtype=copy_type), x: float, y: float, z: float) -> float:
+        """Trilinear value at copy cell coordinates ``(x, y, z)`` (position - 0.5 + BORDER)."""
+        fx = wp.floor(x)
+        fy = wp.floor(y)
+        fz = wp.floor(z)
+        t0 = x - fx
+        t1 = y - fy
+        t2 = z - fz
+        v = cell_loader(copy, int(fz), int(fy), int(fx))
+        r00 = v[0] + t0 * (v[1] - v[0])
+        r01 = v[2] + t0 * (v[3] - v[2])
+        r10 = v[4] + t0 * (v[5] - v[4])
+        r11 = v[6] + t0 * (v[7] - v[6])
+        p0 = r00 + t1 * (r01 - r00)
+        p1 = r10 + t1 * (r11 - r10)
+        return p0 + t2 * (p1 - p0)
 
     @wp.func
     def march(copy: wp.array3d(dtype=copy_type), s0: float, s1: float, s2: float, d0: float, d1: float,
@@ -206,23 +229,41 @@ def joseph_kernels(half: bool = False, quads: bool = False):
         acc = float(0.0)
         for m in range(m_lo, m_hi + 1):
             mf = float(m)
-            x = e0 + mf * g0
-            y = e1 + mf * g1
-            z = e2 + mf * h
-            fx = wp.floor(x)
-            fy = wp.floor(y)
-            fz = wp.floor(z)
-            t0 = x - fx
-            t1 = y - fy
-            t2 = z - fz
-            v = cell_loader(copy, int(fz), int(fy), int(fx))
-            r00 = v[0] + t0 * (v[1] - v[0])
-            r01 = v[2] + t0 * (v[3] - v[2])
-            r10 = v[4] + t0 * (v[5] - v[4])
-            r11 = v[6] + t0 * (v[7] - v[6])
-            p0 = r00 + t1 * (r01 - r00)
-            p1 = r10 + t1 * (r11 - r10)
-            acc += p0 + t2 * (p1 - p0)
+            acc += soft_sample(copy, e0 + mf * g0, e1 + mf * g1, e2 + mf * h)
+        return acc * h * wp.abs(inv)
+
+    @wp.func
+    def march_mixed(volume: wp.Texture3D, s: wp.vec3, d: wp.vec3, copy: wp.array3d(dtype=copy_type), s0: float,
+                    s1: float, s2: float, d0: float, d1: float, d2: float, n2: int, a_min: float, a_max: float,
+                    n_steps: int) -> float:
+        """:func:`march` with samples ``m_lo, m_lo + 2, ...`` from the texture (edge-index
+        coordinates ``s + a d``: its texel centres are the voxel centres) and the others from
+        the copy."""
+        h = float(n2 + 1) / float(n_steps)
+        z_a = s2 + a_min * d2
+        z_b = s2 + a_max * d2
+        lo = wp.min(z_a, z_b)
+        hi = wp.max(z_a, z_b)
+        m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
+        m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
+        inv = 1.0 / d2
+        a0 = (0.5 * h - 0.5 - s2) * inv
+        e0 = s0 - 0.5 + float(BORDER) + a0 * d0
+        e1 = s1 - 0.5 + float(BORDER) + a0 * d1
+        e2 = 0.5 * h - 1.0 + float(BORDER)
+        g0 = h * inv * d0
+        g1 = h * inv * d1
+        origin = s + a0 * d
+        step = (h * inv) * d
+        acc = float(0.0)
+        m = m_lo
+        while m < m_hi:
+            mf = float(m)
+            acc += wp.texture_sample(volume, origin + mf * step, dtype=float)
+            acc += soft_sample(copy, e0 + (mf + 1.0) * g0, e1 + (mf + 1.0) * g1, e2 + (mf + 1.0) * h)
+            m += 2
+        if m == m_hi:
+            acc += wp.texture_sample(volume, origin + float(m) * step, dtype=float)
         return acc * h * wp.abs(inv)
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
@@ -266,4 +307,44 @@ def joseph_kernels(half: bool = False, quads: bool = False):
                 acc = march(copy_z, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0], support[1], n_steps)
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
-    return pad_planes, joseph_forward
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def joseph_forward_mixed(
+        volume: wp.Texture3D,  # (nz, ny, nx), LINEAR, BORDER, unnormalised coordinates
+        copy_x: wp.array3d(dtype=copy_type),
+        copy_y: wp.array3d(dtype=copy_type),
+        copy_z: wp.array3d(dtype=copy_type),
+        present: wp.vec3,
+        shape: wp.vec3i,
+        voxel_mm: wp.vec3,
+        source: wp.array(dtype=wp.vec3),
+        pixel0: wp.array(dtype=wp.vec3),
+        u: wp.array(dtype=wp.vec3),
+        v: wp.array(dtype=wp.vec3),
+        n_steps: int,
+        view_offset: int,
+        out_offset: int,
+        out: wp.array3d(dtype=float),
+    ):
+        """:func:`joseph_forward` with every other sample from the texture ``volume``."""
+        k, j, i = wp.tid()
+        view = view_offset + k
+        s = source[view]
+        d = _ray(source, pixel0, u, v, view, j, i)
+        support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
+        acc = float(0.0)
+        if support[0] < support[1]:
+            score_x = wp.abs(d[0]) * present[0] - (1.0 - present[0])
+            score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
+            score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
+            if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
+                acc = march_mixed(volume, s, d, copy_x, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
+                                  support[1], n_steps)
+            elif score_y >= score_z and d[1] != 0.0:
+                acc = march_mixed(volume, s, d, copy_y, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
+                                  support[1], n_steps)
+            elif d[2] != 0.0:
+                acc = march_mixed(volume, s, d, copy_z, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
+                                  support[1], n_steps)
+        out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+
+    return pad_planes, joseph_forward_mixed if texture else joseph_forward

@@ -832,6 +832,10 @@ def test_joseph_matches_an_independent_plane_sampling_reference(device):
     assert np.abs(quads - got).max() <= 1e-6 * np.abs(reference).max()
     half_quads = forward_project(x, g, grid, method="joseph", n_steps=40, device=device, sampler="half-quads")
     assert np.abs(half_quads - half).max() <= 1e-6 * np.abs(reference).max()
+    # every other sample from the texture unit: exact software filtering on the CPU, 8-bit weights on CUDA
+    for sampler, cpu_tol in (("texture-quads", 1e-5), ("texture-half-quads", 5e-4)):
+        mixed = forward_project(x, g, grid, method="joseph", n_steps=40, device=device, sampler=sampler)
+        assert np.abs(mixed - reference).max() <= (1e-2 if device != "cpu" else cpu_tol) * np.abs(reference).max()
 
 
 def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly():
@@ -856,7 +860,7 @@ def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly
     got = forward_project(ones, axial, grid, method="joseph", n_steps=48, device="cpu")
     assert got[0, 0, 0] == pytest.approx(0.25 * 11 * 1.0, rel=1e-6)  # nx = 11 voxels of 1.0 mm
     for kwargs, message in (({"step_mm": 0.5}, "step_mm: only meaningful with method='raymarch'"),
-                            ({"sampler": "texture"}, "sampler: expected 'exact' or 'half' or 'quads' or 'half-quads' with method='joseph'"),
+                            ({"sampler": "texture"}, "sampler: expected one of 'exact', .*'half-quads'.* with method='joseph'"),
                             ({"n_steps": 0}, "n_steps")):
         with pytest.raises(ValueError, match=message):
             forward_project(x, g, grid, method="joseph", device="cpu", **kwargs)
