@@ -156,6 +156,15 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
     nz, ny, nx = grid.shape
     two = 2 * joseph_projection.BORDER
     shapes = {0: (nx + two, nz + two, ny + two), 1: (ny + two, nz + two, nx + two), 2: (nz + two, ny + two, nx + two)}
+    value_bytes = 2 if half else 4
+    need = sum(int(np.prod(shapes[axis])) * value_bytes * (4 if quads else 1) for axis in axes)
+    need += grid.n_voxels * value_bytes if texture else 0
+    if device != "cpu":
+        free = wp.get_device(device).free_memory
+        if need > free:
+            raise ValueError(f"method: 'joseph' with sampler={sampler!r} needs {need / 2**30:.1f} GiB of device memory "
+                             f"for its plane copies, {free / 2**30:.1f} GiB are free; use sampler='half' or "
+                             "method='raymarch'")
     copies = []
     for axis in range(3):
         if axis not in axes:
