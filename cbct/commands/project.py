@@ -19,7 +19,9 @@ to compare a reconstruction with.
 The volume is read slab by slab and the projections are written a chunk of views at a time
 (:func:`cbct.streaming.forward_project_streaming`), atomically; ``--memory SIZE`` bounds the
 memory used on the device and on the host (a volume that does not fit is swept in z-slabs;
-the projections are the same).
+the projections are the same).  ``--method joseph`` (:func:`cbct.forward_project`'s plane-sampled
+trilinear sum) keeps the whole volume and its plane copies in memory instead, so it takes no
+``--memory``.
 
 ``--noise-i0 PHOTONS`` adds transmission noise (:func:`cbct.noise.transmission_noise`: Poisson
 counts of ``i0 * exp(-p)`` plus ``--electronic-sigma`` counts of Gaussian noise, then
@@ -50,10 +52,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--density", type=float, default=1.0, help="--phantom: multiply every density by this (default 1)")
     parser.add_argument("-o", "--output", default=None,
                         help="projections file (.raw/.vol, .h5, .tif); default: the config's 'input file volume'")
-    parser.add_argument("--method", choices=("siddon", "raymarch"), default="siddon",
-                        help="exact intersection lengths (siddon, default) or trilinear ray marching")
+    parser.add_argument("--method", choices=("siddon", "raymarch", "joseph"), default="siddon",
+                        help="exact intersection lengths (siddon, default), trilinear ray marching, or the same "
+                             "trilinear sum on planes of each ray's dominant axis (joseph: whole volume in memory)")
     parser.add_argument("--steps", type=int, default=None,
-                        help="samples per ray for --method raymarch (default: the projector's)")
+                        help="samples per ray for --method raymarch, planes per axis for --method joseph "
+                             "(default: the projector's)")
     parser.add_argument("--step-mm", type=float, default=None, metavar="MM",
                         help="--method raymarch: longest step (mm) instead of --steps; each ray takes "
                              "ceil(chord / MM) steps over its chord through the volume")
@@ -153,8 +157,11 @@ def run(args) -> int:
     check_output_path(output, inputs, where)
     if args.steps is not None and args.steps <= 0:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
-    if args.steps is not None and args.method != "raymarch":
-        raise ValueError("--steps: only used with --method raymarch")
+    if args.steps is not None and args.method not in ("raymarch", "joseph"):
+        raise ValueError("--steps: only used with --method raymarch or joseph")
+    if args.method == "joseph" and budget is not None:
+        raise ValueError("--memory: not with --method joseph (it keeps the whole volume and its plane copies in "
+                         "memory); use --method raymarch")
     if args.step_mm is not None:
         if not (math.isfinite(args.step_mm) and args.step_mm > 0):
             raise ValueError(f"--step-mm: expected a positive step length in mm, got {args.step_mm}")
@@ -243,6 +250,25 @@ def run(args) -> int:
             with io.projections_writer(output, geometry, compression=args.compress, attrs=attrs) as writer, \
                     ProgressBar("cbct project", enabled=not args.quiet) as bar:
                 out = writer if noise is None else _noisy(writer, noise)
-                forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
+                if args.method == "joseph":
+                    _project_joseph(reader, geometry, grid, writer.write if noise is None else out, bar, args.steps,
+                                    device)
+                else:
+                    forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
     say(args, "cbct project: " + describe_output(output, (geometry.n_views, *geometry.shape)))
     return 0
+
+
+def _project_joseph(reader, geometry, grid, write, bar, n_steps, device) -> None:
+    """``--method joseph``: the whole volume on the device, the projections computed and written a
+    chunk of views (at most 64 MiB) at a time (each chunk makes its own plane copies)."""
+    from cbct.device import init_warp
+    from cbct.projectors import forward_project
+
+    wp = init_warp()
+    volume = wp.array(reader.read(0, grid.nz), dtype=wp.float32, device=device)
+    chunk = max(1, (64 << 20) // (4 * geometry.nv * geometry.nu))
+    for a in range(0, geometry.n_views, chunk):
+        b = min(a + chunk, geometry.n_views)
+        write(a, forward_project(volume, geometry[a:b], grid, method="joseph", n_steps=n_steps, device=device))
+        bar(b, geometry.n_views)
