@@ -859,6 +859,18 @@ def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly
     ones = np.full(grid.shape, 0.25, dtype=np.float32)
     got = forward_project(ones, axial, grid, method="joseph", n_steps=48, device="cpu")
     assert got[0, 0, 0] == pytest.approx(0.25 * 11 * 1.0, rel=1e-6)  # nx = 11 voxels of 1.0 mm
+    # on a circular scan (rays clipped by side faces too) both sums converge to the integral of
+    # the interpolant: at 82 steps (2 per voxel) Joseph's planes are as close to a 4096-step
+    # ray-march as the 82-step ray-march is (5.9e-4 and 7.7e-4 of the maximum)
+    from scipy.ndimage import gaussian_filter
+
+    ring = circular_geometry(np.linspace(0, 2 * np.pi, 6, endpoint=False), 600.0, 1000.0, 0.8, (40, 64))
+    ring_grid = VolumeGrid(40, 0.5)
+    smooth = gaussian_filter(rng.random(ring_grid.shape), 1.0).astype(np.float32)
+    fine = forward_project(smooth, ring, ring_grid, method="raymarch", n_steps=4096, device="cpu")
+    coarse = {m: forward_project(smooth, ring, ring_grid, method=m, n_steps=82, device="cpu") for m in ("raymarch", "joseph")}
+    errors = {m: np.abs(p - fine).max() / fine.max() for m, p in coarse.items()}
+    assert errors["joseph"] <= 1.2 * errors["raymarch"] and errors["raymarch"] < 2e-3, errors
     for kwargs, message in (({"step_mm": 0.5}, "step_mm: only meaningful with method='raymarch'"),
                             ({"sampler": "texture"}, "sampler: expected one of 'exact', .*'half-quads'.* with method='joseph'"),
                             ({"n_steps": 0}, "n_steps")):
