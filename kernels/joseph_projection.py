@@ -158,6 +158,65 @@ def load_cell_half_quads(a: wp.array3d(dtype=wp.vec4h), c: int, b: int, col: int
     ...
 
 
+@wp.struct
+class PlaneWalk:
+    """A ray's samples on the planes of its axis 2 (the permuted axes of a plane copy): sample
+    ``m`` in ``[m_lo, m_hi]`` lies at copy cell coordinates ``e + m g`` (position - 0.5 +
+    BORDER, so the cell is ``floor()``) and at edge-index point ``origin + m step``; ``weight``
+    is each sample's parametric length."""
+
+    m_lo: int
+    m_hi: int
+    e: wp.vec3
+    g: wp.vec3
+    origin: wp.vec3
+    step: wp.vec3
+    weight: float
+
+
+@wp.func
+def plane_walk(s: wp.vec3, d: wp.vec3, s0: float, s1: float, s2: float, d0: float, d1: float, d2: float, n2: int,
+               a_min: float, a_max: float, n_steps: int) -> PlaneWalk:
+    """The walk of the ray ``s + a d`` (``(s0, s1, s2)``, ``(d0, d1, d2)``: the same in the copy's
+    axes) over the planes ``c2 = -0.5 + (m + 0.5) h``, ``h = (n2 + 1) / n_steps``, inside its
+    chord ``[a_min, a_max]``."""
+    h = float(n2 + 1) / float(n_steps)
+    z_a = s2 + a_min * d2
+    z_b = s2 + a_max * d2
+    lo = wp.min(z_a, z_b)
+    hi = wp.max(z_a, z_b)
+    inv = 1.0 / d2
+    # sample m on plane c2 at a = (c2 - s2) / d2 = a0 + m h / d2: linear in m
+    a0 = (0.5 * h - 0.5 - s2) * inv
+    walk = PlaneWalk()
+    walk.m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
+    walk.m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
+    walk.e = wp.vec3(s0 - 0.5 + float(BORDER) + a0 * d0, s1 - 0.5 + float(BORDER) + a0 * d1,
+                     0.5 * h - 1.0 + float(BORDER))
+    walk.g = wp.vec3(h * inv * d0, h * inv * d1, h)
+    walk.origin = s + a0 * d
+    walk.step = (h * inv) * d
+    walk.weight = h * wp.abs(inv)
+    return walk
+
+
+@wp.func
+def plane_axis(d: wp.vec3, present: wp.vec3) -> int:
+    """The ray's dominant axis among the copies given (``present``; ties go to the lower axis),
+    or -1 when the ray runs parallel to the planes of every copy given."""
+    # a copy that is not given scores -1: never chosen while another is
+    score_x = wp.abs(d[0]) * present[0] - (1.0 - present[0])
+    score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
+    score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
+    if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
+        return 0
+    if score_y >= score_z and d[1] != 0.0:
+        return 1
+    if d[2] != 0.0:
+        return 2
+    return -1
+
+
 @functools.cache
 def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = False):
     """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``; with
@@ -189,14 +248,14 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
             copy[z + BORDER, y + BORDER, x + BORDER] = value
 
     @wp.func
-    def soft_sample(copy: wp.array3d(dtype=copy_type), x: float, y: float, z: float) -> float:
-        """Trilinear value at copy cell coordinates ``(x, y, z)`` (position - 0.5 + BORDER)."""
-        fx = wp.floor(x)
-        fy = wp.floor(y)
-        fz = wp.floor(z)
-        t0 = x - fx
-        t1 = y - fy
-        t2 = z - fz
+    def soft_sample(copy: wp.array3d(dtype=copy_type), c: wp.vec3) -> float:
+        """Trilinear value at copy cell coordinates ``c`` (position - 0.5 + BORDER)."""
+        fx = wp.floor(c[0])
+        fy = wp.floor(c[1])
+        fz = wp.floor(c[2])
+        t0 = c[0] - fx
+        t1 = c[1] - fy
+        t2 = c[2] - fz
         v = cell_loader(copy, int(fz), int(fy), int(fx))
         r00 = v[0] + t0 * (v[1] - v[0])
         r01 = v[2] + t0 * (v[3] - v[2])
@@ -207,64 +266,27 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         return p0 + t2 * (p1 - p0)
 
     @wp.func
-    def march(copy: wp.array3d(dtype=copy_type), s0: float, s1: float, s2: float, d0: float, d1: float,
-              d2: float, n2: int, a_min: float, a_max: float, n_steps: int) -> float:
-        """Parametric-weighted sum of the samples on the planes of axis 2 inside ``[a_min, a_max]``."""
-        h = float(n2 + 1) / float(n_steps)
-        z_a = s2 + a_min * d2
-        z_b = s2 + a_max * d2
-        lo = wp.min(z_a, z_b)
-        hi = wp.max(z_a, z_b)
-        m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
-        m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
-        inv = 1.0 / d2
-        # sample m on plane c2 = -0.5 + (m + 0.5) h, at a = (c2 - s2) / d2; its cell coordinates
-        # in the copy (position - 0.5 + BORDER, so the cell is floor()) are linear in m: e + m g
-        a0 = (0.5 * h - 0.5 - s2) * inv
-        e0 = s0 - 0.5 + float(BORDER) + a0 * d0
-        e1 = s1 - 0.5 + float(BORDER) + a0 * d1
-        e2 = 0.5 * h - 1.0 + float(BORDER)
-        g0 = h * inv * d0
-        g1 = h * inv * d1
+    def march(copy: wp.array3d(dtype=copy_type), walk: PlaneWalk) -> float:
+        """Parametric-weighted sum of the walk's samples."""
         acc = float(0.0)
-        for m in range(m_lo, m_hi + 1):
-            mf = float(m)
-            acc += soft_sample(copy, e0 + mf * g0, e1 + mf * g1, e2 + mf * h)
-        return acc * h * wp.abs(inv)
+        for m in range(walk.m_lo, walk.m_hi + 1):
+            acc += soft_sample(copy, walk.e + float(m) * walk.g)
+        return acc * walk.weight
 
     @wp.func
-    def march_mixed(volume: wp.Texture3D, s: wp.vec3, d: wp.vec3, copy: wp.array3d(dtype=copy_type), s0: float,
-                    s1: float, s2: float, d0: float, d1: float, d2: float, n2: int, a_min: float, a_max: float,
-                    n_steps: int) -> float:
+    def march_mixed(volume: wp.Texture3D, copy: wp.array3d(dtype=copy_type), walk: PlaneWalk) -> float:
         """:func:`march` with samples ``m_lo, m_lo + 2, ...`` from the texture (edge-index
-        coordinates ``s + a d``: its texel centres are the voxel centres) and the others from
-        the copy."""
-        h = float(n2 + 1) / float(n_steps)
-        z_a = s2 + a_min * d2
-        z_b = s2 + a_max * d2
-        lo = wp.min(z_a, z_b)
-        hi = wp.max(z_a, z_b)
-        m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
-        m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
-        inv = 1.0 / d2
-        a0 = (0.5 * h - 0.5 - s2) * inv
-        e0 = s0 - 0.5 + float(BORDER) + a0 * d0
-        e1 = s1 - 0.5 + float(BORDER) + a0 * d1
-        e2 = 0.5 * h - 1.0 + float(BORDER)
-        g0 = h * inv * d0
-        g1 = h * inv * d1
-        origin = s + a0 * d
-        step = (h * inv) * d
+        coordinates: its texel centres are the voxel centres) and the others from the copy."""
         acc = float(0.0)
-        m = m_lo
-        while m < m_hi:
+        m = walk.m_lo
+        while m < walk.m_hi:
             mf = float(m)
-            acc += wp.texture_sample(volume, origin + mf * step, dtype=float)
-            acc += soft_sample(copy, e0 + (mf + 1.0) * g0, e1 + (mf + 1.0) * g1, e2 + (mf + 1.0) * h)
+            acc += wp.texture_sample(volume, walk.origin + mf * walk.step, dtype=float)
+            acc += soft_sample(copy, walk.e + (mf + 1.0) * walk.g)
             m += 2
-        if m == m_hi:
-            acc += wp.texture_sample(volume, origin + float(m) * step, dtype=float)
-        return acc * h * wp.abs(inv)
+        if m == walk.m_hi:
+            acc += wp.texture_sample(volume, walk.origin + float(m) * walk.step, dtype=float)
+        return acc * walk.weight
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def joseph_forward(
@@ -295,16 +317,16 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
         acc = float(0.0)
         if support[0] < support[1]:
-            # a copy that is not given scores -1: never chosen while another is
-            score_x = wp.abs(d[0]) * present[0] - (1.0 - present[0])
-            score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
-            score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
-            if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
-                acc = march(copy_x, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0], support[1], n_steps)
-            elif score_y >= score_z and d[1] != 0.0:
-                acc = march(copy_y, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0], support[1], n_steps)
-            elif d[2] != 0.0:
-                acc = march(copy_z, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0], support[1], n_steps)
+            axis = plane_axis(d, present)
+            if axis == 0:
+                acc = march(copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
+                                               support[1], n_steps))
+            elif axis == 1:
+                acc = march(copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
+                                               support[1], n_steps))
+            elif axis == 2:
+                acc = march(copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
+                                               support[1], n_steps))
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
@@ -333,18 +355,16 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
         acc = float(0.0)
         if support[0] < support[1]:
-            score_x = wp.abs(d[0]) * present[0] - (1.0 - present[0])
-            score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
-            score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
-            if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
-                acc = march_mixed(volume, s, d, copy_x, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
-                                  support[1], n_steps)
-            elif score_y >= score_z and d[1] != 0.0:
-                acc = march_mixed(volume, s, d, copy_y, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
-                                  support[1], n_steps)
-            elif d[2] != 0.0:
-                acc = march_mixed(volume, s, d, copy_z, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
-                                  support[1], n_steps)
+            axis = plane_axis(d, present)
+            if axis == 0:
+                acc = march_mixed(volume, copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0],
+                                                               support[0], support[1], n_steps))
+            elif axis == 1:
+                acc = march_mixed(volume, copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1],
+                                                               support[0], support[1], n_steps))
+            elif axis == 2:
+                acc = march_mixed(volume, copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2],
+                                                               support[0], support[1], n_steps))
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     return pad_planes, joseph_forward_mixed if texture else joseph_forward
