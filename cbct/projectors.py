@@ -151,7 +151,7 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
 
     half, quads, texture = _JOSEPH_SAMPLERS[sampler]
     pad_planes, forward = joseph_projection.joseph_kernels(half, quads, texture)
-    dtype = wp.float32 if quads else (wp.float16 if half else wp.float32)
+    dtype = wp.float16 if half and not quads else wp.float32  # what pad_planes writes
     copy_dtype = (wp.vec4h if half else wp.vec4) if quads else dtype
     nz, ny, nx = grid.shape
     two = 2 * joseph_projection.BORDER
@@ -183,16 +183,22 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
         copies.append(copy)
     present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
     if texture:
-        texels = vol
-        if half:
-            from kernels import fast_projection
-
-            texels = wp.empty(vol.shape, dtype=wp.float16, device=device)
-            wp.launch(fast_projection.to_half, dim=vol.shape, inputs=[vol, texels], device=device)
-        copies.insert(0, wp.Texture3D(texels, filter_mode=wp.TextureFilterMode.LINEAR,
-                                      address_mode=wp.TextureAddressMode.BORDER, normalized_coords=False,
-                                      device=device))
+        copies.insert(0, _volume_texture(vol, half, device))
     return forward, copies, present
+
+
+def _volume_texture(vol, half: bool, device: str):
+    """The volume as a 3-D texture with hardware trilinear filtering (unnormalised edge-index
+    coordinates: texel centres at the voxel centres; zero outside), float16 texels with ``half``."""
+    wp = init_warp()
+    if half:
+        from kernels import fast_projection
+
+        texels = wp.empty(vol.shape, dtype=wp.float16, device=device)
+        wp.launch(fast_projection.to_half, dim=vol.shape, inputs=[vol, texels], device=device)
+        vol = texels
+    return wp.Texture3D(vol, filter_mode=wp.TextureFilterMode.LINEAR, address_mode=wp.TextureAddressMode.BORDER,
+                        normalized_coords=False, device=device)
 
 
 # -- public API ------------------------------------------------------------------------------------
@@ -275,8 +281,9 @@ def forward_project(
         Called after each chunk of views.
     return_device : bool
         Return a ``wp.array`` on ``device`` instead of a numpy array.
-    sampler : ``"exact"``, ``"texture"``, ``"texture-half"`` or ``"half"``
-        For ``"raymarch"``: trilinear interpolation in float32 arithmetic (default), or the
+    sampler : str
+        How the samples are interpolated (default ``"exact"``, the only one for ``"siddon"``).
+        For ``"raymarch"``: ``"exact"``, trilinear interpolation in float32 arithmetic; ``"texture"``, the
         texture unit's trilinear filter (:mod:`kernels.fast_projection`; on CUDA its weights
         have 8 fractional bits, so it is faster but approximate); ``"texture-half"`` stores the
         texture's voxels as float16 (a further 2^-11 relative rounding of each voxel).
@@ -316,12 +323,7 @@ def forward_project(
         from kernels import fast_projection
 
         wp.load_module(fast_projection, device=device)
-        if sampler == "texture-half":
-            half = wp.empty(vol.shape, dtype=wp.float16, device=device)
-            wp.launch(fast_projection.to_half, dim=vol.shape, inputs=[vol, half], device=device)
-            vol = half
-        texture = wp.Texture3D(vol, filter_mode=wp.TextureFilterMode.LINEAR,
-                               address_mode=wp.TextureAddressMode.BORDER, normalized_coords=False, device=device)
+        texture = _volume_texture(vol, sampler == "texture-half", device)
         shape_xyz = wp.vec3(float(grid.nx), float(grid.ny), float(grid.nz))
     n_views = geometry.n_views
     nv, nu = geometry.shape
