@@ -142,9 +142,32 @@ _JOSEPH_SAMPLERS = {"exact": (False, False, False), "half": (True, False, False)
                     "texture-half-quads": (True, True, True)}
 
 
-def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: str):
+def _plane_copy_shapes(grid: VolumeGrid) -> dict:
+    """Per plane axis, the shape of its zero-bordered scalar copy (quads: one row and column fewer)."""
+    from kernels.joseph_projection import BORDER
+
+    nz, ny, nx = grid.shape
+    two = 2 * BORDER
+    return {0: (nx + two, nz + two, ny + two), 1: (ny + two, nz + two, nx + two), 2: (nz + two, ny + two, nx + two)}
+
+
+def _plane_copy_bytes(grid: VolumeGrid, axes, sampler: str = "exact") -> int:
+    """Bytes of the plane copies (and texture) ``method="joseph"`` keeps while projecting with
+    ``sampler`` for the plane ``axes`` (:func:`_plane_axes`)."""
+    half, quads, texture = _JOSEPH_SAMPLERS[sampler]
+    value_bytes = 2 if half else 4
+    shapes = _plane_copy_shapes(grid)
+    need = sum(int(np.prod(shapes[axis])) * value_bytes * (4 if quads else 1) for axis in axes)
+    return need + (grid.n_voxels * value_bytes if texture else 0)
+
+
+def _plane_copies(slabs, grid: VolumeGrid, axes: list[int], sampler: str, device: str, vol=None):
     """The zero-bordered plane copies of :mod:`kernels.joseph_projection` for ``axes`` (a
-    one-element placeholder for the others), the kernel and the ``present`` flags."""
+    one-element placeholder for the others), the kernel and the ``present`` flags.
+
+    ``slabs``: a zero-argument callable returning an iterator of ``(z_start, array)``, float32
+    z-slabs of the volume on ``device`` covering it in order (the streaming projector uploads
+    a few planes at a time); the texture samplers also need the whole volume as ``vol``."""
     wp = init_warp()
     from kernels import joseph_projection
     from kernels import quad_backprojection as quad
@@ -153,36 +176,44 @@ def _plane_copies(vol, grid: VolumeGrid, axes: list[int], sampler: str, device: 
     pad_planes, forward = joseph_projection.joseph_kernels(half, quads, texture)
     dtype = wp.float16 if half and not quads else wp.float32  # what pad_planes writes
     copy_dtype = (wp.vec4h if half else wp.vec4) if quads else dtype
-    nz, ny, nx = grid.shape
+    shapes = _plane_copy_shapes(grid)
     two = 2 * joseph_projection.BORDER
-    shapes = {0: (nx + two, nz + two, ny + two), 1: (ny + two, nz + two, nx + two), 2: (nz + two, ny + two, nx + two)}
-    value_bytes = 2 if half else 4
-    need = sum(int(np.prod(shapes[axis])) * value_bytes * (4 if quads else 1) for axis in axes)
-    need += grid.n_voxels * value_bytes if texture else 0
+    for axis in axes:
+        planes, rows, columns = shapes[axis]
+        if rows * columns * 16 >= 1 << 32:  # the kernels' in-plane offsets are 32-bit
+            raise ValueError(f"grid: planes of {rows - two} x {columns - two} voxels are too large for method='joseph'")
     if device != "cpu":
+        need = _plane_copy_bytes(grid, axes, sampler)
         free = wp.get_device(device).free_memory
         if need > free:
             raise ValueError(f"method: 'joseph' with sampler={sampler!r} needs {need / 2**30:.1f} GiB of device memory "
                              f"for its plane copies, {free / 2**30:.1f} GiB are free; use sampler='half' or "
                              "method='raymarch'")
-    copies = []
-    for axis in range(3):
-        if axis not in axes:
-            copies.append(wp.zeros((1, 1, 1), dtype=copy_dtype, device=device))
-            continue
-        planes, rows, columns = shapes[axis]
-        if rows * columns * 16 >= 1 << 32:  # the kernels' in-plane offsets are 32-bit
-            raise ValueError(f"grid: planes of {rows - two} x {columns - two} voxels are too large for method='joseph'")
-        copy = wp.zeros(shapes[axis], dtype=dtype, device=device)
-        wp.launch(pad_planes, dim=grid.shape, inputs=[vol, axis, copy], device=device)
-        if quads:
-            padded, copy = copy, wp.empty((planes, rows - 1, columns - 1), dtype=copy_dtype, device=device)
-            wp.launch(quad.half_quads_from_padded if half else quad.quads_from_padded, dim=copy.shape,
-                      inputs=[padded, copy], device=device)
-            del padded
-        copies.append(copy)
-    present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
+
+    def pad(axis_list):
+        padded = {axis: wp.zeros(shapes[axis], dtype=dtype, device=device) for axis in axis_list}
+        for z0, slab in slabs():
+            for axis in axis_list:
+                wp.launch(pad_planes, dim=tuple(slab.shape), inputs=[slab, z0, axis, padded[axis]], device=device)
+        return padded
+
+    # scalar copies in one pass over the slabs; quads one axis at a time (each built from its
+    # float32 scalar copy, which is then dropped)
+    made = {}
+    for group in ([[axis] for axis in axes] if quads else [list(axes)]):
+        for axis, copy in pad(group).items():
+            if quads:
+                planes, rows, columns = shapes[axis]
+                padded, copy = copy, wp.empty((planes, rows - 1, columns - 1), dtype=copy_dtype, device=device)
+                wp.launch(quad.half_quads_from_padded if half else quad.quads_from_padded, dim=copy.shape,
+                          inputs=[padded, copy], device=device)
+                del padded
+            made[axis] = copy
+    copies = [made[axis] if axis in made else wp.zeros((1, 1, 1), dtype=copy_dtype, device=device) for axis in range(3)]
+    present = wp.vec3(*[1.0 if axis in made else 0.0 for axis in range(3)])
     if texture:
+        if vol is None:
+            raise ValueError(f"sampler: {sampler!r} needs the whole volume on the device")
         copies.insert(0, _volume_texture(vol, half, device))
     return forward, copies, present
 
@@ -317,7 +348,8 @@ def forward_project(
     vol = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
     src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
     if method == "joseph":
-        joseph, copies, present = _plane_copies(vol, grid, _plane_axes(geometry, grid), sampler, device)
+        joseph, copies, present = _plane_copies(lambda: iter([(0, vol)]), grid, _plane_axes(geometry, grid), sampler,
+                                                device, vol=vol)
         shape_i = wp.vec3i(grid.nx, grid.ny, grid.nz)
     elif sampler != "exact":
         from kernels import fast_projection

@@ -230,6 +230,9 @@ class FdkPlan:
     staging_planes: int
     result_in_memory: bool
     estimated_peak: dict = field(default_factory=dict)
+    method: str = "siddon"
+    plane_axes: tuple = ()
+    copy_bytes: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -915,7 +918,9 @@ class ForwardPlan:
     ``resident``: the whole volume is on the device (one pass over chunks of ``view_chunk``
     views; on CUDA it is uploaded ``upload_planes`` planes at a time); otherwise z-slabs of
     ``slab_planes`` planes (plus one halo plane for ray-marching) are swept up and down for
-    every chunk of views.
+    every chunk of views.  ``method="joseph"`` is always resident: its plane copies of the
+    whole volume (for ``plane_axes``, ``copy_bytes`` together) are built from slabs of
+    ``upload_planes`` planes, the volume itself is not kept.
     """
 
     budget_bytes: int | None
@@ -928,6 +933,9 @@ class ForwardPlan:
     upload_planes: int
     result_in_memory: bool
     estimated_peak: dict = field(default_factory=dict)
+    method: str = "siddon"
+    plane_axes: tuple = ()
+    copy_bytes: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -937,16 +945,21 @@ class ForwardPlan:
 
 def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None,
                  result_in_memory: bool = True, volume_in_place: bool = False,
-                 separate_pools: bool | None = None) -> ForwardPlan:
+                 separate_pools: bool | None = None, method: str = "siddon") -> ForwardPlan:
     """The work split :func:`forward_project_streaming` uses (see :class:`ForwardPlan`).
 
     ``result_in_memory``: the projections are returned as an array (counted against the host
     budget); ``volume_in_place``: the volume is a float32 C-contiguous host array the CPU
-    kernels read in place (not counted); ``separate_pools`` as for :func:`plan_fdk`.  Raises
-    ``ValueError`` when the budget cannot hold one view and a slab of two planes.
+    kernels read in place (not counted); ``separate_pools`` as for :func:`plan_fdk`;
+    ``method`` as for :func:`forward_project_streaming`.  Raises ``ValueError`` when the budget
+    cannot hold one view and a slab of two planes (``"joseph"``: one view, one plane and the
+    plane copies).
     """
     device = resolve_device(device)
     budget = None if memory_bytes is None else parse_memory(memory_bytes)
+    if method == "joseph":
+        return _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volume_in_place,
+                                    separate_pools)
     n, (nv, nu) = geometry.n_views, geometry.shape
     nz, ny, nx = grid.shape
     plane = ny * nx * 4
@@ -1009,6 +1022,62 @@ def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, dev
     return ForwardPlan(budget, device, cuda, False, chunk, slab_planes, slabs, slab_planes + 1, result_in_memory, peak)
 
 
+def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volume_in_place, separate_pools):
+    """:func:`plan_forward` for ``method="joseph"``: the plane copies stay resident while the
+    views are projected; the volume passes through in slabs while they are built."""
+    from .projectors import _plane_axes, _plane_copy_bytes
+
+    n, (nv, nu) = geometry.n_views, geometry.shape
+    nz, ny, nx = grid.shape
+    plane, view = ny * nx * 4, nv * nu * 4
+    axes = tuple(_plane_axes(geometry, grid))
+    copies = _plane_copy_bytes(grid, axes, "exact")
+    cuda = device != "cpu" if separate_pools is None else bool(separate_pools)
+    in_place = volume_in_place and not cuda
+    fixed = _FIXED_BYTES + _PER_VIEW_FIXED_BYTES * n
+    result_bytes = n * view if result_in_memory else 0
+    per_view_dev = view if cuda else (0 if result_in_memory else view)
+    per_view_host = view if (cuda and not result_in_memory) else 0
+    whole = ((0, nz),)
+
+    def plan(budget_bytes, chunk, upload, host_peak, device_peak):
+        return ForwardPlan(budget_bytes, device, cuda, True, int(chunk), nz, whole, int(upload), result_in_memory,
+                           {"host": host_peak, "device": device_peak}, "joseph", axes, copies)
+
+    # where the copies live (device on CUDA, host on the CPU) and what the slabs cost there
+    slab_cost = 0 if in_place else plane  # per plane of an upload slab, in the copies' pool
+    if budget is None:
+        chunk = min(n, max(1, (1 << 24) // max(1, nv * nu)))
+        upload = nz
+        if cuda:
+            return plan(None, chunk, upload, fixed + result_bytes + max(upload * plane, chunk * per_view_host),
+                        fixed + copies + max(upload * plane, chunk * view))
+        return plan(None, chunk, upload, fixed + result_bytes + copies + max(upload * slab_cost, chunk * per_view_dev), 0)
+    host_avail = budget - fixed - result_bytes
+    dev_avail = budget - fixed
+    what = (f"method='joseph' (its plane copies of the whole volume, {format_bytes(copies, round_up=True)}, "
+            "one plane and one view)")
+    remedy = "give a larger budget, or use method='raymarch' (z-slabs within the budget)"
+    if cuda:
+        need_dev = copies + max(plane, view)
+        need_host = max(plane, per_view_host)
+        if dev_avail < need_dev or host_avail < need_host:
+            host_short = dev_avail >= need_dev and result_in_memory  # only the returned array is in the way
+            raise _too_small(budget, fixed + max(need_dev, result_bytes + need_host), what,
+                             _TO_FILE if host_short else remedy)
+        upload = min(nz, max(1, min(host_avail // 4, dev_avail - copies) // plane))
+        chunk = min(n, (dev_avail - copies) // view, host_avail // per_view_host if per_view_host else n)
+        return plan(budget, chunk, upload, fixed + result_bytes + max(upload * plane, chunk * per_view_host),
+                    fixed + copies + max(upload * plane, chunk * view))
+    need = copies + max(slab_cost, per_view_dev)
+    if host_avail < need:
+        raise _too_small(budget, fixed + result_bytes + need, what, remedy)
+    room = host_avail - copies
+    upload = nz if in_place else min(nz, max(1, room // plane))
+    chunk = n if per_view_dev == 0 else min(n, room // per_view_dev)
+    return plan(budget, chunk, upload, fixed + result_bytes + copies + max(upload * slab_cost, chunk * per_view_dev), 0)
+
+
 def forward_project_streaming(
     volume,
     geometry: Geometry,
@@ -1036,6 +1105,10 @@ def forward_project_streaming(
     memory_bytes : int, text such as ``"8GB"``, or None (no limit); bounds the memory this call
         allocates on the device and on the host (each).  When the volume does not fit, z-slabs
         are swept up and down for every chunk of views (bit-identical results, more passes).
+        ``method="joseph"`` keeps its plane copies of the whole volume (float32, one per
+        dominant axis in use: :class:`ForwardPlan` ``copy_bytes``) resident and builds them
+        from slabs of the volume, so the budget must hold the copies; a smaller one is a
+        one-line error suggesting ``"raymarch"``.
     out : None (return the projections as an array; it counts against the budget), a file name
         (``.raw``/``.vol``, ``.h5``, ``.tif``: written chunk by chunk, atomically), a
         :class:`cbct.io.BlockWriter`, a float32 array / writable ``np.memmap`` / h5py dataset of
@@ -1056,8 +1129,8 @@ def forward_project_streaming(
 
     geometry = _check_geometry(geometry)
     grid = _check_grid(grid)
-    if method not in ("siddon", "raymarch"):
-        raise ValueError(f"method: expected 'siddon' or 'raymarch', got {method!r}")
+    if method not in ("siddon", "raymarch", "joseph"):
+        raise ValueError(f"method: expected 'siddon', 'raymarch' or 'joseph', got {method!r}")
     from .projectors import _ray_sampling
 
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
@@ -1068,7 +1141,7 @@ def forward_project_streaming(
     in_place = (device == "cpu" and type(volume) is np.ndarray and volume.dtype == np.float32
                 and volume.flags.c_contiguous and volume.shape == grid.shape)
     plan = plan_forward(geometry, grid, memory_bytes=memory_bytes, device=device, result_in_memory=out is None,
-                        volume_in_place=in_place, separate_pools=_separate_pools)
+                        volume_in_place=in_place, separate_pools=_separate_pools, method=method)
     in_place = in_place and not plan.separate_pools
     n, (nv, nu) = geometry.n_views, geometry.shape
     if attrs is None and isinstance(out, (str, os.PathLike)):
@@ -1132,6 +1205,8 @@ class _ForwardRun:
         self.device = plan.device
         self.staged = plan.separate_pools  # device buffers apart from host arrays (CUDA)
         self.dummy = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
+        self.joseph = None  # (kernel, plane copies, present flags) once built
+        self.shape_xyz = wp.vec3i(grid.nx, grid.ny, grid.nz)
 
     def launch(self, volume, a, b, out, slab, direction, first, last, accum):
         """Views ``a:b`` into rows ``0 .. b - a`` of ``out`` (and ``accum``), tracing grid planes
@@ -1148,6 +1223,11 @@ class _ForwardRun:
                 args = [volume, self.voxel_mm, self.src, self.pix0, self.u, self.v, p, 0, nz, z_lo, z_hi, z_lo,
                         direction, first, last, acc, dest]
                 wp.launch(K.siddon_forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)
+            elif self.method == "joseph":  # resident only: the whole volume in the plane copies
+                forward, copies, present = self.joseph
+                args = [*copies, present, self.shape_xyz, self.voxel_mm, self.src, self.pix0, self.u, self.v,
+                        self.n_steps, p, 0, dest]
+                wp.launch(forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)
             else:
                 lo = -K.NO_BOUND if z_lo == 0 else z_lo
                 hi = K.NO_BOUND if z_hi == nz else z_hi
@@ -1193,11 +1273,50 @@ class _ForwardRun:
             wp.synchronize_device(self.device)
             writer.write(a, staging[: b - a])
 
+    def joseph_slabs(self, reader, in_place):
+        """The volume's z-slabs of ``upload_planes`` planes on the device, in order (for
+        :func:`cbct.projectors._plane_copies`), each booked while it is held."""
+        wp, plan, ledger, grid = self.wp, self.plan, self.ledger, self.grid
+        if in_place is not None:
+            _check_finite_planes(in_place, 0, reader.name)
+            yield 0, _wrap_host(wp, in_place)
+            return
+        plane = grid.ny * grid.nx * 4
+        device_slab = None
+        if self.staged:
+            device_slab = wp.zeros((plan.upload_planes, grid.ny, grid.nx), dtype=wp.float32, device=self.device)
+            ledger.take("volume upload", device_slab.capacity, "device")
+        try:
+            for z in range(0, grid.nz, plan.upload_planes):
+                q = min(z + plan.upload_planes, grid.nz)
+                with ledger.hold("volume upload", (q - z) * plane, "host"):
+                    block = reader.read(z, q)
+                    _check_finite_planes(block, z, reader.name)
+                    if not self.staged:
+                        yield z, _wrap_host(wp, block)
+                        continue
+                    wp.copy(device_slab[: q - z], _wrap_host(wp, block))
+                    wp.synchronize_device(self.device)
+                    yield z, device_slab[: q - z]
+                    wp.synchronize_device(self.device)  # the copies are made before the slab is reused
+                    del block
+        finally:
+            if device_slab is not None:
+                ledger.give(device_slab.capacity, "device")
+                del device_slab
+
     def resident(self, reader, in_place, writer, result, n, step):
         wp, plan, ledger, grid = self.wp, self.plan, self.ledger, self.grid
         nz = grid.nz
         plane = grid.ny * grid.nx * 4
-        if in_place is not None:
+        volume = None
+        if self.method == "joseph":
+            from .projectors import _plane_copies
+
+            ledger.take("plane copies", plan.copy_bytes, "device")
+            self.joseph = _plane_copies(lambda: self.joseph_slabs(reader, in_place), grid, list(plan.plane_axes),
+                                        "exact", self.device)
+        elif in_place is not None:
             _check_finite_planes(in_place, 0, reader.name)
             volume = _wrap_host(wp, in_place)
         elif not self.staged:

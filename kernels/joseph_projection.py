@@ -235,11 +235,13 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
                    (True, True): load_cell_half_quads}[(half, quads)]
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
-    def pad_planes(volume: wp.array3d(dtype=wp.float32), axis: int, copy: wp.array3d(dtype=pad_type)):
-        """Voxel ``volume[z, y, x]`` into the zero-bordered plane copy of ``axis`` (0: x, 1: y, 2: z
-        planes); ``copy`` must be zeroed, of shape ``(n_slow, n_mid, n_fast) + 2 BORDER``."""
-        z, y, x = wp.tid()
-        value = pad_type(volume[z, y, x])
+    def pad_planes(volume: wp.array3d(dtype=wp.float32), z_offset: int, axis: int, copy: wp.array3d(dtype=pad_type)):
+        """Voxel ``volume[k, y, x]`` (grid plane ``z = z_offset + k``: the volume may come in
+        z-slabs) into the zero-bordered plane copy of ``axis`` (0: x, 1: y, 2: z planes);
+        ``copy`` must be zeroed, of shape ``(n_slow, n_mid, n_fast) + 2 BORDER``."""
+        k, y, x = wp.tid()
+        z = z_offset + k
+        value = pad_type(volume[k, y, x])
         if axis == 0:
             copy[x + BORDER, z + BORDER, y + BORDER] = value
         elif axis == 1:

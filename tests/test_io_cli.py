@@ -1046,16 +1046,18 @@ def test_project_step_mm_option(tmp_path, capsys):
 
     expected = forward_project(volume, config.geometry, config.grid, method="raymarch", step_mm=0.4, device="cpu")
     np.testing.assert_array_equal(io.read_projections(tmp_path / "p.h5")[0], expected)
-    # --method joseph: the whole volume in memory, the same numbers as the Python call
-    assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "--method", "joseph", "--steps", "30",
-                 "-o", str(tmp_path / "j.h5"), "--quiet"]) == 0
+    # --method joseph: plane copies built from slabs, the same numbers as the Python call, with
+    # and without a budget (one that holds the copies)
     expected = forward_project(volume, config.geometry, config.grid, method="joseph", n_steps=30, device="cpu")
-    np.testing.assert_array_equal(io.read_projections(tmp_path / "j.h5")[0], expected)
+    for budget in ([], ["--memory", "1MB"]):
+        assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "--method", "joseph", "--steps", "30",
+                     "-o", str(tmp_path / "j.h5"), "--quiet", *budget]) == 0
+        np.testing.assert_array_equal(io.read_projections(tmp_path / "j.h5")[0], expected)
     for extra, message in ((["--step-mm", "0"], "--step-mm: expected a positive"),
                            (["--step-mm", "0.4"], "only used with --method raymarch"),
                            (["--method", "raymarch", "--steps", "9", "--step-mm", "0.4"], "not with --steps"),
                            (["--steps", "9"], "--steps: only used with --method raymarch or joseph"),
-                           (["--method", "joseph", "--memory", "1GB"], "--memory: not with --method joseph")):
+                           (["--method", "joseph", "--memory", "280KB"], "too small: method='joseph' (its plane copies")):
         assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "-o", str(tmp_path / "q.h5"), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err

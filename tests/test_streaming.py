@@ -232,6 +232,49 @@ def test_forward_streaming_sweeps_slabs_bit_identically(tmp_path, method, kw):
     assert np.array_equal(bits(got), bits(ref))
 
 
+def test_forward_streaming_joseph_builds_its_plane_copies_from_slabs_within_the_budget(tmp_path):
+    """``method="joseph"``: the plane copies (x and y planes for this scan) are built from
+    z-slabs of the file and kept; the result is the in-memory projector's, bit for bit, and the
+    budget bounds the peak on both pools.  A budget below the copies is a one-line error whose
+    figure is accepted."""
+    import re
+
+    from cbct.streaming import plan_forward
+
+    ref = cbct.forward_project(VOLUME, GEOMETRY, GRID, method="joseph", n_steps=41, device="cpu")
+    io.write_volume(tmp_path / "vol.h5", VOLUME, GRID)
+    for budget, separate in ((800_000, False), (800_000, True)):
+        stats = {}
+        got = forward_project_streaming(str(tmp_path / "vol.h5"), GEOMETRY, GRID, memory_bytes=budget, method="joseph",
+                                        n_steps=41, device="cpu", stats=stats, _separate_pools=separate)
+        plan = stats["plan"]
+        assert plan["resident"] and plan["method"] == "joseph" and tuple(plan["plane_axes"]) == (0, 1)
+        assert plan["upload_planes"] < GRID.nz  # the copies were filled from several slabs
+        assert max(stats["peak_host_bytes"], stats.get("peak_device_bytes", 0)) <= budget
+        assert stats[("peak_device_bytes" if separate else "peak_host_bytes")] >= plan["copy_bytes"]
+        assert np.array_equal(bits(got), bits(ref)), separate
+    # the volume read in place, written to a file a chunk of views at a time
+    stats = {}
+    forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=700_000, out=str(tmp_path / "p.raw"),
+                              method="joseph", n_steps=41, device="cpu", stats=stats)
+    assert stats["plan"]["view_chunk"] < GEOMETRY.n_views
+    got, _ = io.read_projections(tmp_path / "p.raw", ref.shape)
+    assert np.array_equal(bits(got), bits(ref))
+    units = {"B": 1, "KiB": 1024, "MiB": 2**20}
+    for separate in (False, True):
+        with pytest.raises(ValueError, match=r"^memory: .* too small: method='joseph' \(its plane copies .*method='raymarch'"):
+            forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=500_000, method="joseph", device="cpu",
+                                      out=str(tmp_path / "q.raw"), _separate_pools=separate)
+        with pytest.raises(ValueError) as refused:
+            plan_forward(GEOMETRY, GRID, memory_bytes=500_000, device="cpu", result_in_memory=True,
+                         separate_pools=separate, method="joseph")
+        number, unit = re.findall(r"at least ([\d.]+) (B|KiB|MiB)", str(refused.value))[-1]
+        accepted = plan_forward(GEOMETRY, GRID, memory_bytes=int(float(number) * units[unit]), device="cpu",
+                                result_in_memory=True, separate_pools=separate, method="joseph")
+        assert max(accepted.estimated_peak.values()) <= float(number) * units[unit]
+    assert not (tmp_path / "q.raw").exists()
+
+
 def test_forward_streaming_through_a_symmetric_scan_with_ray_ties():
     """A centred even grid and an untilted circle: central rays run exactly along voxel planes."""
     g = circular_geometry(np.radians([0, 45, 90, 180, 270]), 60.0, 100.0, 1.0, (16, 16))
@@ -372,6 +415,13 @@ def test_streaming_on_cuda_matches_the_in_memory_paths(tmp_path):
     stats = {}
     got = forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=400_000, device="cuda", stats=stats)
     assert not stats["plan"]["resident"]
+    assert np.array_equal(bits(got), bits(ref))
+    # Joseph: plane copies filled from uploaded slabs, the same kernel on the same copies
+    ref = cbct.forward_project(VOLUME, GEOMETRY, GRID, method="joseph", n_steps=41, device="cuda")
+    stats = {}
+    got = forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=800_000, method="joseph", n_steps=41,
+                                    device="cuda", stats=stats)
+    assert stats["plan"]["upload_planes"] < GRID.nz and stats["peak_device_bytes"] <= 800_000
     assert np.array_equal(bits(got), bits(ref))
 
 

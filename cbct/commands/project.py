@@ -20,8 +20,9 @@ The volume is read slab by slab and the projections are written a chunk of views
 (:func:`cbct.streaming.forward_project_streaming`), atomically; ``--memory SIZE`` bounds the
 memory used on the device and on the host (a volume that does not fit is swept in z-slabs;
 the projections are the same).  ``--method joseph`` (:func:`cbct.forward_project`'s plane-sampled
-trilinear sum) keeps the whole volume and its plane copies in memory instead, so it takes no
-``--memory``.
+trilinear sum) builds its plane copies of the whole volume (one per dominant axis in use, float32)
+from slabs and keeps them, so ``--memory`` must hold the copies; a smaller budget is refused in
+one line naming what it needs.
 
 ``--noise-i0 PHOTONS`` adds transmission noise (:func:`cbct.noise.transmission_noise`: Poisson
 counts of ``i0 * exp(-p)`` plus ``--electronic-sigma`` counts of Gaussian noise, then
@@ -54,7 +55,7 @@ def add_arguments(parser) -> None:
                         help="projections file (.raw/.vol, .h5, .tif); default: the config's 'input file volume'")
     parser.add_argument("--method", choices=("siddon", "raymarch", "joseph"), default="siddon",
                         help="exact intersection lengths (siddon, default), trilinear ray marching, or the same "
-                             "trilinear sum on planes of each ray's dominant axis (joseph: whole volume in memory)")
+                             "trilinear sum on planes of each ray's dominant axis (joseph: plane copies of the volume in memory)")
     parser.add_argument("--steps", type=int, default=None,
                         help="samples per ray for --method raymarch, planes per axis for --method joseph "
                              "(default: the projector's)")
@@ -159,9 +160,6 @@ def run(args) -> int:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
     if args.steps is not None and args.method not in ("raymarch", "joseph"):
         raise ValueError("--steps: only used with --method raymarch or joseph")
-    if args.method == "joseph" and budget is not None:
-        raise ValueError("--memory: not with --method joseph (it keeps the whole volume and its plane copies in "
-                         "memory); use --method raymarch")
     if args.step_mm is not None:
         if not (math.isfinite(args.step_mm) and args.step_mm > 0):
             raise ValueError(f"--step-mm: expected a positive step length in mm, got {args.step_mm}")
@@ -223,7 +221,8 @@ def run(args) -> int:
                 grid = cfg.grid
             device = choose_device(args, cfg)
             try:
-                plan = plan_forward(geometry, grid, memory_bytes=project_budget, device=device, result_in_memory=False)
+                plan = plan_forward(geometry, grid, memory_bytes=project_budget, device=device, result_in_memory=False,
+                                    method=args.method)
             except ValueError as exc:
                 if not reserve or budget is None:
                     raise
@@ -250,25 +249,6 @@ def run(args) -> int:
             with io.projections_writer(output, geometry, compression=args.compress, attrs=attrs) as writer, \
                     ProgressBar("cbct project", enabled=not args.quiet) as bar:
                 out = writer if noise is None else _noisy(writer, noise)
-                if args.method == "joseph":
-                    _project_joseph(reader, geometry, grid, writer.write if noise is None else out, bar, args.steps,
-                                    device)
-                else:
-                    forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
+                forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
     say(args, "cbct project: " + describe_output(output, (geometry.n_views, *geometry.shape)))
     return 0
-
-
-def _project_joseph(reader, geometry, grid, write, bar, n_steps, device) -> None:
-    """``--method joseph``: the whole volume on the device, the projections computed and written a
-    chunk of views (at most 64 MiB) at a time (each chunk makes its own plane copies)."""
-    from cbct.device import init_warp
-    from cbct.projectors import forward_project
-
-    wp = init_warp()
-    volume = wp.array(reader.read(0, grid.nz), dtype=wp.float32, device=device)
-    chunk = max(1, (64 << 20) // (4 * geometry.nv * geometry.nu))
-    for a in range(0, geometry.n_views, chunk):
-        b = min(a + chunk, geometry.n_views)
-        write(a, forward_project(volume, geometry[a:b], grid, method="joseph", n_steps=n_steps, device=device))
-        bar(b, geometry.n_views)
