@@ -203,17 +203,22 @@ def plane_walk(s: wp.vec3, d: wp.vec3, s0: float, s1: float, s2: float, d0: floa
 @wp.func
 def plane_axis(d: wp.vec3, present: wp.vec3) -> int:
     """The ray's dominant axis among the copies given (``present``; ties go to the lower axis),
-    or -1 when the ray runs parallel to the planes of every copy given."""
+    or -1 when the ray runs parallel to the planes of every copy given (never an axis whose
+    copy is a placeholder)."""
     # a copy that is not given scores -1: never chosen while another is
     score_x = wp.abs(d[0]) * present[0] - (1.0 - present[0])
     score_y = wp.abs(d[1]) * present[1] - (1.0 - present[1])
     score_z = wp.abs(d[2]) * present[2] - (1.0 - present[2])
-    if score_x >= score_y and score_x >= score_z and d[0] != 0.0:
-        return 0
-    if score_y >= score_z and d[1] != 0.0:
-        return 1
-    if d[2] != 0.0:
-        return 2
+    axis = 2
+    best = score_z
+    if score_x >= score_y and score_x >= score_z:
+        axis = 0
+        best = score_x
+    elif score_y >= score_z:
+        axis = 1
+        best = score_y
+    if best > 0.0:
+        return axis
     return -1
 
 

@@ -838,6 +838,39 @@ def test_joseph_matches_an_independent_plane_sampling_reference(device):
         assert np.abs(mixed - reference).max() <= (1e-2 if device != "cpu" else cpu_tol) * np.abs(reference).max()
 
 
+def test_joseph_finds_dominant_axes_that_only_a_few_pixels_have():
+    """Directions (u - 5, 3.1, 0.77 v) k over a 161 x 11 detector: x dominates almost
+    everywhere, y only for the pixels u = 2..8, |v| <= 4 and z only for u = 2..8 on the top and bottom rows,
+    between the points of any coarse lattice (every 10th column).  Every pixel must be sampled
+    on its own axis: the sums equal the per-ray reference, and the axes found are a superset of
+    the per-pixel ones on random poses."""
+    from cbct.projectors import _plane_axes
+
+    k = 20.0
+    g = Geometry.from_vectors([[0.0, 0.0, 0.0]], [[-5.0 * k, 3.1 * k, 0.0]], [[k, 0.0, 0.0]], [[0.0, 0.0, 0.77 * k]],
+                              (11, 161))
+    grid = VolumeGrid((60, 20, 40), 1.0, origin_mm=(-19.5, 20.5, -29.5))
+    directions = np.abs(g.pixel_centres(0).reshape(-1, 3) - g.source[0])
+    assert np.bincount(np.argmax(directions, axis=1), minlength=3).tolist() == [1771 - 63 - 14, 63, 14]
+    assert _plane_axes(g, grid) == [0, 1, 2]
+    x = np.random.default_rng(4).random(grid.shape).astype(np.float32)
+    got = forward_project(x, g, grid, method="joseph", n_steps=50, device="cpu")
+    reference = _joseph_numpy(x, g, grid, 50)
+    few = np.argmax(directions, axis=1).reshape(g.shape) > 0
+    assert reference[0][few].min() > 0  # those rays cross the volume
+    assert np.abs(got - reference).max() <= 2e-6 * np.abs(reference).max()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        shape = tuple(int(n) for n in rng.integers(1, 12, 2))
+        poses = random_geometry(rng, n=3, shape=shape, distance=float(rng.uniform(20, 80)))
+        voxels = VolumeGrid((5, 6, 7), tuple(rng.uniform(0.5, 1.5, 3)))
+        per_pixel = set()
+        for view in range(poses.n_views):
+            d = np.abs(poses.pixel_centres(view).reshape(-1, 3) - poses.source[view]) / voxels.voxel_size_mm
+            per_pixel |= set(np.argmax(d, axis=1).tolist())
+        assert per_pixel <= set(_plane_axes(poses, voxels))
+
+
 def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly():
     # a distant source looking along +x, its rays all inside the y/z faces' shadow: every ray
     # enters and leaves through the x faces, so the plane samples are the ray-marcher's
