@@ -129,45 +129,47 @@ def _plane_axes(geometry: Geometry, grid: VolumeGrid) -> list[int]:
     so axis ``a`` dominates where ``s d_a >= d_b`` and ``s d_a >= -d_b`` for both other axes
     ``b`` and one sign ``s``: for each axis and sign a convex polygon, the rectangle cut by four
     half-planes.  It is non-empty exactly when one of the pairwise intersections of its eight
-    edge lines satisfies all eight constraints, which is checked for every view at once.  The
-    result may name an axis that only ties on a line (one copy more than needed), never misses
-    one a pixel needs."""
-    present = np.zeros(3, dtype=bool)
-    for a in range(0, geometry.n_views, 2048):  # ~90 MB of temporaries per chunk of views
-        present |= _dominant_axes(geometry[a : a + 2048], grid)
-    return [axis for axis in range(3) if present[axis]]
+    edge lines satisfies all eight constraints (:func:`_axis_dominates`).  The corner rays
+    settle most axes first, so the exact test runs only for the others.  The result may name an
+    axis that only ties on a line (one copy more than needed), never misses one a pixel needs."""
+    nv, nu = geometry.shape
+    size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
+    corners = np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]], dtype=np.float64) * [(nu - 1) / 2.0, (nv - 1) / 2.0]
+    rays = (geometry.detector[:, None] - geometry.source[:, None] + corners[None, :, :1] * geometry.u[:, None]
+            + corners[None, :, 1:] * geometry.v[:, None]) / size
+    found = set(np.unique(np.argmax(np.abs(rays), axis=-1)).tolist())
+    for axis in sorted({0, 1, 2} - found):
+        # ~50 MB of temporaries per chunk of views
+        if any(_axis_dominates(geometry[a : a + 4096], grid, axis) for a in range(0, geometry.n_views, 4096)):
+            found.add(axis)
+    return sorted(found)
 
 
-def _dominant_axes(geometry: Geometry, grid: VolumeGrid) -> np.ndarray:
-    """:func:`_plane_axes` as three flags, for the views of ``geometry``."""
+def _axis_dominates(geometry: Geometry, grid: VolumeGrid, axis: int) -> bool:
+    """Whether ``axis`` is the dominant one of some ray of some view (see :func:`_plane_axes`)."""
     nv, nu = geometry.shape
     size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
     half_u, half_v = (nu - 1) / 2.0, (nv - 1) / 2.0
-    # d(p, q) = c + p alpha + q beta per view, in voxel units
-    c = (geometry.detector - geometry.source) / size
-    alpha, beta = geometry.u / size, geometry.v / size
+    # d(p, q) = c + p alpha + q beta per view, in voxel units: coeff (n, xyz, 3)
+    coeff = np.stack([(geometry.detector - geometry.source) / size, geometry.u / size, geometry.v / size], axis=-1)
     n = geometry.n_views
-    # constraints g0 + g1 p + g2 q >= 0: (n, axis, sign, 8, 3); the rectangle's four first
+    # constraints g0 + g1 p + g2 q >= 0, (n, sign, 8, 3): the rectangle's four, then the four cuts
     rectangle = np.array([[half_u, 1.0, 0.0], [half_u, -1.0, 0.0], [half_v, 0.0, 1.0], [half_v, 0.0, -1.0]])
-    coeff = np.stack([c, alpha, beta], axis=-1)  # (n, xyz, 3)
-    rows = []
-    for axis in range(3):
-        others = [b for b in range(3) if b != axis]
-        for sign in (1.0, -1.0):
-            cuts = [sign * coeff[:, axis] + t * coeff[:, b] for b in others for t in (-1.0, 1.0)]
-            rows.append(np.concatenate([np.broadcast_to(rectangle, (n, 4, 3)), np.stack(cuts, axis=1)], axis=1))
-    g = np.stack(rows, axis=1)  # (n, 6, 8, 3): axis-major, then sign
+    others = [b for b in range(3) if b != axis]
+    g = np.stack([np.concatenate([np.broadcast_to(rectangle, (n, 4, 3)),
+                                  np.stack([sign * coeff[:, axis] + t * coeff[:, b] for b in others for t in (-1.0, 1.0)],
+                                           axis=1)], axis=1) for sign in (1.0, -1.0)], axis=1)
     first, second = np.triu_indices(8, 1)
-    a1, a2 = g[..., first, :], g[..., second, :]  # (n, 6, 28, 3)
+    a1, a2 = g[..., first, :], g[..., second, :]  # (n, 2, 28, 3): every pair of edge lines
     det = a1[..., 1] * a2[..., 2] - a1[..., 2] * a2[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         p = (-a1[..., 0] * a2[..., 2] + a2[..., 0] * a1[..., 2]) / det
         q = (-a1[..., 1] * a2[..., 0] + a2[..., 1] * a1[..., 0]) / det
-        values = g[..., None, :, 0] + g[..., None, :, 1] * p[..., None] + g[..., None, :, 2] * q[..., None]  # (n, 6, 28, 8)
+        values = g[..., None, :, 0] + g[..., None, :, 1] * p[..., None] + g[..., None, :, 2] * q[..., None]
     # rounding slack relative to the size of the terms
-    scale = np.abs(g[..., 0]) + np.abs(g[..., 1]) * half_u + np.abs(g[..., 2]) * half_v  # (n, 6, 8)
+    scale = np.abs(g[..., 0]) + np.abs(g[..., 1]) * half_u + np.abs(g[..., 2]) * half_v  # (n, 2, 8)
     feasible = np.all(values >= -1e-9 * scale[..., None, :], axis=-1) & (np.abs(det) > 0)
-    return feasible.any(axis=(0, 2)).reshape(3, 2).any(axis=1)
+    return bool(feasible.any())
 
 
 # forward_project(method="joseph") samplers: (float16 values, quad copies, every other sample from the texture)
