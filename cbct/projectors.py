@@ -187,14 +187,16 @@ def _plane_copy_shapes(grid: VolumeGrid) -> dict:
     return {0: (nx + two, nz + two, ny + two), 1: (ny + two, nz + two, nx + two), 2: (nz + two, ny + two, nx + two)}
 
 
-def _plane_copy_bytes(grid: VolumeGrid, axes, sampler: str = "exact") -> int:
-    """Bytes of the plane copies (and texture) ``method="joseph"`` keeps while projecting with
-    ``sampler`` for the plane ``axes`` (:func:`_plane_axes`)."""
+def _plane_copy_bytes(grid: VolumeGrid, axes, sampler: str = "exact") -> tuple[int, int]:
+    """``(kept, building)``: bytes of the plane copies (and texture) ``method="joseph"`` keeps
+    while projecting with ``sampler`` for the plane ``axes`` (:func:`_plane_axes`), and the
+    temporary bytes while they are made (the quad samplers build each axis's quads from its
+    float32 scalar copy, one axis at a time)."""
     half, quads, texture = _JOSEPH_SAMPLERS[sampler]
     value_bytes = 2 if half else 4
-    shapes = _plane_copy_shapes(grid)
-    need = sum(int(np.prod(shapes[axis])) * value_bytes * (4 if quads else 1) for axis in axes)
-    return need + (grid.n_voxels * value_bytes if texture else 0)
+    sizes = [int(np.prod(_plane_copy_shapes(grid)[axis])) for axis in axes]
+    kept = sum(sizes) * value_bytes * (4 if quads else 1) + (grid.n_voxels * value_bytes if texture else 0)
+    return kept, (4 * max(sizes, default=0) if quads else 0)
 
 
 def _plane_copies(slabs, grid: VolumeGrid, axes: list[int], sampler: str, device: str, vol=None):
@@ -219,7 +221,7 @@ def _plane_copies(slabs, grid: VolumeGrid, axes: list[int], sampler: str, device
         if rows * columns * 16 >= 1 << 32:  # the kernels' in-plane offsets are 32-bit
             raise ValueError(f"grid: planes of {rows - two} x {columns - two} voxels are too large for method='joseph'")
     if device != "cpu":
-        need = _plane_copy_bytes(grid, axes, sampler)
+        need = sum(_plane_copy_bytes(grid, axes, sampler))
         free = wp.get_device(device).free_memory
         if need > free:
             raise ValueError(f"method: 'joseph' with sampler={sampler!r} needs {need / 2**30:.1f} GiB of device memory "

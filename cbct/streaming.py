@@ -231,8 +231,10 @@ class FdkPlan:
     result_in_memory: bool
     estimated_peak: dict = field(default_factory=dict)
     method: str = "siddon"
+    sampler: str = "exact"
     plane_axes: tuple = ()
     copy_bytes: int = 0
+    build_bytes: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -919,8 +921,9 @@ class ForwardPlan:
     views; on CUDA it is uploaded ``upload_planes`` planes at a time); otherwise z-slabs of
     ``slab_planes`` planes (plus one halo plane for ray-marching) are swept up and down for
     every chunk of views.  ``method="joseph"`` is always resident: its plane copies of the
-    whole volume (for ``plane_axes``, ``copy_bytes`` together) are built from slabs of
-    ``upload_planes`` planes, the volume itself is not kept.
+    whole volume (for ``plane_axes``, ``copy_bytes`` together, ``build_bytes`` more while the
+    quad samplers make them) are built from slabs of ``upload_planes`` planes; the volume
+    itself is not kept.
     """
 
     budget_bytes: int | None
@@ -934,8 +937,10 @@ class ForwardPlan:
     result_in_memory: bool
     estimated_peak: dict = field(default_factory=dict)
     method: str = "siddon"
+    sampler: str = "exact"
     plane_axes: tuple = ()
     copy_bytes: int = 0
+    build_bytes: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -945,13 +950,14 @@ class ForwardPlan:
 
 def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None,
                  result_in_memory: bool = True, volume_in_place: bool = False,
-                 separate_pools: bool | None = None, method: str = "siddon") -> ForwardPlan:
+                 separate_pools: bool | None = None, method: str = "siddon",
+                 sampler: str = "exact") -> ForwardPlan:
     """The work split :func:`forward_project_streaming` uses (see :class:`ForwardPlan`).
 
     ``result_in_memory``: the projections are returned as an array (counted against the host
     budget); ``volume_in_place``: the volume is a float32 C-contiguous host array the CPU
     kernels read in place (not counted); ``separate_pools`` as for :func:`plan_fdk`;
-    ``method`` as for :func:`forward_project_streaming`.  Raises ``ValueError`` when the budget
+    ``method``, ``sampler`` as for :func:`forward_project_streaming`.  Raises ``ValueError`` when the budget
     cannot hold one view and a slab of two planes (``"joseph"``: one view, one plane and the
     plane copies).
     """
@@ -959,7 +965,7 @@ def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, dev
     budget = None if memory_bytes is None else parse_memory(memory_bytes)
     if method == "joseph":
         return _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volume_in_place,
-                                    separate_pools)
+                                    separate_pools, _streaming_sampler(method, sampler))
     n, (nv, nu) = geometry.n_views, geometry.shape
     nz, ny, nx = grid.shape
     plane = ny * nx * 4
@@ -1022,7 +1028,7 @@ def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, dev
     return ForwardPlan(budget, device, cuda, False, chunk, slab_planes, slabs, slab_planes + 1, result_in_memory, peak)
 
 
-def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volume_in_place, separate_pools):
+def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volume_in_place, separate_pools, sampler):
     """:func:`plan_forward` for ``method="joseph"``: the plane copies stay resident while the
     views are projected; the volume passes through in slabs while they are built."""
     from .projectors import _plane_axes, _plane_copy_bytes
@@ -1031,7 +1037,7 @@ def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volum
     nz, ny, nx = grid.shape
     plane, view = ny * nx * 4, nv * nu * 4
     axes = tuple(_plane_axes(geometry, grid))
-    copies = _plane_copy_bytes(grid, axes, "exact")
+    copies, build = _plane_copy_bytes(grid, axes, sampler)
     cuda = device != "cpu" if separate_pools is None else bool(separate_pools)
     in_place = volume_in_place and not cuda
     fixed = _FIXED_BYTES + _PER_VIEW_FIXED_BYTES * n
@@ -1042,40 +1048,55 @@ def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volum
 
     def plan(budget_bytes, chunk, upload, host_peak, device_peak):
         return ForwardPlan(budget_bytes, device, cuda, True, int(chunk), nz, whole, int(upload), result_in_memory,
-                           {"host": host_peak, "device": device_peak}, "joseph", axes, copies)
+                           {"host": host_peak, "device": device_peak}, "joseph", sampler, axes, copies, build)
 
-    # where the copies live (device on CUDA, host on the CPU) and what the slabs cost there
-    slab_cost = 0 if in_place else plane  # per plane of an upload slab, in the copies' pool
+    # in the copies' pool (device on CUDA, host on the CPU): while building, the copies, the
+    # building temporaries and an upload slab; then the copies and a chunk of views
+    slab_cost = 0 if in_place else plane  # per plane of an upload slab
     if budget is None:
         chunk = min(n, max(1, (1 << 24) // max(1, nv * nu)))
         upload = nz
         if cuda:
             return plan(None, chunk, upload, fixed + result_bytes + max(upload * plane, chunk * per_view_host),
-                        fixed + copies + max(upload * plane, chunk * view))
-        return plan(None, chunk, upload, fixed + result_bytes + copies + max(upload * slab_cost, chunk * per_view_dev), 0)
+                        fixed + copies + max(build + upload * plane, chunk * view))
+        return plan(None, chunk, upload,
+                    fixed + result_bytes + copies + max(build + upload * slab_cost, chunk * per_view_dev), 0)
     host_avail = budget - fixed - result_bytes
     dev_avail = budget - fixed
-    what = (f"method='joseph' (its plane copies of the whole volume, {format_bytes(copies, round_up=True)}, "
-            "one plane and one view)")
+    what = (f"method='joseph' (its plane copies of the whole volume, {format_bytes(copies + build, round_up=True)} "
+            "while they are built, one plane and one view)")
     remedy = "give a larger budget, or use method='raymarch' (z-slabs within the budget)"
     if cuda:
-        need_dev = copies + max(plane, view)
+        need_dev = copies + max(build + plane, view)
         need_host = max(plane, per_view_host)
         if dev_avail < need_dev or host_avail < need_host:
             host_short = dev_avail >= need_dev and result_in_memory  # only the returned array is in the way
             raise _too_small(budget, fixed + max(need_dev, result_bytes + need_host), what,
                              _TO_FILE if host_short else remedy)
-        upload = min(nz, max(1, min(host_avail // 4, dev_avail - copies) // plane))
+        upload = min(nz, max(1, min(host_avail // 4, dev_avail - copies - build) // plane))
         chunk = min(n, (dev_avail - copies) // view, host_avail // per_view_host if per_view_host else n)
         return plan(budget, chunk, upload, fixed + result_bytes + max(upload * plane, chunk * per_view_host),
-                    fixed + copies + max(upload * plane, chunk * view))
-    need = copies + max(slab_cost, per_view_dev)
+                    fixed + copies + max(build + upload * plane, chunk * view))
+    need = copies + max(build + slab_cost, per_view_dev)
     if host_avail < need:
         raise _too_small(budget, fixed + result_bytes + need, what, remedy)
-    room = host_avail - copies
-    upload = nz if in_place else min(nz, max(1, room // plane))
-    chunk = n if per_view_dev == 0 else min(n, room // per_view_dev)
-    return plan(budget, chunk, upload, fixed + result_bytes + copies + max(upload * slab_cost, chunk * per_view_dev), 0)
+    upload = nz if in_place else min(nz, max(1, (host_avail - copies - build) // plane))
+    chunk = n if per_view_dev == 0 else min(n, (host_avail - copies) // per_view_dev)
+    return plan(budget, chunk, upload,
+                fixed + result_bytes + copies + max(build + upload * slab_cost, chunk * per_view_dev), 0)
+
+
+# the samplers forward_project_streaming takes: Joseph's plane-copy ones (the texture samplers
+# need the whole volume as a texture)
+_STREAMING_SAMPLERS = {"siddon": ("exact",), "raymarch": ("exact",), "joseph": ("exact", "half", "quads", "half-quads")}
+
+
+def _streaming_sampler(method: str, sampler: str) -> str:
+    if sampler not in _STREAMING_SAMPLERS.get(method, ("exact",)):
+        raise ValueError(f"sampler: expected one of {', '.join(repr(x) for x in _STREAMING_SAMPLERS[method])} with "
+                         f"method={method!r} when streaming, got {sampler!r} (the texture samplers: "
+                         "cbct.forward_project with the volume in memory)")
+    return sampler
 
 
 def forward_project_streaming(
@@ -1092,9 +1113,10 @@ def forward_project_streaming(
     progress: Progress = None,
     stats: dict | None = None,
     attrs: dict | None = None,
+    sampler: str = "exact",
     _separate_pools: bool | None = None,
 ):
-    """Line integrals (as :func:`cbct.forward_project`, ``sampler="exact"``) within a memory budget.
+    """Line integrals (as :func:`cbct.forward_project`) within a memory budget.
 
     Parameters
     ----------
@@ -1105,10 +1127,13 @@ def forward_project_streaming(
     memory_bytes : int, text such as ``"8GB"``, or None (no limit); bounds the memory this call
         allocates on the device and on the host (each).  When the volume does not fit, z-slabs
         are swept up and down for every chunk of views (bit-identical results, more passes).
-        ``method="joseph"`` keeps its plane copies of the whole volume (float32, one per
-        dominant axis in use: :class:`ForwardPlan` ``copy_bytes``) resident and builds them
-        from slabs of the volume, so the budget must hold the copies; a smaller one is a
-        one-line error suggesting ``"raymarch"``.
+        ``method="joseph"`` keeps its plane copies of the whole volume (one per dominant axis
+        in use: :class:`ForwardPlan` ``copy_bytes``) resident and builds them from slabs of
+        the volume, so the budget must hold the copies; a smaller one is a one-line error
+        suggesting ``"raymarch"``.
+    sampler : ``"exact"``; with ``method="joseph"`` also ``"half"`` (float16 copies: half the
+        memory), ``"quads"``, ``"half-quads"`` as for :func:`cbct.forward_project` (the texture
+        samplers need the volume in memory: use :func:`cbct.forward_project`).
     out : None (return the projections as an array; it counts against the budget), a file name
         (``.raw``/``.vol``, ``.h5``, ``.tif``: written chunk by chunk, atomically), a
         :class:`cbct.io.BlockWriter`, a float32 array / writable ``np.memmap`` / h5py dataset of
@@ -1134,6 +1159,7 @@ def forward_project_streaming(
     from .projectors import _ray_sampling
 
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
+    sampler = _streaming_sampler(method, sampler)
     device = resolve_device(device)
     wp = init_warp()
     if isinstance(volume, wp.array):
@@ -1141,14 +1167,14 @@ def forward_project_streaming(
     in_place = (device == "cpu" and type(volume) is np.ndarray and volume.dtype == np.float32
                 and volume.flags.c_contiguous and volume.shape == grid.shape)
     plan = plan_forward(geometry, grid, memory_bytes=memory_bytes, device=device, result_in_memory=out is None,
-                        volume_in_place=in_place, separate_pools=_separate_pools, method=method)
+                        volume_in_place=in_place, separate_pools=_separate_pools, method=method, sampler=sampler)
     in_place = in_place and not plan.separate_pools
     n, (nv, nu) = geometry.n_views, geometry.shape
     if attrs is None and isinstance(out, (str, os.PathLike)):
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.streaming.forward_project_streaming", "method": method, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
+            "function": "cbct.streaming.forward_project_streaming", "method": method, "sampler": sampler, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
             "memory_bytes": plan.budget_bytes})
     ledger = _Ledger(plan.budget_bytes, plan.separate_pools)
     K = _load_kernels(device)
@@ -1314,8 +1340,9 @@ class _ForwardRun:
             from .projectors import _plane_copies
 
             ledger.take("plane copies", plan.copy_bytes, "device")
-            self.joseph = _plane_copies(lambda: self.joseph_slabs(reader, in_place), grid, list(plan.plane_axes),
-                                        "exact", self.device)
+            with ledger.hold("plane copies (building)", plan.build_bytes, "device"):
+                self.joseph = _plane_copies(lambda: self.joseph_slabs(reader, in_place), grid,
+                                            list(plan.plane_axes), plan.sampler, self.device)
         elif in_place is not None:
             _check_finite_planes(in_place, 0, reader.name)
             volume = _wrap_host(wp, in_place)

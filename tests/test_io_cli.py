@@ -1053,11 +1053,17 @@ def test_project_step_mm_option(tmp_path, capsys):
         assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "--method", "joseph", "--steps", "30",
                      "-o", str(tmp_path / "j.h5"), "--quiet", *budget]) == 0
         np.testing.assert_array_equal(io.read_projections(tmp_path / "j.h5")[0], expected)
+    assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "--method", "joseph", "--steps", "30", "--sampler",
+                 "half", "-o", str(tmp_path / "h.h5"), "--quiet", "--memory", "1MB"]) == 0
+    half = forward_project(volume, config.geometry, config.grid, method="joseph", n_steps=30, device="cpu", sampler="half")
+    np.testing.assert_array_equal(io.read_projections(tmp_path / "h.h5")[0], half)
+    assert not np.array_equal(half, expected)
     for extra, message in ((["--step-mm", "0"], "--step-mm: expected a positive"),
                            (["--step-mm", "0.4"], "only used with --method raymarch"),
                            (["--method", "raymarch", "--steps", "9", "--step-mm", "0.4"], "not with --steps"),
                            (["--steps", "9"], "--steps: only used with --method raymarch or joseph"),
-                           (["--method", "joseph", "--memory", "280KB"], "too small: method='joseph' (its plane copies")):
+                           (["--method", "joseph", "--memory", "280KB"], "too small: method='joseph' (its plane copies"),
+                           (["--method", "raymarch", "--sampler", "half"], "--sampler: only used with --method joseph")):
         assert main(["project", str(cfg), str(tmp_path / "vol.h5"), "-o", str(tmp_path / "q.h5"), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err

@@ -260,6 +260,21 @@ def test_forward_streaming_joseph_builds_its_plane_copies_from_slabs_within_the_
     assert stats["plan"]["view_chunk"] < GEOMETRY.n_views
     got, _ = io.read_projections(tmp_path / "p.raw", ref.shape)
     assert np.array_equal(bits(got), bits(ref))
+    # float16 and quad copies: the in-memory samplers' numbers, the quads built one axis at a time
+    for sampler, budget in (("half", 600_000), ("quads", 2_050_000), ("half-quads", 1_330_000)):
+        ref = cbct.forward_project(VOLUME, GEOMETRY, GRID, method="joseph", n_steps=41, device="cpu", sampler=sampler)
+        for separate in (False, True):
+            stats = {}
+            got = forward_project_streaming(str(tmp_path / "vol.h5"), GEOMETRY, GRID, memory_bytes=budget, method="joseph",
+                                            n_steps=41, device="cpu", stats=stats, sampler=sampler, _separate_pools=separate)
+            assert stats["plan"]["upload_planes"] < GRID.nz and stats["plan"]["sampler"] == sampler
+            assert (stats["plan"]["build_bytes"] > 0) == ("quads" in sampler)
+            assert max(stats["peak_host_bytes"], stats.get("peak_device_bytes", 0)) <= budget
+            assert np.array_equal(bits(got), bits(ref)), (sampler, separate)
+    with pytest.raises(ValueError, match="^sampler: expected one of 'exact', 'half', 'quads', 'half-quads' with method='joseph' when streaming"):
+        forward_project_streaming(VOLUME, GEOMETRY, GRID, method="joseph", sampler="texture-quads", device="cpu")
+    with pytest.raises(ValueError, match="^sampler: expected one of 'exact' with method='raymarch'"):
+        forward_project_streaming(VOLUME, GEOMETRY, GRID, method="raymarch", sampler="half", device="cpu")
     units = {"B": 1, "KiB": 1024, "MiB": 2**20}
     for separate in (False, True):
         with pytest.raises(ValueError, match=r"^memory: .* too small: method='joseph' \(its plane copies .*method='raymarch'"):

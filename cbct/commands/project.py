@@ -22,7 +22,7 @@ memory used on the device and on the host (a volume that does not fit is swept i
 the projections are the same).  ``--method joseph`` (:func:`cbct.forward_project`'s plane-sampled
 trilinear sum) builds its plane copies of the whole volume (one per dominant axis in use, float32)
 from slabs and keeps them, so ``--memory`` must hold the copies; a smaller budget is refused in
-one line naming what it needs.
+one line naming what it needs.  ``--sampler half`` halves the copies (float16 voxels).
 
 ``--noise-i0 PHOTONS`` adds transmission noise (:func:`cbct.noise.transmission_noise`: Poisson
 counts of ``i0 * exp(-p)`` plus ``--electronic-sigma`` counts of Gaussian noise, then
@@ -62,6 +62,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--step-mm", type=float, default=None, metavar="MM",
                         help="--method raymarch: longest step (mm) instead of --steps; each ray takes "
                              "ceil(chord / MM) steps over its chord through the volume")
+    parser.add_argument("--sampler", choices=("exact", "half", "quads", "half-quads"), default=None,
+                        help="--method joseph: float32 plane copies (exact, default), float16 ones (half: half the "
+                             "memory, each voxel rounded to 2^-11), or quads of in-plane neighbours (4x the memory)")
     parser.add_argument("--noise-i0", type=float, default=None, metavar="PHOTONS",
                         help="add transmission noise: unattenuated photons per pixel (Poisson counts of i0*exp(-p), "
                              "then -log(max(counts, 1)/i0))")
@@ -160,6 +163,8 @@ def run(args) -> int:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
     if args.steps is not None and args.method not in ("raymarch", "joseph"):
         raise ValueError("--steps: only used with --method raymarch or joseph")
+    if args.sampler is not None and args.method != "joseph":
+        raise ValueError("--sampler: only used with --method joseph")
     if args.step_mm is not None:
         if not (math.isfinite(args.step_mm) and args.step_mm > 0):
             raise ValueError(f"--step-mm: expected a positive step length in mm, got {args.step_mm}")
@@ -222,7 +227,7 @@ def run(args) -> int:
             device = choose_device(args, cfg)
             try:
                 plan = plan_forward(geometry, grid, memory_bytes=project_budget, device=device, result_in_memory=False,
-                                    method=args.method)
+                                    method=args.method, sampler=args.sampler or "exact")
             except ValueError as exc:
                 if not reserve or budget is None:
                     raise
@@ -243,6 +248,8 @@ def run(args) -> int:
                 kwargs["n_steps"] = args.steps
             if args.step_mm is not None:
                 kwargs["step_mm"] = args.step_mm
+            if args.sampler is not None:
+                kwargs["sampler"] = args.sampler
             attrs = provenance("project", args, cfg.text, device=device, seed=seed)
             if noise is not None:
                 attrs.update(_noise_attrs(noise))
