@@ -1,7 +1,8 @@
 """Iterative reconstruction with the matched projector pair: SIRT and CGLS.
 
 Both solve ``A x ~ b`` with ``A = forward_project(., method="siddon")`` (exact intersection
-lengths, mm) and its exact transpose :func:`cbct.backproject`, for any per-view poses.  They are
+lengths, mm) and its exact transpose :func:`cbct.backproject`, for any per-view poses, or with
+``projector="joseph"`` the trilinear pair (``method="joseph"`` both ways).  They are
 what FDK cannot be: usable on few, unevenly spread or truncated-arc views, as a robotic C-arm
 that dodges the table often gets them.
 
@@ -30,9 +31,14 @@ import numpy as np
 
 from .device import init_warp, resolve_device
 from .geometry import Geometry, VolumeGrid
-from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, backproject, forward_project
+from .projectors import (_check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling, backproject,
+                         forward_project)
 
-__all__ = ["sirt", "cgls", "IterativeResult"]
+__all__ = ["sirt", "cgls", "IterativeResult", "PROJECTORS"]
+
+#: The matched pairs the solvers take: exact intersection lengths of the voxel-constant volume, or
+#: the trilinear interpolant sampled on planes of each ray's dominant axis (cbct.forward_project)
+PROJECTORS = ("siddon", "joseph")
 
 # threads of the float64 dot product (its partial sums are added on the host)
 _DOT_THREADS = 1 << 14
@@ -125,20 +131,31 @@ def _snapshot(x, device: str) -> np.ndarray:
     return x.numpy().copy() if device == "cpu" else x.numpy()
 
 
-def _setup(projections, b, x0, geometry, grid, device):
+def _check_projector(projector, n_steps, grid: VolumeGrid) -> tuple[str, int | None]:
+    if projector not in PROJECTORS:
+        raise ValueError(f"projector: expected one of {', '.join(repr(p) for p in PROJECTORS)}, got {projector!r}")
+    if projector == "siddon":
+        if n_steps is not None:
+            raise ValueError("n_steps: only meaningful with projector='joseph'")
+        return projector, None
+    return projector, _ray_sampling("joseph", n_steps, None, grid)[0]
+
+
+def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_steps=None):
     """The vector algebra, the start ``x`` (checked finite, like ``b``) and the operators
-    ``A`` (Siddon forward projection) and ``A^T`` (its matched backprojection) on ``device``,
-    both taking and returning ``wp.array`` objects."""
+    ``A`` (forward projection by ``projector``) and ``A^T`` (its matched backprojection) on
+    ``device``, both taking and returning ``wp.array`` objects."""
     alg = _Algebra(device)
     x = _start(x0, grid, device)
     _check_finite(alg, "projections", projections, b.flatten())
     _check_finite(alg, "x0", x0, x.flatten())
+    steps = {} if n_steps is None else {"n_steps": n_steps}
 
     def A(vol):
-        return forward_project(vol, geometry, grid, device=device, return_device=True)
+        return forward_project(vol, geometry, grid, method=projector, device=device, return_device=True, **steps)
 
     def At(proj):
-        return backproject(proj, geometry, grid, device=device, return_device=True)
+        return backproject(proj, geometry, grid, method=projector, device=device, return_device=True, **steps)
 
     return alg, x, A, At
 
@@ -157,6 +174,8 @@ def sirt(
     x0=None,
     lower: float | None = None,
     upper: float | None = None,
+    projector: str = "siddon",
+    n_steps: int | None = None,
     device=None,
     callback: Callback = None,
     progress=None,
@@ -182,6 +201,13 @@ def sirt(
         Box constraints applied after every update (e.g. ``lower=0`` for attenuation, 1/mm);
         ``x0`` is clipped to them first.  Numbers within float32's range, or None (``-inf`` /
         ``+inf`` also mean no bound).
+    projector : ``"siddon"`` or ``"joseph"``
+        The matched pair ``A``, ``A^T``: ``forward_project(method=projector)`` and
+        ``backproject(method=projector)``.  ``"siddon"`` models the volume as voxel-constant
+        (exact intersection lengths); ``"joseph"`` as the trilinear interpolant of the voxels,
+        sampled on ``n_steps`` planes per axis (smoother, fewer blocky artefacts on few views).
+    n_steps : int, optional
+        ``"joseph"``'s planes per axis (default ``2 * max(grid.shape)``).
     device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
         Where everything runs (None: CUDA if present, else CPU).
     callback : callable ``callback(k, volume, residual_norm)``, optional
@@ -204,8 +230,9 @@ def sirt(
     lo, hi = _bound("lower", lower, -np.inf), _bound("upper", upper, np.inf)
     if lo > hi:
         raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
+    projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device)
+    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     f32 = np.finfo(np.float32)
@@ -249,6 +276,8 @@ def cgls(
     iterations: int = 20,
     x0=None,
     tolerance: float = 0.0,
+    projector: str = "siddon",
+    n_steps: int | None = None,
     device=None,
     callback: Callback = None,
     progress=None,
@@ -269,6 +298,8 @@ def cgls(
         Start (default zeros: the iterates then tend to the minimum-norm solution); not modified.
     tolerance : float
         Stop early when ``||A^T (b - A x)|| <= tolerance * ||A^T b||`` (0: run every iteration).
+    projector, n_steps
+        The matched pair, as for :func:`sirt`.
     device, callback, progress, return_device
         As for :func:`sirt` (``callback(k, volume, residual_norm)`` after iteration ``k`` with
         ``||b - A x_k||``).
@@ -282,8 +313,9 @@ def cgls(
     tolerance = _number("tolerance", tolerance, "a non-negative number")
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
+    projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device)
+    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
 

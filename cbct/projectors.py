@@ -449,15 +449,19 @@ def backproject(
     geometry: Geometry,
     grid: VolumeGrid,
     *,
+    method: str = "siddon",
+    n_steps: int | None = None,
     device=None,
     progress: Progress = None,
     return_device: bool = False,
 ):
-    """Matched backprojection: the exact transpose of ``forward_project(method="siddon")``.
+    """Matched backprojection: the exact transpose of ``forward_project(method=method)``.
 
     Every pixel value is spread along its ray, each voxel receiving the value times the ray's
-    intersection length with it (mm), so ``<forward_project(x), y> == <x, backproject(y)>`` up
-    to float32 rounding.  This is not a filtered (FDK) backprojection; see :func:`cbct.fdk`.
+    intersection length with it (mm; ``"siddon"``) or times the weights with which the
+    projector's samples read it (``"joseph"``: each sample's step length times its trilinear
+    weights), so ``<forward_project(x), y> == <x, backproject(y)>`` up to float32 rounding.
+    This is not a filtered (FDK) backprojection; see :func:`cbct.fdk`.
 
     Parameters
     ----------
@@ -465,11 +469,18 @@ def backproject(
         Values per pixel (numpy, or a float32 ``wp.array``).
     geometry, grid : Geometry, VolumeGrid
         As for :func:`forward_project`.
+    method : ``"siddon"`` or ``"joseph"``
+        Whose transpose (``"joseph"``: of ``forward_project(method="joseph", sampler="exact")``
+        with the same ``n_steps``).
+    n_steps : int, optional
+        ``"joseph"``: planes across the support per axis (default as for
+        :func:`forward_project`).
     device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
         Where the kernels run.  On CUDA rays scatter into the volume with atomics; on the CPU
         the volume is split into z-slabs, one per core, each tracing every ray's piece inside
-        its slab (so concurrent launches never write the same voxel).  Views are uploaded in
-        chunks.
+        its slab (so concurrent launches never write the same voxel); ``"joseph"`` scatters
+        into zero-bordered plane copies (on the CPU one set per core, added in a fixed order).
+        Views are uploaded in chunks.
     progress : callable ``progress(done_views, total_views)``, optional
         Called after each chunk of views.
     return_device : bool
@@ -483,6 +494,9 @@ def backproject(
     wp = init_warp()
     geometry = _check_geometry(geometry)
     grid = _check_grid(grid)
+    if method not in ("siddon", "joseph"):
+        raise ValueError(f"method: expected 'siddon' or 'joseph', got {method!r}")
+    n_steps, _ = _ray_sampling(method, n_steps, None, grid)
     device = resolve_device(device)
     K = _load_kernels(device)
     n_views = geometry.n_views
@@ -494,15 +508,15 @@ def backproject(
     elif tuple(projections.shape) != shape:
         raise ValueError(f"projections: expected shape {shape} {what}, got {tuple(projections.shape)}")
     src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
+    if method == "joseph":
+        vol = _backproject_joseph(projections, geometry, grid, n_steps, (src, pix0, u, v, voxel_mm), device, progress)
+        return vol if return_device else vol.numpy()
     vol = wp.zeros(grid.shape, dtype=wp.float32, device=device)
     nz = grid.nz
     slabs = split_range(nz, cpu_workers()) if device == "cpu" else [(0, nz)]
 
     for a, b in _view_chunks(n_views, nv * nu):
-        if _is_warp_array(projections):
-            chunk = _device_float32("projections", projections[a:b], (b - a, nv, nu), what, device)
-        else:
-            chunk = wp.array(projections[a:b], dtype=wp.float32, device=device, copy=device != "cpu")
+        chunk = _projection_chunk(projections, a, b, (nv, nu), what, device)
 
         def run_slab(zr, chunk=chunk, a=a, b=b):
             args = [chunk, voxel_mm, src, pix0, u, v, a, zr[0], zr[1], vol]
@@ -514,3 +528,53 @@ def backproject(
             run_slab(slabs[0])
         _report(progress, b, n_views)
     return vol if return_device else vol.numpy()
+
+
+def _projection_chunk(projections, a: int, b: int, shape: tuple, what: str, device: str):
+    """Views ``a:b`` of a numpy or ``wp.array`` stack as a float32 ``wp.array`` on ``device``."""
+    wp = init_warp()
+    if _is_warp_array(projections):
+        return _device_float32("projections", projections[a:b], (b - a, *shape), what, device)
+    return wp.array(projections[a:b], dtype=wp.float32, device=device, copy=device != "cpu")
+
+
+def _backproject_joseph(projections, geometry: Geometry, grid: VolumeGrid, n_steps: int, edge_geometry, device: str,
+                        progress: Progress):
+    """:func:`backproject` with ``method="joseph"``: rays scatter into zero-bordered plane
+    copies (:func:`kernels.joseph_projection.joseph_adjoint`), which are then added into the
+    volume without their borders."""
+    wp = init_warp()
+    from kernels import joseph_projection
+
+    src, pix0, u, v, voxel_mm = edge_geometry
+    axes = _plane_axes(geometry, grid)
+    shapes = _plane_copy_shapes(grid)
+    copy_bytes, _ = _plane_copy_bytes(grid, axes, "exact")
+    if device != "cpu":
+        free = wp.get_device(device).free_memory
+        if copy_bytes + 4 * grid.n_voxels > free:
+            raise ValueError(f"method: 'joseph' backprojection needs {(copy_bytes + 4 * grid.n_voxels) / 2**30:.1f} GiB "
+                             f"of device memory for its plane copies and the volume, {free / 2**30:.1f} GiB are free")
+    # on the CPU, concurrent launches scatter into copies of their own (within ~2 GB), added in
+    # a fixed order at the end, so the result does not depend on the threads' timing
+    workers = 1 if device != "cpu" else max(1, min(cpu_workers(), (2 << 30) // max(1, copy_bytes)))
+    present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
+    shape_i = wp.vec3i(grid.nx, grid.ny, grid.nz)
+    sets = [[wp.zeros(shapes[axis] if axis in axes else (1, 1, 1), dtype=wp.float32, device=device) for axis in range(3)]
+            for _ in range(workers)]
+    n_views, (nv, nu) = geometry.n_views, geometry.shape
+    for a, b in _view_chunks(n_views, nv * nu):
+        chunk = _projection_chunk(projections, a, b, (nv, nu), "(n_views, nv, nu) matching the geometry", device)
+
+        def run(piece, chunk=chunk, a=a):
+            w, (p, q) = piece
+            args = [chunk[p:q], present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a + p, *sets[w]]
+            wp.launch(joseph_projection.joseph_adjoint, dim=(q - p, nv, nu), inputs=args, device=device)
+
+        cpu_parallel_map(run, list(enumerate(split_range(b - a, workers))), workers)
+        _report(progress, b, n_views)
+    vol = wp.zeros(grid.shape, dtype=wp.float32, device=device)
+    for copies in sets:
+        for axis in axes:
+            wp.launch(joseph_projection.unpad_planes, dim=grid.shape, inputs=[copies[axis], axis, vol], device=device)
+    return vol

@@ -375,3 +375,92 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     return pad_planes, joseph_forward_mixed if texture else joseph_forward
+
+
+# -- the matched backprojection ---------------------------------------------------------------------
+@wp.func
+def scatter_sample(copy: wp.array3d(dtype=wp.float32), c: wp.vec3, value: float):
+    """Adds ``value`` times the trilinear weights at copy cell coordinates ``c`` to the cell's
+    eight voxels: the transpose of ``soft_sample`` (same cell, same weights)."""
+    fx = wp.floor(c[0])
+    fy = wp.floor(c[1])
+    fz = wp.floor(c[2])
+    t0 = c[0] - fx
+    t1 = c[1] - fy
+    t2 = c[2] - fz
+    a = int(fx)
+    b = int(fy)
+    p = int(fz)
+    w0 = value * (1.0 - t2)
+    w1 = value * t2
+    w00 = w0 * (1.0 - t1)
+    w01 = w0 * t1
+    w10 = w1 * (1.0 - t1)
+    w11 = w1 * t1
+    wp.atomic_add(copy, p, b, a, w00 * (1.0 - t0))
+    wp.atomic_add(copy, p, b, a + 1, w00 * t0)
+    wp.atomic_add(copy, p, b + 1, a, w01 * (1.0 - t0))
+    wp.atomic_add(copy, p, b + 1, a + 1, w01 * t0)
+    wp.atomic_add(copy, p + 1, b, a, w10 * (1.0 - t0))
+    wp.atomic_add(copy, p + 1, b, a + 1, w10 * t0)
+    wp.atomic_add(copy, p + 1, b + 1, a, w11 * (1.0 - t0))
+    wp.atomic_add(copy, p + 1, b + 1, a + 1, w11 * t0)
+
+
+@wp.func
+def scatter_walk(copy: wp.array3d(dtype=wp.float32), walk: PlaneWalk, value: float):
+    """The transpose of ``march``: ``value`` times each sample's weight spread over its cell."""
+    w = value * walk.weight
+    for m in range(walk.m_lo, walk.m_hi + 1):
+        scatter_sample(copy, walk.e + float(m) * walk.g, w)
+
+
+@wp.kernel
+def joseph_adjoint(
+    projections: wp.array3d(dtype=float),  # (views of this launch, nv, nu)
+    present: wp.vec3,
+    shape: wp.vec3i,  # (nx, ny, nz)
+    voxel_mm: wp.vec3,
+    source: wp.array(dtype=wp.vec3),
+    pixel0: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    n_steps: int,
+    view_offset: int,
+    copy_x: wp.array3d(dtype=wp.float32),  # zeroed accumulators shaped like joseph_forward's copies
+    copy_y: wp.array3d(dtype=wp.float32),
+    copy_z: wp.array3d(dtype=wp.float32),
+):
+    """The exact transpose of ``joseph_forward`` (float32 copies): pixel ``(j, i)`` of view
+    ``view_offset + k`` spread along its ray into the plane copy of its axis (atomic adds;
+    :func:`unpad_planes` then adds the copies into the volume)."""
+    k, j, i = wp.tid()
+    view = view_offset + k
+    s = source[view]
+    d = _ray(source, pixel0, u, v, view, j, i)
+    support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
+    if support[0] < support[1]:
+        value = projections[k, j, i] * _mm_length(d, voxel_mm)
+        axis = plane_axis(d, present)
+        if axis == 0:
+            scatter_walk(copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
+                                            support[1], n_steps), value)
+        elif axis == 1:
+            scatter_walk(copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
+                                            support[1], n_steps), value)
+        elif axis == 2:
+            scatter_walk(copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
+                                            support[1], n_steps), value)
+
+
+@wp.kernel
+def unpad_planes(copy: wp.array3d(dtype=wp.float32), axis: int, volume: wp.array3d(dtype=wp.float32)):
+    """Adds the plane copy of ``axis`` (the layout of ``pad_planes``; its border discarded: the
+    forward projector reads zeros there) into ``volume[z, y, x]``."""
+    z, y, x = wp.tid()
+    if axis == 0:
+        volume[z, y, x] += copy[x + BORDER, z + BORDER, y + BORDER]
+    elif axis == 1:
+        volume[z, y, x] += copy[y + BORDER, z + BORDER, x + BORDER]
+    else:
+        volume[z, y, x] += copy[z + BORDER, y + BORDER, x + BORDER]

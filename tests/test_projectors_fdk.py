@@ -257,6 +257,45 @@ def test_backproject_is_the_adjoint_of_siddon(device, monkeypatch):
             monkeypatch.undo()
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_joseph_backprojection_is_the_transpose_of_the_joseph_projector(device, monkeypatch):
+    """The Joseph system matrix column by column (forward projections of unit volumes, on
+    tilted poses that use all three plane axes): backproject(y, method="joseph") is A^T y
+    voxel by voxel, on any number of CPU threads, and CGLS with projector="joseph" follows the
+    textbook iteration on that matrix."""
+    from cbct.iterative import cgls
+
+    rng = np.random.default_rng(12)
+    grid = VolumeGrid((5, 6, 4), (1.0, 0.9, 1.2), origin_mm=(-1.5, -2.0, -2.5))
+    g = random_geometry(rng, n=6, shape=(7, 8), distance=30.0)
+    assert projectors._plane_axes(g, grid) == [0, 1, 2]
+    units = np.eye(grid.n_voxels, dtype=np.float32).reshape(grid.n_voxels, *grid.shape)
+    A = np.stack([forward_project(e, g, grid, method="joseph", n_steps=14, device=device).ravel() for e in units], axis=1)
+    A = A.astype(np.float64)
+    assert (A.sum(axis=0) > 0).all()  # every voxel is seen
+    y = rng.normal(size=(g.n_views, *g.shape)).astype(np.float32)
+    expected = (A.T @ y.ravel()).reshape(grid.shape)
+    got = backproject(y, g, grid, method="joseph", n_steps=14, device=device)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=2e-6 * np.abs(expected).max())
+    if device == "cpu":
+        for workers in (1, 3):
+            monkeypatch.setattr(projectors, "cpu_workers", lambda w=workers: w)
+            np.testing.assert_allclose(backproject(y, g, grid, method="joseph", n_steps=14, device="cpu"), expected,
+                                       rtol=0, atol=2e-6 * np.abs(expected).max())
+        monkeypatch.undo()
+    b = A @ rng.uniform(0.0, 0.05, grid.n_voxels) + 0.01 * rng.normal(size=A.shape[0])
+    x, norms = cgls(b.reshape(y.shape).astype(np.float32), g, grid, iterations=4, projector="joseph", n_steps=14,
+                    device=device)
+    ref = _reference_cgls(A, b, 4)
+    np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=2e-4 * np.abs(ref).max())
+    for call, message in ((lambda: backproject(y, g, grid, method="raymarch"), "method: expected 'siddon' or 'joseph'"),
+                          (lambda: backproject(y, g, grid, n_steps=5), "n_steps: only meaningful"),
+                          (lambda: cgls(y, g, grid, projector="distance"), "projector: expected one of 'siddon', 'joseph'"),
+                          (lambda: cgls(y, g, grid, n_steps=5), "n_steps: only meaningful with projector='joseph'")):
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
 # -- FDK -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("device", DEVICES)
 def test_fdk_ball_interior_is_quantitative(device):
