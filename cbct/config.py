@@ -31,9 +31,12 @@ Extensions, all optional:
   are checked against the poses (pixel sizes to 1e-6, distances to 1 % of the median view).
 * ``filter:`` ``ram-lak`` (default), ``shepp-logan``, ``cosine``, ``hamming`` or ``hann``.
 * ``device:`` ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (default: CUDA if present).
-* ``algorithm:`` ``fdk`` (default), ``sirt`` or ``cgls`` (:mod:`cbct.iterative`, on the matched
-  Siddon pair: for few or irregular views), with ``iterations:`` (default 100 for SIRT, 20 for
-  CGLS) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no``.  ``filter:`` is FDK's only.
+* ``algorithm:`` ``fdk`` (default), ``sirt`` or ``cgls`` (:mod:`cbct.iterative`, on a matched
+  projector pair: for few or irregular views), with ``iterations:`` (default 100 for SIRT, 20 for
+  CGLS), ``projector:`` ``siddon`` (default: the voxel-constant volume's exact intersection
+  lengths) or ``joseph`` (the trilinear interpolant, 2 samples per voxel along each ray's
+  dominant axis) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no``.  ``filter:`` is
+  FDK's only.
 * the output format follows the output file's extension: ``.raw``/``.vol`` (raw float32 LE),
   ``.h5``/``.hdf5`` (HDF5 with grid metadata), ``.tif``/``.tiff`` (multi-page float32).
 
@@ -89,6 +92,7 @@ OPTIONAL_KEYS = {
     "algorithm": ("algorithm", "algorithm"),
     "iterations": ("iterations", "count"),
     "nonnegative": ("nonnegative", "yes-no"),
+    "projector": ("projector", "projector"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -101,6 +105,7 @@ POSE_IMPLIED_KEYS = (
 )
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
 ALGORITHMS = ("fdk", "sirt", "cgls")
+PROJECTORS = ("siddon", "joseph")  # cbct.iterative.PROJECTORS (not imported: the config loads without Warp)
 #: iterations when the config does not say
 DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20}
 _FIELD_KEY = {f: k for k, (f, _) in ALL_KEYS.items()}
@@ -137,6 +142,7 @@ class BackprojectorConfig:
     algorithm: str = "fdk"
     iterations: int | None = None  # SIRT / CGLS only (None: fdk)
     nonnegative: bool = True  # SIRT only
+    projector: str = "siddon"  # SIRT / CGLS only
     lines: dict = field(default_factory=dict)  # appendix/optional key -> line number
 
     @property
@@ -169,7 +175,8 @@ class BackprojectorConfig:
             method = f"filter {self.filter}"
         else:
             method = f"{self.algorithm.upper()}, {self.iterations} iterations" + (
-                ", x >= 0" if self.algorithm == "sirt" and self.nonnegative else "")
+                ", x >= 0" if self.algorithm == "sirt" and self.nonnegative else "") + (
+                f", {self.projector} projector" if self.projector != "siddon" else "")
         return f"{self.geometry_summary()}; {method}; output {os.path.basename(self.output_path)}"
 
     def geometry_summary(self) -> str:
@@ -268,6 +275,12 @@ def _convert(kind: str, value: str, where: str):
             raise ValueError(f"{where}: unknown algorithm {value!r}, expected one of {', '.join(ALGORITHMS)}"
                              f"{_suggest(name, ALGORITHMS)}")
         return name
+    if kind == "projector":
+        name = value.strip().lower()
+        if name not in PROJECTORS:
+            raise ValueError(f"{where}: unknown projector {value!r}, expected one of {', '.join(PROJECTORS)}"
+                             f"{_suggest(name, PROJECTORS)}")
+        return name
     if kind == "yes-no":
         name = value.strip().lower()
         if name in ("yes", "true", "on", "1"):
@@ -349,7 +362,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
 
     algorithm = values.get("algorithm", "fdk")
     if algorithm == "fdk":
-        for key in ("iterations", "nonnegative"):
+        for key in ("iterations", "nonnegative", "projector"):
             if key in raw:
                 raise ValueError(f"{where(key)}: only for 'algorithm: sirt' or 'cgls' (this config reconstructs by FDK)")
     else:
@@ -410,6 +423,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         algorithm=algorithm,
         iterations=iterations,
         nonnegative=values.get("nonnegative", True),
+        projector=values.get("projector", "siddon"),
         lines=dict(lines),
     )
 

@@ -1011,6 +1011,18 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
     assert "CGLS, 4 iterations" in capsys.readouterr().err
     expected, _ = cgls(projections, config.geometry, config.grid, iterations=4, device="cpu")
     np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), expected)
+    # the trilinear pair
+    text = cfg.read_text()
+    cfg.write_text(text + "projector: Joseph\n")
+    assert main(["backproject", str(cfg)]) == 0
+    assert "CGLS, 4 iterations, joseph projector" in capsys.readouterr().err
+    joseph, _ = cgls(projections, config.geometry, config.grid, iterations=4, projector="joseph", device="cpu")
+    np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), joseph)
+    assert not np.array_equal(joseph, expected)
+    cfg.write_text(text + "projector: josef\n")
+    assert main(["backproject", str(cfg)]) == 2
+    assert "unknown projector 'josef', expected one of siddon, joseph" in capsys.readouterr().err
+    cfg.write_text(text)
     for key, line, message in (("algorithm", "algorithm: art", "unknown algorithm 'art'"),
                                ("iterations", "iterations: 0", "positive integer"),
                                ("iterations", "filter: hann", "only for 'algorithm: fdk'"),

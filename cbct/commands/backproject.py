@@ -16,6 +16,7 @@ file and the first bad view named, unless ``--nan-policy zero`` replaces them wi
 from __future__ import annotations
 
 import json
+import math
 import os
 
 from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, say
@@ -76,9 +77,13 @@ def run(args) -> int:
 
 def _iterative_bytes(cfg) -> int:
     """Memory SIRT / CGLS hold (bytes, on the host and again on a GPU): the projections, two
-    more stacks (residual and weights or A p) and four volumes, float32."""
+    more stacks (residual and weights or A p) and four volumes, float32; ``projector: joseph``
+    also its plane copies (up to three volumes, each with a two-voxel border)."""
     stack = 4 * cfg.n_projections * cfg.detector_shape[0] * cfg.detector_shape[1]
-    return 3 * stack + 4 * 4 * cfg.grid.n_voxels
+    copies = 0
+    if cfg.projector == "joseph":
+        copies = 3 * 4 * math.prod(n + 4 for n in cfg.grid.shape)
+    return 3 * stack + 4 * 4 * cfg.grid.n_voxels + copies
 
 
 def _run_iterative(args, cfg, notes, device, budget) -> int:
@@ -109,10 +114,11 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
     with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
         if cfg.algorithm == "sirt":
             volume, residuals = sirt(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
-                                     lower=0.0 if cfg.nonnegative else None, device=device, progress=bar)
-        else:
-            volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations, device=device,
+                                     lower=0.0 if cfg.nonnegative else None, projector=cfg.projector, device=device,
                                      progress=bar)
+        else:
+            volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
+                                     projector=cfg.projector, device=device, progress=bar)
     attrs["residual_norms"] = json.dumps([float(r) for r in residuals])  # ||b - A x_k||, k = 0 .. iterations
     io.write_volume(cfg.output_path, volume, cfg.grid, compression=args.compress, attrs=attrs)
     say(args, f"cbct backproject: {cfg.algorithm.upper()} residual ||b - Ax|| {residuals[0]:.4g} -> {residuals[-1]:.4g} "
