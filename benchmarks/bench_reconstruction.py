@@ -305,15 +305,19 @@ def run(quick: bool = False, device=None) -> list[dict]:
         # seconds per iteration: the difference of 3 and 1 iterations over 2 leaves the set-up
         # (SIRT's weights, CGLS's first residual) out; one iteration is one Siddon forward
         # projection and one matched backprojection
+        # (the Joseph pair: one sample per voxel along each ray's axis, max(grid.shape) planes)
         b_dev = wp.array(projections, dtype=wp.float32, device=device)
-        for method, fn in (("sirt", cbct.sirt), ("cgls", cbct.cgls)):
+        for method, fn, projector in (("sirt", cbct.sirt, "siddon"), ("cgls", cbct.cgls, "siddon"),
+                                      ("cgls", cbct.cgls, "joseph")):
+            steps = {"n_steps": max(grid.shape)} if projector == "joseph" else {}
             times = {}
             for k in (1, 3):
-                times[k] = time_call(lambda fn=fn, k=k: fn(b_dev, geometry, grid, iterations=k,
-                                                            device=device, return_device=True),
-                                     device=device, repeat=max(1, repeat // 2))["seconds"]
+                times[k] = time_call(lambda fn=fn, k=k, projector=projector, steps=steps: fn(
+                    b_dev, geometry, grid, iterations=k, projector=projector, device=device, return_device=True,
+                    **steps), device=device, repeat=max(1, repeat // 2))["seconds"]
             per = max(times[3] - times[1], 0.0) / 2
-            rows.append({"name": f"iterative/{method} per iteration", "size": label, "seconds": per,
+            name = f"iterative/{method} per iteration" + ("" if projector == "siddon" else f" ({projector})")
+            rows.append({"name": name, "size": label, "seconds": per,
                          "rate": 2 * updates / per / 1e9 if per > 0 else None, "rate_unit": "GUPS (A and A^T)"})
         del b_dev
     del vol_dev
