@@ -25,6 +25,7 @@ _LAZY = {
     "ProgressBar": "cbct.progress",
     "fdk_streaming": "cbct.streaming",
     "forward_project_streaming": "cbct.streaming",
+    "Projector": "cbct.operator",
     "sirt": "cbct.iterative",
     "cgls": "cbct.iterative",
     "transmission_noise": "cbct.noise",

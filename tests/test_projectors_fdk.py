@@ -775,7 +775,7 @@ def test_bad_input_raises_clear_value_errors():
 
 
 def test_public_names_are_importable_from_cbct():
-    for name in ("forward_project", "backproject", "fdk", "filter_projections", "fdk_backproject", "view_weights", "parker_weights", "trajectory_angles"):
+    for name in ("forward_project", "backproject", "fdk", "filter_projections", "fdk_backproject", "view_weights", "parker_weights", "trajectory_angles", "Projector"):
         assert callable(getattr(cbct, name))
 
 
@@ -1045,6 +1045,36 @@ def test_cgls_and_sirt_match_textbook_iterations_on_the_explicit_matrix(explicit
         assert np.isclose(norms[-1], np.linalg.norm(b - A @ ref), rtol=1e-3)
         if lower is not None:
             assert x.min() >= 0.0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_projector_object_applies_the_pair_and_drives_scipy_solvers(explicit_system, device):
+    """cbct.Projector: the same numbers as the functions, A.T its transpose, and as a scipy
+    LinearOperator LSQR reaches the minimum-norm least-squares solution of the explicit matrix."""
+    from scipy.sparse.linalg import lsqr
+
+    grid, geometry, A, truth = explicit_system
+    op = cbct.Projector(geometry, grid, device=device)
+    rng = np.random.default_rng(6)
+    x = rng.random(grid.shape).astype(np.float32)
+    y = rng.normal(size=op.range_shape).astype(np.float32)
+    assert op.domain_shape == grid.shape and op.range_shape == (geometry.n_views, *geometry.shape)
+    np.testing.assert_array_equal(op(x), forward_project(x, geometry, grid, device=device))
+    np.testing.assert_array_equal(op.T(y), backproject(y, geometry, grid, device=device))
+    assert op.T.T is op and op.T.domain_shape == op.range_shape
+    np.testing.assert_allclose(op(x).ravel(), A @ x.ravel(), rtol=0, atol=1e-5 * np.abs(A @ x.ravel()).max())
+    b = A @ truth.ravel() + 0.01 * rng.normal(size=A.shape[0])
+    solution = lsqr(op.as_linear_operator(), b.astype(np.float32), atol=1e-7, btol=1e-7, iter_lim=500)[0]
+    best = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.testing.assert_allclose(solution, best, rtol=0, atol=2e-3 * np.abs(best).max())
+    joseph = cbct.Projector(geometry, grid, method="joseph", n_steps=14, device=device)
+    np.testing.assert_array_equal(joseph(x), forward_project(x, geometry, grid, method="joseph", n_steps=14,
+                                                             device=device))
+    assert "method='joseph', n_steps=14" in repr(joseph)
+    with pytest.raises(ValueError, match="method: expected one of 'siddon', 'joseph' .*got 'raymarch'"):
+        cbct.Projector(geometry, grid, method="raymarch")
+    with pytest.raises(ValueError, match="n_steps: only meaningful"):
+        cbct.Projector(geometry, grid, n_steps=10)
 
 
 def test_iterative_reconstruction_of_few_views_and_bad_input():
