@@ -1,16 +1,19 @@
 """Cone-beam forward projection and its exact adjoint, for arbitrary per-view poses.
 
 * :func:`forward_project` -- line integrals through a voxel volume, either exact (Siddon: the
-  exact intersection length of every ray with every voxel of the voxel-constant volume) or by
-  trilinear ray-marching with a chosen number of steps per ray.
-* :func:`backproject` -- the exact transpose of ``forward_project(method="siddon")`` (the
-  "matched" backprojector of iterative methods): ``<A x, y> == <x, A^T y>`` to rounding.
+  exact intersection length of every ray with every voxel of the voxel-constant volume), by
+  trilinear ray-marching with a chosen number of steps per ray, or by the same trilinear sum on
+  planes of each ray's dominant axis (Joseph).
+* :func:`backproject` -- the exact transpose of ``forward_project(method="siddon")`` or of
+  ``method="joseph"`` (the "matched" backprojector of iterative methods):
+  ``<A x, y> == <x, A^T y>`` to rounding.
 
 Rays are half-lines from the source through each pixel centre (SPEC §1 pixel positions), so a
 virtual detector placed inside the object (as :meth:`Geometry.from_matrices` does by default)
 still integrates the whole line.  Values are in mm x the volume's attenuation units.
 
-The Warp kernels are in :mod:`kernels.projectors`; this module prepares the geometry (in the
+The Warp kernels are in :mod:`kernels.projectors`, :mod:`kernels.fast_projection` (texture) and
+:mod:`kernels.joseph_projection`; this module prepares the geometry (in the
 kernels' edge-index coordinates), picks the device, splits work into view chunks (and, for the
 CPU adjoint, z-slabs), and keeps memory bounded.
 """
