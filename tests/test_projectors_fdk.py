@@ -261,8 +261,8 @@ def test_backproject_is_the_adjoint_of_siddon(device, monkeypatch):
 def test_joseph_backprojection_is_the_transpose_of_the_joseph_projector(device, monkeypatch):
     """The Joseph system matrix column by column (forward projections of unit volumes, on
     tilted poses that use all three plane axes): backproject(y, method="joseph") is A^T y
-    voxel by voxel, on any number of CPU threads, and CGLS with projector="joseph" follows the
-    textbook iteration on that matrix."""
+    voxel by voxel, on any number of CPU threads, and CGLS and SIRT with projector="joseph"
+    follow the textbook iterations on that matrix."""
     from cbct.iterative import cgls
 
     rng = np.random.default_rng(12)
@@ -288,6 +288,12 @@ def test_joseph_backprojection_is_the_transpose_of_the_joseph_projector(device, 
                     device=device)
     ref = _reference_cgls(A, b, 4)
     np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=2e-4 * np.abs(ref).max())
+    from cbct.iterative import sirt
+
+    x, _ = sirt(b.reshape(y.shape).astype(np.float32), g, grid, iterations=6, relaxation=1.5, lower=0.0,
+                projector="joseph", n_steps=14, device=device)
+    ref = _reference_sirt(A, b, 6, 1.5, 0.0)
+    np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
     for call, message in ((lambda: backproject(y, g, grid, method="raymarch"), "method: expected 'siddon' or 'joseph'"),
                           (lambda: backproject(y, g, grid, n_steps=5), "n_steps: only meaningful"),
                           (lambda: cgls(y, g, grid, projector="distance"), "projector: expected one of 'siddon', 'joseph'"),
