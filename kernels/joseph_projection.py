@@ -222,6 +222,18 @@ def plane_axis(d: wp.vec3, present: wp.vec3) -> int:
     return -1
 
 
+@wp.func
+def axis_walk(s: wp.vec3, d: wp.vec3, axis: int, shape: wp.vec3i, support: wp.vec2, n_steps: int) -> PlaneWalk:
+    """:func:`plane_walk` over the planes of ``axis`` (0: x, 1: y, 2: z; :func:`plane_axis`),
+    in the axis order of that axis's copy (x planes: ``(y, z, x)``; y: ``(x, z, y)``; z:
+    ``(x, y, z)``), inside the chord ``support``."""
+    if axis == 0:
+        return plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0], support[1], n_steps)
+    if axis == 1:
+        return plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0], support[1], n_steps)
+    return plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0], support[1], n_steps)
+
+
 @functools.cache
 def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = False):
     """``(pad_planes, joseph_forward)`` for float32 copies, or float16 ones with ``half``; with
@@ -325,15 +337,14 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         acc = float(0.0)
         if support[0] < support[1]:
             axis = plane_axis(d, present)
-            if axis == 0:
-                acc = march(copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
-                                               support[1], n_steps))
-            elif axis == 1:
-                acc = march(copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
-                                               support[1], n_steps))
-            elif axis == 2:
-                acc = march(copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
-                                               support[1], n_steps))
+            if axis >= 0:
+                walk = axis_walk(s, d, axis, shape, support, n_steps)
+                if axis == 0:
+                    acc = march(copy_x, walk)
+                elif axis == 1:
+                    acc = march(copy_y, walk)
+                else:
+                    acc = march(copy_z, walk)
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
@@ -363,15 +374,14 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         acc = float(0.0)
         if support[0] < support[1]:
             axis = plane_axis(d, present)
-            if axis == 0:
-                acc = march_mixed(volume, copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0],
-                                                               support[0], support[1], n_steps))
-            elif axis == 1:
-                acc = march_mixed(volume, copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1],
-                                                               support[0], support[1], n_steps))
-            elif axis == 2:
-                acc = march_mixed(volume, copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2],
-                                                               support[0], support[1], n_steps))
+            if axis >= 0:
+                walk = axis_walk(s, d, axis, shape, support, n_steps)
+                if axis == 0:
+                    acc = march_mixed(volume, copy_x, walk)
+                elif axis == 1:
+                    acc = march_mixed(volume, copy_y, walk)
+                else:
+                    acc = march_mixed(volume, copy_z, walk)
         out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
 
     return pad_planes, joseph_forward_mixed if texture else joseph_forward
@@ -442,15 +452,14 @@ def joseph_adjoint(
     if support[0] < support[1]:
         value = projections[k, j, i] * _mm_length(d, voxel_mm)
         axis = plane_axis(d, present)
-        if axis == 0:
-            scatter_walk(copy_x, plane_walk(s, d, s[1], s[2], s[0], d[1], d[2], d[0], shape[0], support[0],
-                                            support[1], n_steps), value)
-        elif axis == 1:
-            scatter_walk(copy_y, plane_walk(s, d, s[0], s[2], s[1], d[0], d[2], d[1], shape[1], support[0],
-                                            support[1], n_steps), value)
-        elif axis == 2:
-            scatter_walk(copy_z, plane_walk(s, d, s[0], s[1], s[2], d[0], d[1], d[2], shape[2], support[0],
-                                            support[1], n_steps), value)
+        if axis >= 0:
+            walk = axis_walk(s, d, axis, shape, support, n_steps)
+            if axis == 0:
+                scatter_walk(copy_x, walk, value)
+            elif axis == 1:
+                scatter_walk(copy_y, walk, value)
+            else:
+                scatter_walk(copy_z, walk, value)
 
 
 @wp.kernel
