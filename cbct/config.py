@@ -105,7 +105,7 @@ POSE_IMPLIED_KEYS = (
 )
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
 ALGORITHMS = ("fdk", "sirt", "cgls")
-PROJECTORS = ("siddon", "joseph")  # cbct.iterative.PROJECTORS (not imported: the config loads without Warp)
+PROJECTORS = ("siddon", "joseph")  # cbct.operator.MATCHED_METHODS (not imported: the config loads without Warp)
 #: iterations when the config does not say
 DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20}
 _FIELD_KEY = {f: k for k, (f, _) in ALL_KEYS.items()}
@@ -269,17 +269,12 @@ def _convert(kind: str, value: str, where: str):
         if name not in FILTERS:
             raise ValueError(f"{where}: unknown filter {value!r}, expected one of {', '.join(FILTERS)}{_suggest(name, FILTERS)}")
         return name
-    if kind == "algorithm":
+    if kind in ("algorithm", "projector"):
+        options = ALGORITHMS if kind == "algorithm" else PROJECTORS
         name = value.strip().lower()
-        if name not in ALGORITHMS:
-            raise ValueError(f"{where}: unknown algorithm {value!r}, expected one of {', '.join(ALGORITHMS)}"
-                             f"{_suggest(name, ALGORITHMS)}")
-        return name
-    if kind == "projector":
-        name = value.strip().lower()
-        if name not in PROJECTORS:
-            raise ValueError(f"{where}: unknown projector {value!r}, expected one of {', '.join(PROJECTORS)}"
-                             f"{_suggest(name, PROJECTORS)}")
+        if name not in options:
+            raise ValueError(f"{where}: unknown {kind} {value!r}, expected one of {', '.join(options)}"
+                             f"{_suggest(name, options)}")
         return name
     if kind == "yes-no":
         name = value.strip().lower()

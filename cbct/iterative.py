@@ -31,14 +31,14 @@ import numpy as np
 
 from .device import init_warp, resolve_device
 from .geometry import Geometry, VolumeGrid
-from .projectors import (_check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling, backproject,
-                         forward_project)
+from .operator import MATCHED_METHODS, Projector
+from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling
 
 __all__ = ["sirt", "cgls", "IterativeResult", "PROJECTORS"]
 
 #: The matched pairs the solvers take: exact intersection lengths of the voxel-constant volume, or
 #: the trilinear interpolant sampled on planes of each ray's dominant axis (cbct.forward_project)
-PROJECTORS = ("siddon", "joseph")
+PROJECTORS = MATCHED_METHODS
 
 # threads of the float64 dot product (its partial sums are added on the host)
 _DOT_THREADS = 1 << 14
@@ -149,13 +149,13 @@ def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_ste
     x = _start(x0, grid, device)
     _check_finite(alg, "projections", projections, b.flatten())
     _check_finite(alg, "x0", x0, x.flatten())
-    steps = {} if n_steps is None else {"n_steps": n_steps}
+    pair = Projector(geometry, grid, method=projector, n_steps=n_steps, device=device)
 
     def A(vol):
-        return forward_project(vol, geometry, grid, method=projector, device=device, return_device=True, **steps)
+        return pair(vol, return_device=True)
 
     def At(proj):
-        return backproject(proj, geometry, grid, method=projector, device=device, return_device=True, **steps)
+        return pair.adjoint(proj, return_device=True)
 
     return alg, x, A, At
 

@@ -16,7 +16,6 @@ file and the first bad view named, unless ``--nan-policy zero`` replaces them wi
 from __future__ import annotations
 
 import json
-import math
 import os
 
 from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, say
@@ -78,11 +77,13 @@ def run(args) -> int:
 def _iterative_bytes(cfg) -> int:
     """Memory SIRT / CGLS hold (bytes, on the host and again on a GPU): the projections, two
     more stacks (residual and weights or A p) and four volumes, float32; ``projector: joseph``
-    also its plane copies (up to three volumes, each with a two-voxel border)."""
+    also its plane copies (at most one per axis)."""
     stack = 4 * cfg.n_projections * cfg.detector_shape[0] * cfg.detector_shape[1]
     copies = 0
     if cfg.projector == "joseph":
-        copies = 3 * 4 * math.prod(n + 4 for n in cfg.grid.shape)
+        from cbct.projectors import _plane_copy_bytes
+
+        copies = _plane_copy_bytes(cfg.grid, (0, 1, 2))[0]
     return 3 * stack + 4 * 4 * cfg.grid.n_voxels + copies
 
 
