@@ -482,7 +482,8 @@ def backproject(
         Where the kernels run.  On CUDA rays scatter into the volume with atomics; on the CPU
         the volume is split into z-slabs, one per core, each tracing every ray's piece inside
         its slab (so concurrent launches never write the same voxel); ``"joseph"`` scatters
-        into zero-bordered plane copies (on the CPU one set per core, added in a fixed order).
+        into zero-bordered plane copies, on the CPU by z-slabs in the same way (so the result
+        is the same bits on any number of cores).
         Views are uploaded in chunks.
     progress : callable ``progress(done_views, total_views)``, optional
         Called after each chunk of views.
@@ -558,26 +559,24 @@ def _backproject_joseph(projections, geometry: Geometry, grid: VolumeGrid, n_ste
         if copy_bytes + 4 * grid.n_voxels > free:
             raise ValueError(f"method: 'joseph' backprojection needs {(copy_bytes + 4 * grid.n_voxels) / 2**30:.1f} GiB "
                              f"of device memory for its plane copies and the volume, {free / 2**30:.1f} GiB are free")
-    # on the CPU, concurrent launches scatter into copies of their own (within ~2 GB), added in
-    # a fixed order at the end, so the result does not depend on the threads' timing
-    workers = 1 if device != "cpu" else max(1, min(cpu_workers(), (2 << 30) // max(1, copy_bytes)))
     present = wp.vec3(*[1.0 if axis in axes else 0.0 for axis in range(3)])
     shape_i = wp.vec3i(grid.nx, grid.ny, grid.nz)
-    sets = [[wp.zeros(shapes[axis] if axis in axes else (1, 1, 1), dtype=wp.float32, device=device) for axis in range(3)]
-            for _ in range(workers)]
+    copies = [wp.zeros(shapes[axis] if axis in axes else (1, 1, 1), dtype=wp.float32, device=device) for axis in range(3)]
+    # on the CPU one launch per core, each writing the copies' elements of its own z-slab of the
+    # volume (and walking only the samples that touch it): no two write the same element, and
+    # each element gets its adds in ray order whatever the number of cores
+    slabs = split_range(grid.nz, cpu_workers()) if device == "cpu" else [(0, grid.nz)]
     n_views, (nv, nu) = geometry.n_views, geometry.shape
     for a, b in _view_chunks(n_views, nv * nu):
         chunk = _projection_chunk(projections, a, b, (nv, nu), "(n_views, nv, nu) matching the geometry", device)
 
-        def run(piece, chunk=chunk, a=a):
-            w, (p, q) = piece
-            args = [chunk[p:q], present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a + p, *sets[w]]
-            wp.launch(joseph_projection.joseph_adjoint, dim=(q - p, nv, nu), inputs=args, device=device)
+        def run(slab, chunk=chunk, a=a, b=b):
+            args = [chunk, present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a, slab[0], slab[1], *copies]
+            wp.launch(joseph_projection.joseph_adjoint, dim=(b - a, nv, nu), inputs=args, device=device)
 
-        cpu_parallel_map(run, list(enumerate(split_range(b - a, workers))), workers)
+        cpu_parallel_map(run, slabs, len(slabs))
         _report(progress, b, n_views)
     vol = wp.zeros(grid.shape, dtype=wp.float32, device=device)
-    for copies in sets:
-        for axis in axes:
-            wp.launch(joseph_projection.unpad_planes, dim=grid.shape, inputs=[copies[axis], axis, vol], device=device)
+    for axis in axes:
+        wp.launch(joseph_projection.unpad_planes, dim=grid.shape, inputs=[copies[axis], axis, vol], device=device)
     return vol

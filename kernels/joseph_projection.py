@@ -418,11 +418,89 @@ def scatter_sample(copy: wp.array3d(dtype=wp.float32), c: wp.vec3, value: float)
 
 
 @wp.func
-def scatter_walk(copy: wp.array3d(dtype=wp.float32), walk: PlaneWalk, value: float):
-    """The transpose of ``march``: ``value`` times each sample's weight spread over its cell."""
+def scatter_row(copy: wp.array3d(dtype=wp.float32), p: int, b: int, a: int, t0: float, w: float):
+    """Adds ``w`` times the weights ``(1 - t0, t0)`` to the row's two voxels ``a``, ``a + 1``."""
+    wp.atomic_add(copy, p, b, a, w * (1.0 - t0))
+    wp.atomic_add(copy, p, b, a + 1, w * t0)
+
+
+@wp.func
+def scatter_sample_owned(copy: wp.array3d(dtype=wp.float32), c: wp.vec3, value: float, owned: wp.vec4i):
+    """:func:`scatter_sample` writing only the voxels in the copy's planes ``[owned[0],
+    owned[1])`` and rows ``[owned[2], owned[3])`` (a launch's share of the copy; the others are
+    not touched, not even by adding zero, so launches owning disjoint shares may run at once)."""
+    fx = wp.floor(c[0])
+    fy = wp.floor(c[1])
+    fz = wp.floor(c[2])
+    t0 = c[0] - fx
+    t1 = c[1] - fy
+    t2 = c[2] - fz
+    a = int(fx)
+    b = int(fy)
+    p = int(fz)
+    row_b = b >= owned[2] and b < owned[3]
+    row_b1 = b + 1 >= owned[2] and b + 1 < owned[3]
+    if p >= owned[0] and p < owned[1]:
+        w = value * (1.0 - t2)
+        if row_b:
+            scatter_row(copy, p, b, a, t0, w * (1.0 - t1))
+        if row_b1:
+            scatter_row(copy, p, b + 1, a, t0, w * t1)
+    if p + 1 >= owned[0] and p + 1 < owned[1]:
+        w = value * t2
+        if row_b:
+            scatter_row(copy, p + 1, b, a, t0, w * (1.0 - t1))
+        if row_b1:
+            scatter_row(copy, p + 1, b + 1, a, t0, w * t1)
+
+
+@wp.func
+def sample_range(e: float, g: float, low: float, high: float, m_lo: int, m_hi: int) -> wp.vec2i:
+    """The samples ``m`` in ``[m_lo, m_hi]`` whose coordinate ``e + m g`` lies in
+    ``[low, high]`` (an empty range is ``(m_hi + 1, m_hi)``)."""
+    empty = wp.vec2i(m_hi + 1, m_hi)
+    if low > high:
+        return empty
+    if wp.abs(g) > 1.0e-20:
+        m_a = (low - e) / g
+        m_b = (high - e) / g
+        # in float before int: a near-zero g gives huge quotients
+        first = wp.max(float(m_lo), wp.ceil(wp.min(m_a, m_b)))
+        last = wp.min(float(m_hi), wp.floor(wp.max(m_a, m_b)))
+        if first <= last:
+            return wp.vec2i(int(first), int(last))
+        return empty
+    if e >= low and e <= high:
+        return wp.vec2i(m_lo, m_hi)
+    return empty
+
+
+@wp.func
+def scatter_walk(copy: wp.array3d(dtype=wp.float32), walk: PlaneWalk, value: float, axis: int, lo: int, hi: int):
+    """The transpose of ``march``: ``value`` times each sample's weight spread over its cell,
+    writing only the copy's z-indices ``[lo, hi)`` (its slow axis for z planes, its middle one
+    for x and y planes) and walking only the samples whose cells touch them."""
     w = value * walk.weight
-    for m in range(walk.m_lo, walk.m_hi + 1):
+    e = walk.e[1]
+    g = walk.g[1]
+    owned = wp.vec4i(0, 1 << 30, lo, hi)
+    if axis == 2:
+        e = walk.e[2]
+        g = walk.g[2]
+        owned = wp.vec4i(lo, hi, 0, 1 << 30)
+    # the cell floor(e + m g) touches [lo, hi) iff e + m g lies in [lo - 1, hi), and lies inside
+    # it iff e + m g lies in [lo, hi - 1); both taken a cell wider / narrower against rounding,
+    # the exact test is scatter_sample_owned's
+    touching = sample_range(e, g, float(lo) - 2.0, float(hi) + 1.0, walk.m_lo, walk.m_hi)
+    inside = sample_range(e, g, float(lo) + 1.0, float(hi) - 3.0, touching[0], touching[1])
+    if inside[0] > inside[1]:
+        inside = wp.vec2i(touching[1] + 1, touching[1])
+    for m in range(touching[0], inside[0]):
+        scatter_sample_owned(copy, walk.e + float(m) * walk.g, w, owned)
+    for m in range(inside[0], inside[1] + 1):
         scatter_sample(copy, walk.e + float(m) * walk.g, w)
+    for m in range(inside[1] + 1, touching[1] + 1):
+        scatter_sample_owned(copy, walk.e + float(m) * walk.g, w, owned)
 
 
 @wp.kernel
@@ -437,13 +515,18 @@ def joseph_adjoint(
     v: wp.array(dtype=wp.vec3),
     n_steps: int,
     view_offset: int,
+    z_lo: int,  # this launch writes the volume's z-slices [z_lo, z_hi) of the copies
+    z_hi: int,
     copy_x: wp.array3d(dtype=wp.float32),  # zeroed accumulators shaped like joseph_forward's copies
     copy_y: wp.array3d(dtype=wp.float32),
     copy_z: wp.array3d(dtype=wp.float32),
 ):
     """The exact transpose of ``joseph_forward`` (float32 copies): pixel ``(j, i)`` of view
     ``view_offset + k`` spread along its ray into the plane copy of its axis (atomic adds;
-    :func:`unpad_planes` then adds the copies into the volume)."""
+    :func:`unpad_planes` then adds the copies into the volume).  Only the copies' elements of the
+    volume's z-slices ``[z_lo, z_hi)`` are written, and only the samples whose cells touch them
+    are taken, so launches on disjoint z-ranges may run at once on one set of copies (the
+    borders, which :func:`unpad_planes` discards, are never written)."""
     k, j, i = wp.tid()
     view = view_offset + k
     s = source[view]
@@ -454,12 +537,14 @@ def joseph_adjoint(
         axis = plane_axis(d, present)
         if axis >= 0:
             walk = axis_walk(s, d, axis, shape, support, n_steps)
+            lo = z_lo + BORDER
+            hi = z_hi + BORDER
             if axis == 0:
-                scatter_walk(copy_x, walk, value)
+                scatter_walk(copy_x, walk, value, axis, lo, hi)
             elif axis == 1:
-                scatter_walk(copy_y, walk, value)
+                scatter_walk(copy_y, walk, value, axis, lo, hi)
             else:
-                scatter_walk(copy_z, walk, value)
+                scatter_walk(copy_z, walk, value, axis, lo, hi)
 
 
 @wp.kernel

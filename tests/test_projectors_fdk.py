@@ -278,10 +278,11 @@ def test_joseph_backprojection_is_the_transpose_of_the_joseph_projector(device, 
     got = backproject(y, g, grid, method="joseph", n_steps=14, device=device)
     np.testing.assert_allclose(got, expected, rtol=0, atol=2e-6 * np.abs(expected).max())
     if device == "cpu":
-        for workers in (1, 3):
+        # z-slabs per thread: every element gets its adds in ray order, so the same bits on
+        # any number of threads (down to one z-slice each)
+        for workers in (1, 2, 3, grid.nz):
             monkeypatch.setattr(projectors, "cpu_workers", lambda w=workers: w)
-            np.testing.assert_allclose(backproject(y, g, grid, method="joseph", n_steps=14, device="cpu"), expected,
-                                       rtol=0, atol=2e-6 * np.abs(expected).max())
+            np.testing.assert_array_equal(backproject(y, g, grid, method="joseph", n_steps=14, device="cpu"), got)
         monkeypatch.undo()
     b = A @ rng.uniform(0.0, 0.05, grid.n_voxels) + 0.01 * rng.normal(size=A.shape[0])
     x, norms = cgls(b.reshape(y.shape).astype(np.float32), g, grid, iterations=4, projector="joseph", n_steps=14,
