@@ -20,6 +20,9 @@ CPU adjoint, z-slabs), and keeps memory bounded.
 
 from __future__ import annotations
 
+import threading
+import weakref
+from collections import OrderedDict
 from typing import Callable, Optional
 
 import numpy as np
@@ -102,10 +105,42 @@ def _report(progress: Progress, done: int, total: int, stage: str | None = None)
         progress(int(done), int(total))
 
 
+# -- per-geometry values, kept for the next call ----------------------------------------------------
+# An iterative solver or a cbct.Projector applies the same geometry dozens of times: what only
+# depends on it (and the grid, the device) is computed once.  A Geometry's arrays are read-only,
+# so a live geometry's entry never goes stale; the weak reference tells a dead one's id apart.
+_GEOMETRY_CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
+_GEOMETRY_CACHE_ENTRIES = 32
+_GEOMETRY_CACHE_LOCK = threading.Lock()
+
+
+def _per_geometry(what: str, geometry: Geometry, key: tuple, compute: Callable):
+    """``compute()``, or its result from an earlier call with the same ``geometry`` object and
+    ``key`` (the last few kept)."""
+    full = (what, id(geometry), *key)
+    with _GEOMETRY_CACHE_LOCK:
+        hit = _GEOMETRY_CACHE.get(full)
+        if hit is not None and hit[0]() is geometry:
+            _GEOMETRY_CACHE.move_to_end(full)
+            return hit[1]
+    value = compute()
+    with _GEOMETRY_CACHE_LOCK:
+        _GEOMETRY_CACHE[full] = (weakref.ref(geometry), value)
+        _GEOMETRY_CACHE.move_to_end(full)
+        while len(_GEOMETRY_CACHE) > _GEOMETRY_CACHE_ENTRIES:
+            _GEOMETRY_CACHE.popitem(last=False)
+    return value
+
+
 # -- geometry in the kernels' edge-index space -----------------------------------------------------
 def _edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
     """Per-view source, first-pixel centre and pixel axes in edge-index coordinates, as Warp
-    vec3 arrays on ``device``, plus the voxel size (a vec3, mm)."""
+    vec3 arrays on ``device``, plus the voxel size (a vec3, mm).  Kept for the next call with
+    the same geometry, grid and device (the arrays are only read)."""
+    return _per_geometry("edge-index", geometry, (grid, device), lambda: _compute_edge_index_geometry(geometry, grid, device))
+
+
+def _compute_edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
     wp = init_warp()
     lower, _ = grid.bounds_mm
     size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
@@ -125,6 +160,11 @@ def _edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
 
 
 def _plane_axes(geometry: Geometry, grid: VolumeGrid) -> list[int]:
+    """:func:`_compute_plane_axes`, kept for the next call with the same geometry and grid."""
+    return list(_per_geometry("plane-axes", geometry, (grid,), lambda: tuple(_compute_plane_axes(geometry, grid))))
+
+
+def _compute_plane_axes(geometry: Geometry, grid: VolumeGrid) -> list[int]:
     """The axes (0: x, 1: y, 2: z) that are the dominant one (largest direction component in
     voxel units) of some ray through the rectangle spanned by a view's pixel centres.
 

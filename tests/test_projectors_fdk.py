@@ -917,6 +917,32 @@ def test_joseph_finds_dominant_axes_that_only_a_few_pixels_have():
         assert per_pixel <= set(_plane_axes(poses, voxels))
 
 
+def test_per_geometry_values_are_kept_only_for_the_same_geometry_object(monkeypatch):
+    """The edge-index geometry and the plane axes are computed once per geometry object, grid
+    and device, and again for a new geometry (even an equal one) or another grid; the results do
+    not change."""
+    calls = []
+    compute = projectors._compute_edge_index_geometry
+    monkeypatch.setattr(projectors, "_compute_edge_index_geometry",
+                        lambda *args: calls.append(args[1:]) or compute(*args))
+    rng = np.random.default_rng(3)
+    grid = VolumeGrid((5, 6, 7), 1.0)
+    g = random_geometry(rng, n=4, shape=(6, 5), distance=40.0)
+    x = rng.random(grid.shape).astype(np.float32)
+    first = forward_project(x, g, grid, device="cpu")
+    np.testing.assert_array_equal(forward_project(x, g, grid, device="cpu"), first)
+    backproject(first, g, grid, device="cpu")
+    assert calls == [(grid, "cpu")]
+    again = Geometry.from_vectors(g.source, g.detector, g.u, g.v, g.shape)  # equal, another object
+    assert again == g
+    np.testing.assert_array_equal(forward_project(x, again, grid, device="cpu"), first)
+    other = VolumeGrid((5, 6, 7), 1.1)
+    forward_project(x, g, other, device="cpu")
+    assert calls == [(grid, "cpu"), (grid, "cpu"), (other, "cpu")]
+    assert projectors._plane_axes(g, grid) == projectors._compute_plane_axes(g, grid)
+    assert projectors._plane_axes(g, grid) is not projectors._plane_axes(g, grid)  # a fresh list each time
+
+
 def test_joseph_equals_the_raymarch_for_face_to_face_rays_and_integrates_exactly():
     # a distant source looking along +x, its rays all inside the y/z faces' shadow: every ray
     # enters and leaves through the x faces, so the plane samples are the ray-marcher's
