@@ -35,8 +35,9 @@ Extensions, all optional:
   projector pair: for few or irregular views), with ``iterations:`` (default 100 for SIRT, 20 for
   CGLS), ``projector:`` ``siddon`` (default: the voxel-constant volume's exact intersection
   lengths) or ``joseph`` (the trilinear interpolant, 2 samples per voxel along each ray's
-  dominant axis) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no``.  ``filter:`` is
-  FDK's only.
+  dominant axis) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no`` and ``subsets:``
+  (ordered subsets of the views, default 1; at most the number of projections).  ``filter:``
+  is FDK's only.
 * the output format follows the output file's extension: ``.raw``/``.vol`` (raw float32 LE),
   ``.h5``/``.hdf5`` (HDF5 with grid metadata), ``.tif``/``.tiff`` (multi-page float32).
 
@@ -93,6 +94,7 @@ OPTIONAL_KEYS = {
     "iterations": ("iterations", "count"),
     "nonnegative": ("nonnegative", "yes-no"),
     "projector": ("projector", "projector"),
+    "subsets": ("subsets", "count"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -143,6 +145,7 @@ class BackprojectorConfig:
     iterations: int | None = None  # SIRT / CGLS only (None: fdk)
     nonnegative: bool = True  # SIRT only
     projector: str = "siddon"  # SIRT / CGLS only
+    subsets: int = 1  # SIRT only
     lines: dict = field(default_factory=dict)  # appendix/optional key -> line number
 
     @property
@@ -176,6 +179,7 @@ class BackprojectorConfig:
         else:
             method = f"{self.algorithm.upper()}, {self.iterations} iterations" + (
                 ", x >= 0" if self.algorithm == "sirt" and self.nonnegative else "") + (
+                f", {self.subsets} subsets" if self.subsets > 1 else "") + (
                 f", {self.projector} projector" if self.projector != "siddon" else "")
         return f"{self.geometry_summary()}; {method}; output {os.path.basename(self.output_path)}"
 
@@ -357,7 +361,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
 
     algorithm = values.get("algorithm", "fdk")
     if algorithm == "fdk":
-        for key in ("iterations", "nonnegative", "projector"):
+        for key in ("iterations", "nonnegative", "projector", "subsets"):
             if key in raw:
                 raise ValueError(f"{where(key)}: only for 'algorithm: sirt' or 'cgls' (this config reconstructs by FDK)")
     else:
@@ -365,9 +369,14 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
             raise ValueError(f"{where('filter')}: only for 'algorithm: fdk' ({algorithm} does not filter)")
         if algorithm == "cgls" and "nonnegative" in raw:
             raise ValueError(f"{where('nonnegative')}: only for 'algorithm: sirt' (CGLS has no constraints)")
+        if algorithm == "cgls" and "subsets" in raw:
+            raise ValueError(f"{where('subsets')}: only for 'algorithm: sirt' (CGLS uses every view at each step)")
     iterations = values.get("iterations", DEFAULT_ITERATIONS.get(algorithm))
 
     n_views = values["n_projections"]
+    if values.get("subsets", 1) > n_views:
+        raise ValueError(f"{where('subsets')}: expected at most the number of projections ({n_views}), "
+                         f"got {values['subsets']}")
     nv, nu = values["n_detectors_y"], values["n_detectors_x"]
     size = values["volume_size"]
     grid = VolumeGrid((size, size, size), values["voxel_size_mm"], (values["isocentre_mm"],) * 3)
@@ -419,6 +428,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         iterations=iterations,
         nonnegative=values.get("nonnegative", True),
         projector=values.get("projector", "siddon"),
+        subsets=values.get("subsets", 1),
         lines=dict(lines),
     )
 

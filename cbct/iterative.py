@@ -10,7 +10,9 @@ that dodges the table often gets them.
   tomosipo use: ``x <- x + lambda C A^T R (b - A x)`` with ``R = 1 / (A 1)`` (inverse ray
   lengths) and ``C = 1 / (A^T 1)`` (inverse voxel sensitivities); optional box constraints
   (e.g. non-negative attenuation) applied after every update.  For ``0 < lambda < 2`` it
-  converges to a minimiser of the ``R``-weighted residual ``||b - A x||_R``.
+  converges to a minimiser of the ``R``-weighted residual ``||b - A x||_R``.  With
+  ``subsets=`` it updates once per ordered subset of the views (OS-SIRT, block-iterative with
+  one diagonal weight for all blocks, so it still converges).
 * :func:`cgls` -- conjugate gradients on the normal equations ``A^T A x = A^T b`` (Hestenes and
   Stiefel's CGLS, as in Bjorck's *Numerical Methods for Least Squares Problems*, alg. 7.4.1):
   from ``x0 = 0`` its iterates are the least-squares solutions on growing Krylov spaces, so the
@@ -171,6 +173,7 @@ def sirt(
     *,
     iterations: int = 100,
     relaxation: float = 1.0,
+    subsets: int = 1,
     x0=None,
     lower: float | None = None,
     upper: float | None = None,
@@ -195,6 +198,19 @@ def sirt(
         Number of updates (0 returns ``x0``).
     relaxation : float
         ``lambda`` in ``(0, 2)``; 1 is the classical SIRT.
+    subsets : int
+        Ordered subsets (OS-SIRT, TIGRE's OS-SART, RTK's SART with several projections per
+        subset): every iteration updates the volume once per subset of the views,
+        ``x <- clip(x + lambda C A_s^T R (b_s - A_s x))``.  View ``k`` is in subset
+        ``k mod subsets`` (interleaved, so each subset spans the whole arc), the subsets in
+        order.  ``C = 1 / max_s (A_s^T 1)``, the sensitivity to the subset that sees a voxel
+        most, is common to all subsets, so the cycle converges on consistent data for any
+        ``0 < lambda < 2`` (with each subset's own ``1 / (A_s^T 1)``, as TIGRE's OS-SART, it
+        can diverge where a subset barely sees a voxel).  1 (default) is SIRT (``C`` then is
+        SIRT's); ``n_views`` updates once per view.  More subsets reach a given error in fewer
+        iterations; on inconsistent (noisy) data the iterates end in a cycle near a solution,
+        which a relaxation below 1 narrows.  With more than one subset an iteration costs one
+        more forward projection (for the residual norm).
     x0 : array (nz, ny, nx), optional
         Start (default zeros); not modified.
     lower, upper : float, optional
@@ -231,7 +247,18 @@ def sirt(
     if lo > hi:
         raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
     projector, n_steps = _check_projector(projector, n_steps, grid)
+    if isinstance(subsets, (bool, np.bool_)) or not isinstance(subsets, (int, np.integer)) or not (
+            1 <= subsets <= geometry.n_views):
+        raise ValueError(f"subsets: expected an integer from 1 to the number of views ({geometry.n_views}), "
+                         f"got {subsets!r}")
+    subsets = int(subsets)
     wp = init_warp()
+    if subsets > 1:
+        # the views reordered subset by subset, so every subset is a contiguous block of the
+        # stack (A and the residual norm do not depend on the order of the views)
+        order = np.concatenate([np.arange(s, geometry.n_views, subsets) for s in range(subsets)])
+        geometry = geometry[order]
+        b = wp.array(b.numpy()[order], dtype=wp.float32, device=device)
     alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
@@ -240,12 +267,29 @@ def sirt(
     if lower is not None or upper is not None:
         alg.launch(alg.K.clip, n_vox, lo32, hi32, xf)
 
-    # R = 1 / (A 1): inverse ray lengths through the volume; C = 1 / (A^T 1): inverse sensitivities.
-    # A ray (or voxel) shorter than 1e-6 of a voxel's size counts as missing it.
+    # R = 1 / (A 1): inverse ray lengths through the volume; C = 1 / max_s (A_s^T 1): inverse
+    # voxel sensitivities, to the views of the subset that sees the voxel most.  One C for all
+    # subsets, so every subset's update is non-expansive in the same norm and their cycle
+    # converges for 0 < lambda < 2; each subset's own 1 / (A_s^T 1) (TIGRE's OS-SART) can
+    # diverge where a voxel is barely seen by one subset.  A ray (or voxel) shorter than 1e-6 of
+    # a voxel's size counts as missing it.
     tiny = 1e-6 * float(min(grid.voxel_size_mm))
     row = A(wp.full(grid.shape, 1.0, dtype=wp.float32, device=device)).flatten()
     alg.launch(alg.K.safe_reciprocal, n_pix, tiny, row)
-    col = At(wp.full(b.shape, 1.0, dtype=wp.float32, device=device)).flatten()
+    per_view = n_pix // geometry.n_views
+    edges = np.cumsum([0] + [len(range(s, geometry.n_views, subsets)) for s in range(subsets)]).tolist()
+    blocks = []  # (first pixel, last pixel + 1, A_s, A_s^T) per subset
+    col = wp.zeros(n_vox, dtype=wp.float32, device=device)
+    for first, last in zip(edges[:-1], edges[1:]):
+        if subsets == 1:
+            A_s, At_s = A, At
+        else:
+            pair = Projector(geometry[first:last], grid, method=projector, n_steps=n_steps, device=device)
+            A_s, At_s = (lambda v, pair=pair: pair(v, return_device=True)), (
+                lambda y, pair=pair: pair.adjoint(y, return_device=True))
+        seen = At_s(wp.full((last - first, *geometry.shape), 1.0, dtype=wp.float32, device=device)).flatten()
+        alg.launch(alg.K.maximum, n_vox, seen, col)
+        blocks.append((first * per_view, last * per_view, A_s, At_s))
     alg.launch(alg.K.safe_reciprocal, n_vox, tiny * tiny, col)
 
     def residual():
@@ -256,9 +300,15 @@ def sirt(
     r, norm = residual()
     norms = [norm]
     for k in range(1, iterations + 1):
-        alg.launch(alg.K.multiply, n_pix, row, r)
-        g = At(r.reshape(b.shape)).flatten()
-        alg.launch(alg.K.weighted_update, n_vox, relaxation, col, g, lo32, hi32, xf)
+        for s, (p, q, A_s, At_s) in enumerate(blocks):
+            if s == 0:
+                r_s = r[p:q]  # the whole residual at this x was just computed
+            else:
+                r_s = A_s(x).flatten()
+                alg.launch(alg.K.residual, q - p, bf[p:q], r_s, r_s)
+            alg.launch(alg.K.multiply, q - p, row[p:q], r_s)
+            g = At_s(r_s.reshape(((q - p) // per_view, *geometry.shape))).flatten()
+            alg.launch(alg.K.weighted_update, n_vox, relaxation, col, g, lo32, hi32, xf)
         r, norm = residual()
         norms.append(norm)
         if callback is not None:

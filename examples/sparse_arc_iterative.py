@@ -4,7 +4,7 @@ The under-table source cannot pass over the table, so the robots reach a short a
 degrees: a short scan, more than 180 degrees plus the fan) and, to keep the imaging time down, only a few
 dozen views on it.  FDK (Parker-weighted) streaks on such data; SIRT with non-negativity and
 CGLS, on the matched Siddon pair (and SIRT on the trilinear Joseph pair), use the same
-projections.
+projections; SIRT with 10 ordered subsets gets as far in 10 iterations as plain SIRT in 100.
 
     python examples/sparse_arc_iterative.py [N_VIEWS] [SIZE]
 
@@ -52,6 +52,9 @@ def main(n_views: int = 40, size: int = 64) -> None:
     t = time.perf_counter()
     sirt, _ = cbct.sirt(projections, geometry, grid, iterations=100, lower=0.0)
     report("SIRT, 100 iterations, x >= 0", sirt, time.perf_counter() - t)
+    t = time.perf_counter()
+    os_sirt, _ = cbct.sirt(projections, geometry, grid, iterations=10, subsets=10, lower=0.0)
+    report("OS-SIRT, 10 x 10 subsets", os_sirt, time.perf_counter() - t)
     t = time.perf_counter()
     sirt_joseph, _ = cbct.sirt(projections, geometry, grid, iterations=100, lower=0.0, projector="joseph")
     report("SIRT as above, Joseph pair", sirt_joseph, time.perf_counter() - t)

@@ -48,6 +48,13 @@ def safe_reciprocal(tiny: float, x: wp.array(dtype=wp.float32)):
 
 
 @wp.kernel
+def maximum(x: wp.array(dtype=wp.float32), into: wp.array(dtype=wp.float32)):
+    """``into <- max(into, x)`` elementwise."""
+    i = wp.tid()
+    into[i] = wp.max(into[i], x[i])
+
+
+@wp.kernel
 def weighted_update(step: float, weight: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
                     lower: float, upper: float, x: wp.array(dtype=wp.float32)):
     """``x <- clip(x + step * weight * g, lower, upper)`` (the SIRT update with box constraints)."""

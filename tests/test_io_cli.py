@@ -1005,6 +1005,21 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
     recorded = json.loads(json.loads((tmp_path / "recon.raw.json").read_text())["provenance"]["residual_norms"])
     assert recorded == pytest.approx(list(residuals), rel=1e-12)
     assert residuals[-1] < 0.5 * residuals[0]
+    # ordered subsets
+    plain = cfg.read_text()
+    cfg.write_text(plain + "subsets: 5\n")
+    assert main(["backproject", str(cfg)]) == 0
+    assert "SIRT, 7 iterations, x >= 0, 5 subsets" in capsys.readouterr().err
+    expected_os, _ = sirt(projections, config.geometry, config.grid, iterations=7, lower=0.0, subsets=5, device="cpu")
+    np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), expected_os)
+    last = len(plain.splitlines()) + 1
+    for line, message in (("subsets: 21", f"line {last}: 'subsets': expected at most the number of projections (20), got 21"),
+                          ("subsets: 0", f"line {last}: 'subsets': expected a positive integer")):
+        cfg.write_text(plain + line + "\n")
+        assert main(["backproject", str(cfg)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    cfg.write_text(plain)
     _replace_line(cfg, "algorithm", "algorithm: CGLS")
     _replace_line(cfg, "iterations", "iterations: 4")
     assert main(["backproject", str(cfg)]) == 0
@@ -1027,6 +1042,7 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
                                ("iterations", "iterations: 0", "positive integer"),
                                ("iterations", "filter: hann", "only for 'algorithm: fdk'"),
                                ("iterations", "nonnegative: yes", "only for 'algorithm: sirt'"),
+                               ("iterations", "subsets: 2", "only for 'algorithm: sirt' (CGLS uses every view"),
                                ("algorithm", "nonnegative: maybe", "expected yes or no")):
         text = cfg.read_text()
         _replace_line(cfg, key, line)

@@ -1042,14 +1042,23 @@ def _reference_cgls(A, b, iterations):
     return x
 
 
-def _reference_sirt(A, b, iterations, relaxation, lower=-np.inf):
-    rows, cols = A.sum(axis=1), A.sum(axis=0)
+def _reference_sirt(A, b, iterations, relaxation, lower=-np.inf, subsets=1, n_views=1):
+    """SIRT (and OS-SIRT: view k in subset k mod subsets, one weight C = 1 / max over subsets
+    of the subset's column sums) on an explicit matrix whose rows are view-major; returns x and
+    ||b - A x_k||, k = 0..iterations."""
+    rows = A.sum(axis=1)
     R = np.where(rows > 1e-6, 1.0 / np.where(rows > 1e-6, rows, 1.0), 0.0)
+    view_of_row = np.repeat(np.arange(n_views), A.shape[0] // n_views)
+    blocks = [view_of_row % subsets == s for s in range(subsets)]
+    cols = np.max([A[mine].sum(axis=0) for mine in blocks], axis=0)
     C = np.where(cols > 1e-12, 1.0 / np.where(cols > 1e-12, cols, 1.0), 0.0)
     x = np.zeros(A.shape[1])
+    norms = [np.linalg.norm(b)]
     for _ in range(iterations):
-        x = np.maximum(x + relaxation * C * (A.T @ (R * (b - A @ x))), lower)
-    return x
+        for mine in blocks:
+            x = np.maximum(x + relaxation * C * (A[mine].T @ (R[mine] * (b[mine] - A[mine] @ x))), lower)
+        norms.append(np.linalg.norm(b - A @ x))
+    return (x, np.array(norms)) if subsets > 1 else x
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -1078,6 +1087,36 @@ def test_cgls_and_sirt_match_textbook_iterations_on_the_explicit_matrix(explicit
         assert np.isclose(norms[-1], np.linalg.norm(b - A @ ref), rtol=1e-3)
         if lower is not None:
             assert x.min() >= 0.0
+    # ordered subsets: 6 views in 2, 4 (uneven: 2+2+1+1) and 6 subsets; the same sequence of
+    # updates as the textbook OS-SIRT
+    for subsets in (2, 4, 6):
+        x, norms = sirt(proj, geometry, grid, iterations=5, relaxation=0.9, lower=0.0, subsets=subsets, device=device)
+        ref, ref_norms = _reference_sirt(A, b, 5, 0.9, 0.0, subsets=subsets, n_views=geometry.n_views)
+        np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+        np.testing.assert_allclose(norms, ref_norms, rtol=1e-4)
+    # consistent data: one weight for all subsets keeps their cycle convergent (each subset's
+    # own column sums, TIGRE's OS-SART weighting, diverges on this problem with 2 subsets:
+    # the pass's iteration matrix has spectral radius 1.06), with 2, 3 and 6 subsets
+    consistent = A @ truth.ravel()
+    view_of_row = np.repeat(np.arange(geometry.n_views), A.shape[0] // geometry.n_views)
+    rows = A.sum(axis=1)
+    R = np.where(rows > 1e-6, 1.0 / np.where(rows > 1e-6, rows, 1.0), 0.0)
+    own_pass = np.eye(A.shape[1])
+    for s in range(2):
+        mine = view_of_row % 2 == s
+        own = A[mine].sum(axis=0)
+        own = np.where(own > 1e-12, 1.0 / np.where(own > 1e-12, own, 1.0), 0.0)
+        own_pass = (np.eye(A.shape[1]) - own[:, None] * (A[mine].T @ (R[mine][:, None] * A[mine]))) @ own_pass
+    assert np.abs(np.linalg.eigvals(own_pass)).max() > 1.05
+    for subsets in (2, 3, 6):
+        norms = sirt(consistent.reshape(proj.shape).astype(np.float32), geometry, grid, iterations=120,
+                     subsets=subsets, device=device).residual_norms
+        assert norms[-1] < 1e-3 * norms[0]
+    np.testing.assert_array_equal(sirt(proj, geometry, grid, iterations=3, subsets=1, device=device).volume,
+                                  sirt(proj, geometry, grid, iterations=3, device=device).volume)
+    for bad in (0, 7, 2.0, True):
+        with pytest.raises(ValueError, match=r"subsets: expected an integer from 1 to the number of views \(6\)"):
+            sirt(proj, geometry, grid, subsets=bad, device=device)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -115,7 +115,8 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
     with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
         if cfg.algorithm == "sirt":
             volume, residuals = sirt(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
-                                     lower=0.0 if cfg.nonnegative else None, projector=cfg.projector, device=device,
+                                     lower=0.0 if cfg.nonnegative else None, subsets=cfg.subsets,
+                                     projector=cfg.projector, device=device,
                                      progress=bar)
         else:
             volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
