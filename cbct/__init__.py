@@ -28,6 +28,8 @@ _LAZY = {
     "Projector": "cbct.operator",
     "sirt": "cbct.iterative",
     "cgls": "cbct.iterative",
+    "fista_tv": "cbct.iterative",
+    "tv_denoise": "cbct.iterative",
     "transmission_noise": "cbct.noise",
     "expected_variance": "cbct.noise",
 }

@@ -13,6 +13,11 @@ that dodges the table often gets them.
   converges to a minimiser of the ``R``-weighted residual ``||b - A x||_R``.  With
   ``subsets=`` it updates once per ordered subset of the views (OS-SIRT, block-iterative with
   one diagonal weight for all blocks, so it still converges).
+* :func:`fista_tv` -- total-variation regularised least squares,
+  ``min 0.5 ||A x - b||^2 + w TV(x)`` with optional box constraints, by Beck and Teboulle's
+  FISTA (*SIAM J. Imaging Sci.* 2, 2009) with the TV step solved by their FGP on the dual
+  (*IEEE Trans. Image Process.* 18, 2009), warm-started: the sparse-view workhorse (TIGRE's
+  FISTA and ASD-POCS do the same job).  :func:`tv_denoise` is that TV step on its own.
 * :func:`cgls` -- conjugate gradients on the normal equations ``A^T A x = A^T b`` (Hestenes and
   Stiefel's CGLS, as in Bjorck's *Numerical Methods for Least Squares Problems*, alg. 7.4.1):
   from ``x0 = 0`` its iterates are the least-squares solutions on growing Krylov spaces, so the
@@ -36,7 +41,7 @@ from .geometry import Geometry, VolumeGrid
 from .operator import MATCHED_METHODS, Projector
 from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling
 
-__all__ = ["sirt", "cgls", "IterativeResult", "PROJECTORS"]
+__all__ = ["sirt", "cgls", "fista_tv", "tv_denoise", "IterativeResult", "PROJECTORS"]
 
 #: The matched pairs the solvers take: exact intersection lengths of the voxel-constant volume, or
 #: the trilinear interpolant sampled on planes of each ray's dominant axis (cbct.forward_project)
@@ -117,6 +122,15 @@ def _bound(name: str, value, default: float) -> float:
     if x != default and abs(x) > float(np.finfo(np.float32).max):
         raise ValueError(f"{name}: expected a number within float32's range (|x| <= 3.4e38) or None, got {value!r}")
     return x
+
+
+def _box(lower, upper) -> tuple[float, float]:
+    """``lower`` / ``upper`` (:func:`_bound`) as the float32-range limits the kernels clip to."""
+    lo, hi = _bound("lower", lower, -np.inf), _bound("upper", upper, np.inf)
+    if lo > hi:
+        raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
+    f32 = np.finfo(np.float32)
+    return float(max(lo, -f32.max)), float(min(hi, f32.max))
 
 
 def _check_finite(alg, name: str, given, flat) -> None:
@@ -243,9 +257,7 @@ def sirt(
     relaxation = _number("relaxation", relaxation, "a number in (0, 2)")
     if not 0 < relaxation < 2:
         raise ValueError(f"relaxation: expected a number in (0, 2), got {relaxation!r}")
-    lo, hi = _bound("lower", lower, -np.inf), _bound("upper", upper, np.inf)
-    if lo > hi:
-        raise ValueError(f"lower, upper: expected lower <= upper, got {lo} > {hi}")
+    lo32, hi32 = _box(lower, upper)
     projector, n_steps = _check_projector(projector, n_steps, grid)
     if isinstance(subsets, (bool, np.bool_)) or not isinstance(subsets, (int, np.integer)) or not (
             1 <= subsets <= geometry.n_views):
@@ -262,8 +274,6 @@ def sirt(
     alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
-    f32 = np.finfo(np.float32)
-    lo32, hi32 = float(max(lo, -f32.max)), float(min(hi, f32.max))
     if lower is not None or upper is not None:
         alg.launch(alg.K.clip, n_vox, lo32, hi32, xf)
 
@@ -394,6 +404,210 @@ def cgls(
         gamma_new = alg.dot(s, s)
         alg.launch(alg.K.xpby, n_vox, s, gamma_new / gamma, p)
         gamma = gamma_new
+        norms.append(np.sqrt(max(alg.dot(r, r), 0.0)))
+        if callback is not None:
+            callback(k, _snapshot(x, device), norms[-1])
+        if progress is not None:
+            progress(k, iterations)
+    return _finish(x, norms, return_device)
+
+
+# -- total variation --------------------------------------------------------------------------------
+class _TVProx:
+    """``argmin_x 0.5 ||x - z||^2 + weight TV(x)`` over the box, by FGP on the dual field, which
+    is kept between calls (a warm start: FISTA's successive points are close)."""
+
+    def __init__(self, alg: _Algebra, grid: VolumeGrid, lower: float, upper: float):
+        wp = alg.wp
+        self.alg, self.grid, self.lower, self.upper = alg, grid, lower, upper
+        h = np.asarray(grid.voxel_size_mm, dtype=np.float64)
+        self.inv_h = wp.vec3(*(1.0 / h).astype(np.float32))
+        # ||grad||^2 <= 4 sum 1/h^2 (each difference of two voxels, three axes)
+        self.lipschitz = float(4.0 * np.sum(1.0 / h**2))
+        self.q = wp.zeros(grid.shape, dtype=wp.vec3, device=alg.device)
+        self.r = wp.zeros(grid.shape, dtype=wp.vec3, device=alg.device)
+
+    def __call__(self, z, weight: float, iterations: int, out) -> None:
+        """``out`` (nz, ny, nx) <- the TV step of ``z`` with ``weight`` (volume units x mm)."""
+        wp, K, device, shape = self.alg.wp, self.alg.K, self.alg.device, self.grid.shape
+        if weight <= 0.0:
+            wp.launch(K.tv_primal, dim=shape, inputs=[z, self.q, 0.0, self.inv_h, self.lower, self.upper, out],
+                      device=device)
+            return
+        wp.copy(self.r, self.q)
+        step = 1.0 / (weight * self.lipschitz)
+        t = 1.0
+        for _ in range(iterations):
+            wp.launch(K.tv_primal, dim=shape, inputs=[z, self.r, weight, self.inv_h, self.lower, self.upper, out],
+                      device=device)
+            t_next = (1.0 + np.sqrt(1.0 + 4.0 * t * t)) / 2.0
+            wp.launch(K.tv_dual, dim=shape, inputs=[out, step, self.inv_h, (t - 1.0) / t_next, self.q, self.r],
+                      device=device)
+            t = t_next
+        wp.launch(K.tv_primal, dim=shape, inputs=[z, self.q, weight, self.inv_h, self.lower, self.upper, out],
+                  device=device)
+
+
+def _count(name: str, value, minimum: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _weight(value) -> float:
+    w = _number("tv_weight", value, "a non-negative number")
+    if not (np.isfinite(w) and w >= 0):
+        raise ValueError(f"tv_weight: expected a non-negative number, got {value!r}")
+    return w
+
+
+def tv_denoise(volume, tv_weight: float, *, grid: VolumeGrid | None = None, iterations: int = 100,
+               lower: float | None = None, upper: float | None = None, device=None, return_device: bool = False):
+    """Total-variation denoising: ``argmin_x 0.5 ||x - volume||^2 + tv_weight TV(x)``,
+    ``lower <= x <= upper``.
+
+    ``TV(x)`` is the isotropic total variation, the sum over voxels of the length of the
+    forward-difference gradient per mm (zero across the volume's far faces).  Solved by Beck and
+    Teboulle's fast gradient projection on the dual (FGP), ``iterations`` steps from a zero dual.
+
+    Parameters
+    ----------
+    volume : array (nz, ny, nx)
+        numpy or float32 ``wp.array``.
+    tv_weight : float
+        ``w >= 0``, in volume units x mm (``TV`` is in volume units per mm, the objective in
+        squared volume units); 0 returns the volume clipped to the box.
+    grid : VolumeGrid, optional
+        For the voxel sizes (the gradient is per mm); default 1 mm cubes.
+    iterations : int
+        FGP steps (its error falls as 1/k^2).
+    lower, upper : float, optional
+        Box constraints (e.g. ``lower=0``).
+    device, return_device
+        As for :func:`sirt`.
+    """
+    wp = init_warp()
+    device = resolve_device(device)
+    shape = tuple(volume.shape) if hasattr(volume, "shape") else np.shape(volume)
+    if len(shape) != 3:
+        raise ValueError(f"volume: expected a 3-D array (nz, ny, nx), got shape {tuple(shape)}")
+    grid = VolumeGrid(shape) if grid is None else _check_grid(grid)
+    z = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
+    weight, iterations = _weight(tv_weight), _count("iterations", iterations, 0)
+    lo, hi = _box(lower, upper)
+    alg = _Algebra(device)
+    _check_finite(alg, "volume", volume, z.flatten())
+    out = wp.empty(grid.shape, dtype=wp.float32, device=device)
+    _TVProx(alg, grid, lo, hi)(z, weight, iterations, out)
+    return out if return_device else out.numpy()
+
+
+def _norm_bound(alg: _Algebra, A, At, grid: VolumeGrid, rounds: int = 3) -> float:
+    """An upper bound on ``||A||^2 = rho(A^T A)`` (the Lipschitz constant of the data term's
+    gradient): ``max_j (M v)_j / v_j`` for ``M = A^T A`` and any ``v > 0`` on the voxels some ray
+    sees (Collatz-Wielandt; ``M`` is non-negative), over a few power steps from ``v = 1``, each
+    of which tightens it.  Zero when no ray sees any voxel."""
+    wp = alg.wp
+    v = wp.full(grid.shape, 1.0, dtype=wp.float32, device=alg.device)
+    best = np.inf
+    for _ in range(rounds):
+        mv = At(A(v))
+        a, b = v.numpy().ravel(), mv.numpy().ravel()
+        seen = b > 0
+        if not seen.any():
+            return 0.0
+        best = min(best, float(np.max(b[seen].astype(np.float64) / np.maximum(a[seen], 1e-30))))
+        v = wp.array((b / b.max()).reshape(grid.shape), dtype=wp.float32, device=alg.device)
+    return best
+
+
+def fista_tv(
+    projections,
+    geometry: Geometry,
+    grid: VolumeGrid,
+    *,
+    tv_weight: float,
+    iterations: int = 50,
+    tv_iterations: int = 10,
+    x0=None,
+    lower: float | None = None,
+    upper: float | None = None,
+    projector: str = "siddon",
+    n_steps: int | None = None,
+    device=None,
+    callback: Callback = None,
+    progress=None,
+    return_device: bool = False,
+) -> IterativeResult:
+    """TV-regularised reconstruction: ``min_x 0.5 ||A x - b||^2 + tv_weight TV(x)``,
+    ``lower <= x <= upper``, by FISTA.
+
+    Each iteration takes a gradient step on the data term from the extrapolated point ``y``
+    (step ``1 / L``, ``L`` an upper bound on ``||A||^2`` from a few power steps), then the TV
+    step of weight ``tv_weight / L`` (:func:`tv_denoise`'s FGP, ``tv_iterations`` steps warm
+    started from the last dual), then Beck and Teboulle's momentum.  One forward and one back
+    projection per iteration (``A y`` follows from ``A x`` by the same momentum).
+
+    Parameters
+    ----------
+    projections, geometry, grid
+        As for :func:`sirt`.
+    tv_weight : float
+        ``w >= 0``: the data term is in squared projection units, ``TV`` (see
+        :func:`tv_denoise`) in volume units per mm, so ``w`` is in (projection units)^2 x mm per
+        volume unit.  Larger ``w`` flattens more; the right value depends on the noise and the
+        number of views and is found by a scan (by factors of 3; ``examples/sparse_arc_iterative.py``
+        uses one).  0 gives plain box-constrained least squares by FISTA.
+    iterations : int
+        FISTA iterations (the objective's error falls as ``1 / k^2``).
+    tv_iterations : int
+        FGP steps per TV step (10 is plenty with the warm start).
+    x0, lower, upper, projector, n_steps, device, callback, progress, return_device
+        As for :func:`sirt`.
+
+    Returns
+    -------
+    IterativeResult ``(volume, residual_norms)`` with ``||b - A x_k||``.
+    """
+    geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
+    weight = _weight(tv_weight)
+    tv_iterations = _count("tv_iterations", tv_iterations, 1)
+    lo, hi = _box(lower, upper)
+    projector, n_steps = _check_projector(projector, n_steps, grid)
+    wp = init_warp()
+    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    xf, bf = x.flatten(), b.flatten()
+    n_vox, n_pix = xf.shape[0], bf.shape[0]
+    if lower is not None or upper is not None:
+        alg.launch(alg.K.clip, n_vox, lo, hi, xf)
+    lipschitz = 1.01 * _norm_bound(alg, A, At, grid)  # 1 % against float32 rounding of the bound
+    prox = _TVProx(alg, grid, lo, hi)
+
+    ax = A(x).flatten()
+    r = wp.empty_like(bf)
+    alg.launch(alg.K.residual, n_pix, bf, ax, r)
+    norms = [np.sqrt(max(alg.dot(r, r), 0.0))]
+    if lipschitz == 0.0:  # no ray meets the volume: nothing to fit
+        return _finish(x, norms + norms * iterations, return_device)
+    y, ay = wp.clone(xf), wp.clone(ax)
+    x_prev, ax_prev = wp.clone(xf), wp.clone(ax)
+    z = wp.empty_like(xf)
+    t = 1.0
+    for k in range(1, iterations + 1):
+        alg.launch(alg.K.residual, n_pix, bf, ay, r)  # r = b - A y
+        g = At(r.reshape(b.shape)).flatten()  # minus the data term's gradient at y
+        wp.copy(z, y)
+        alg.launch(alg.K.axpy, n_vox, 1.0 / lipschitz, g, z)
+        wp.copy(x_prev, xf)
+        wp.copy(ax_prev, ax)
+        prox(z.reshape(grid.shape), weight / lipschitz, tv_iterations, x)
+        ax = A(x).flatten()
+        t_next = (1.0 + np.sqrt(1.0 + 4.0 * t * t)) / 2.0
+        beta = (t - 1.0) / t_next
+        alg.launch(alg.K.extrapolate, n_vox, xf, beta, x_prev, y)
+        alg.launch(alg.K.extrapolate, n_pix, ax, beta, ax_prev, ay)
+        t = t_next
+        alg.launch(alg.K.residual, n_pix, bf, ax, r)
         norms.append(np.sqrt(max(alg.dot(r, r), 0.0)))
         if callback is not None:
             callback(k, _snapshot(x, device), norms[-1])

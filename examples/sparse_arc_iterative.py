@@ -4,7 +4,9 @@ The under-table source cannot pass over the table, so the robots reach a short a
 degrees: a short scan, more than 180 degrees plus the fan) and, to keep the imaging time down, only a few
 dozen views on it.  FDK (Parker-weighted) streaks on such data; SIRT with non-negativity and
 CGLS, on the matched Siddon pair (and SIRT on the trilinear Joseph pair), use the same
-projections; SIRT with 10 ordered subsets gets as far in 10 iterations as plain SIRT in 100.
+projections; SIRT with 10 ordered subsets gets as far in 10 iterations as plain SIRT in 100,
+and total-variation regularised least squares (FISTA-TV, the weight from a scan by factors of
+3) a little further than SIRT on the same Siddon pair, in 30.
 
     python examples/sparse_arc_iterative.py [N_VIEWS] [SIZE]
 
@@ -43,7 +45,7 @@ def main(n_views: int = 40, size: int = 64) -> None:
     def report(name, volume, seconds):
         e = metrics.relative_error_percent(volume, truth, mask=mask)
         r = metrics.correlation(volume, truth, mask=mask[size // 2])
-        print(f"{name:<28} relative error {e:6.2f} %   r (centre slice) {r:.4f}   {seconds:5.1f} s")
+        print(f"{name:<30} relative error {e:6.2f} %   r (centre slice) {r:.4f}   {seconds:5.1f} s")
 
     print(f"{size}^3 voxels of {voxel_mm:g} mm, {n_views} views over 220 degrees "
           f"({geometry.nu} x {geometry.nv} pixels of {pitch:g} mm)")
@@ -58,6 +60,9 @@ def main(n_views: int = 40, size: int = 64) -> None:
     t = time.perf_counter()
     sirt_joseph, _ = cbct.sirt(projections, geometry, grid, iterations=100, lower=0.0, projector="joseph")
     report("SIRT as above, Joseph pair", sirt_joseph, time.perf_counter() - t)
+    t = time.perf_counter()
+    tv, _ = cbct.fista_tv(projections, geometry, grid, tv_weight=30.0, iterations=30, lower=0.0)
+    report("FISTA-TV, w 30, 30 iterations", tv, time.perf_counter() - t)
     t = time.perf_counter()
     cgls, _ = cbct.cgls(projections, geometry, grid, iterations=10)
     report("CGLS, 10 iterations", cgls, time.perf_counter() - t)

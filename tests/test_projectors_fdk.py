@@ -1119,6 +1119,96 @@ def test_cgls_and_sirt_match_textbook_iterations_on_the_explicit_matrix(explicit
             sirt(proj, geometry, grid, subsets=bad, device=device)
 
 
+# numpy references for total variation: forward differences per mm (zero across the far faces),
+# their transpose, and Chambolle and Pock's primal-dual method (a different algorithm from the
+# library's FISTA + FGP) for min 0.5 ||A x - b||^2 + w TV(x) over a box
+def _tv_gradient(x, h):
+    g = np.zeros((3, *x.shape))
+    for a in range(3):
+        inner = [slice(None)] * 3
+        inner[a] = slice(0, x.shape[a] - 1)
+        g[a][tuple(inner)] = np.diff(x, axis=a) / h[a]
+    return g
+
+
+def _tv_gradient_transpose(q, h):
+    out = np.zeros(q.shape[1:])
+    for a in range(3):
+        qa = np.moveaxis(q[a], a, 0).copy()
+        qa[-1] = 0.0
+        o = np.zeros_like(qa)
+        o[1:] += qa[:-1]
+        o[:-1] -= qa[:-1]
+        out += np.moveaxis(o, 0, a) / h[a]
+    return out
+
+
+def _tv(x, h):
+    return np.sqrt((_tv_gradient(x, h) ** 2).sum(axis=0)).sum()
+
+
+def _chambolle_pock(A, b, shape, w, iterations, h, lower=-np.inf, upper=np.inf):
+    """A None: denoising (A = identity)."""
+    norm = 1.0 if A is None else np.linalg.norm(A, 2)
+    tau = sigma = 0.99 / np.sqrt(norm**2 + 4 * np.sum(1.0 / np.asarray(h) ** 2))
+    apply = (lambda v: v.ravel()) if A is None else (lambda v: A @ v.ravel())
+    transpose = (lambda y: y.reshape(shape)) if A is None else (lambda y: (A.T @ y).reshape(shape))
+    x = np.zeros(shape)
+    xb, y1, y2 = x.copy(), np.zeros(b.size), np.zeros((3, *shape))
+    for _ in range(iterations):
+        y1 = (y1 + sigma * apply(xb) - sigma * b.ravel()) / (1 + sigma)
+        y2 = y2 + sigma * _tv_gradient(xb, h)
+        y2 /= np.maximum(1.0, np.sqrt((y2**2).sum(axis=0)) / w)
+        x_new = np.clip(x - tau * (transpose(y1) + _tv_gradient_transpose(y2, h)), lower, upper)
+        xb, x = 2 * x_new - x, x_new
+    return x
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_tv_denoise_and_fista_tv_reach_the_optimum(explicit_system, device):
+    """TV denoising: a step along x, constant across y and z, stays a step whose levels move
+    together by w / (h n) for n voxels on a side (the 1-D solution); a random volume in a box
+    matches Chambolle-Pock's solution.  FISTA-TV on the explicit system reaches Chambolle-Pock's
+    optimum of 0.5 ||A x - b||^2 + w TV(x), x >= 0."""
+    from cbct.iterative import fista_tv, tv_denoise
+
+    grid = VolumeGrid((3, 4, 10), (0.8, 1.1, 1.3))
+    step = np.zeros(grid.shape, np.float32)
+    step[..., 6:] = 1.0
+    x = tv_denoise(step, 0.3, grid=grid, iterations=3000, device=device)
+    hx = grid.voxel_size_mm[0]
+    np.testing.assert_allclose(x[..., :6], 0.3 / (hx * 6), atol=1e-5)
+    np.testing.assert_allclose(x[..., 6:], 1.0 - 0.3 / (hx * 4), atol=1e-5)
+    rng = np.random.default_rng(8)
+    box = VolumeGrid((4, 5, 6), (1.3, 0.8, 1.0))
+    h = box.voxel_size_mm[::-1]  # per numpy axis (z, y, x)
+    noisy = rng.random(box.shape)
+    got = tv_denoise(noisy.astype(np.float32), 0.2, grid=box, iterations=1500, lower=0.2, upper=0.8, device=device)
+    assert got.min() >= 0.2 and got.max() <= 0.8
+    reference = _chambolle_pock(None, noisy, box.shape, 0.2, 6000, h, lower=0.2, upper=0.8)
+    objective = lambda v: 0.5 * np.sum((v - noisy) ** 2) + 0.2 * _tv(v, h)  # noqa: E731
+    assert objective(got) <= objective(reference) * (1 + 1e-6)
+    np.testing.assert_allclose(got, reference, atol=2e-3)
+
+    grid, geometry, A, truth = explicit_system
+    b = A @ truth.ravel() + 0.01 * np.random.default_rng(5).normal(size=A.shape[0])
+    h, w = grid.voxel_size_mm[::-1], 0.05
+    reference = _chambolle_pock(A, b, grid.shape, w, 8000, h, lower=0.0)
+    objective = lambda v: 0.5 * np.sum((A @ v.ravel() - b) ** 2) + w * _tv(v, h)  # noqa: E731
+    x, norms = fista_tv(b.reshape(geometry.n_views, *geometry.shape).astype(np.float32), geometry, grid, tv_weight=w,
+                        iterations=300, lower=0.0, device=device)
+    assert x.min() >= 0.0 and len(norms) == 301
+    assert objective(x) <= objective(reference) * (1 + 1e-6)
+    np.testing.assert_allclose(x, reference, rtol=0, atol=1e-3 * np.abs(reference).max())
+    assert np.isclose(norms[-1], np.linalg.norm(A @ x.ravel() - b), rtol=1e-4)
+    for call, message in ((lambda: fista_tv(b.reshape(6, 7, 8), geometry, grid, tv_weight=-1.0), "tv_weight: expected a non-negative"),
+                          (lambda: fista_tv(b.reshape(6, 7, 8), geometry, grid, tv_weight=0.1, tv_iterations=0),
+                           "tv_iterations: expected an integer >= 1"),
+                          (lambda: tv_denoise(np.zeros((4, 4)), 0.1), r"volume: expected a 3-D array \(nz, ny, nx\)")):
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_projector_object_applies_the_pair_and_drives_scipy_solvers(explicit_system, device):
     """cbct.Projector: the same numbers as the functions, A.T its transpose, and as a scipy
