@@ -31,12 +31,13 @@ Extensions, all optional:
   are checked against the poses (pixel sizes to 1e-6, distances to 1 % of the median view).
 * ``filter:`` ``ram-lak`` (default), ``shepp-logan``, ``cosine``, ``hamming`` or ``hann``.
 * ``device:`` ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (default: CUDA if present).
-* ``algorithm:`` ``fdk`` (default), ``sirt`` or ``cgls`` (:mod:`cbct.iterative`, on a matched
+* ``algorithm:`` ``fdk`` (default), ``sirt``, ``cgls`` or ``fista-tv`` (:mod:`cbct.iterative`, on a matched
   projector pair: for few or irregular views), with ``iterations:`` (default 100 for SIRT, 20 for
   CGLS), ``projector:`` ``siddon`` (default: the voxel-constant volume's exact intersection
   lengths) or ``joseph`` (the trilinear interpolant, 2 samples per voxel along each ray's
-  dominant axis) and, for SIRT, ``nonnegative:`` ``yes`` (default) or ``no`` and ``subsets:``
-  (ordered subsets of the views, default 1; at most the number of projections).  ``filter:``
+  dominant axis), for SIRT and FISTA-TV ``nonnegative:`` ``yes`` (default) or ``no``, for SIRT
+  ``subsets:`` (ordered subsets of the views, default 1; at most the number of projections),
+  and for FISTA-TV ``tv weight:`` (required, > 0; :func:`cbct.iterative.fista_tv`).  ``filter:``
   is FDK's only.
 * the output format follows the output file's extension: ``.raw``/``.vol`` (raw float32 LE),
   ``.h5``/``.hdf5`` (HDF5 with grid metadata), ``.tif``/``.tiff`` (multi-page float32).
@@ -95,6 +96,7 @@ OPTIONAL_KEYS = {
     "nonnegative": ("nonnegative", "yes-no"),
     "projector": ("projector", "projector"),
     "subsets": ("subsets", "count"),
+    "tv weight": ("tv_weight", "positive"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -106,10 +108,10 @@ POSE_IMPLIED_KEYS = (
     "isocenter to detector",
 )
 FILTERS = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
-ALGORITHMS = ("fdk", "sirt", "cgls")
+ALGORITHMS = ("fdk", "sirt", "cgls", "fista-tv")
 PROJECTORS = ("siddon", "joseph")  # cbct.operator.MATCHED_METHODS (not imported: the config loads without Warp)
 #: iterations when the config does not say
-DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20}
+DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20, "fista-tv": 50}
 _FIELD_KEY = {f: k for k, (f, _) in ALL_KEYS.items()}
 
 
@@ -146,6 +148,7 @@ class BackprojectorConfig:
     nonnegative: bool = True  # SIRT only
     projector: str = "siddon"  # SIRT / CGLS only
     subsets: int = 1  # SIRT only
+    tv_weight: float | None = None  # FISTA-TV only
     lines: dict = field(default_factory=dict)  # appendix/optional key -> line number
 
     @property
@@ -178,8 +181,9 @@ class BackprojectorConfig:
             method = f"filter {self.filter}"
         else:
             method = f"{self.algorithm.upper()}, {self.iterations} iterations" + (
-                ", x >= 0" if self.algorithm == "sirt" and self.nonnegative else "") + (
+                ", x >= 0" if self.algorithm != "cgls" and self.nonnegative else "") + (
                 f", {self.subsets} subsets" if self.subsets > 1 else "") + (
+                f", TV weight {self.tv_weight:g}" if self.tv_weight is not None else "") + (
                 f", {self.projector} projector" if self.projector != "siddon" else "")
         return f"{self.geometry_summary()}; {method}; output {os.path.basename(self.output_path)}"
 
@@ -361,16 +365,23 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
 
     algorithm = values.get("algorithm", "fdk")
     if algorithm == "fdk":
-        for key in ("iterations", "nonnegative", "projector", "subsets"):
+        for key in ("iterations", "nonnegative", "projector", "subsets", "tv weight"):
             if key in raw:
-                raise ValueError(f"{where(key)}: only for 'algorithm: sirt' or 'cgls' (this config reconstructs by FDK)")
+                raise ValueError(f"{where(key)}: only for the iterative algorithms (sirt, cgls, fista-tv; this config "
+                                 "reconstructs by FDK)")
     else:
         if "filter" in raw:
             raise ValueError(f"{where('filter')}: only for 'algorithm: fdk' ({algorithm} does not filter)")
         if algorithm == "cgls" and "nonnegative" in raw:
             raise ValueError(f"{where('nonnegative')}: only for 'algorithm: sirt' (CGLS has no constraints)")
-        if algorithm == "cgls" and "subsets" in raw:
-            raise ValueError(f"{where('subsets')}: only for 'algorithm: sirt' (CGLS uses every view at each step)")
+        if algorithm != "sirt" and "subsets" in raw:
+            raise ValueError(f"{where('subsets')}: only for 'algorithm: sirt' ({algorithm.upper()} uses every view at "
+                             "each step)")
+        if algorithm != "fista-tv" and "tv weight" in raw:
+            raise ValueError(f"{where('tv weight')}: only for 'algorithm: fista-tv'")
+        if algorithm == "fista-tv" and "tv weight" not in raw:
+            raise ValueError(f"{where('algorithm')}: 'algorithm: fista-tv' needs a 'tv weight:' line (the TV term's "
+                             "weight, > 0; see cbct.fista_tv)")
     iterations = values.get("iterations", DEFAULT_ITERATIONS.get(algorithm))
 
     n_views = values["n_projections"]
@@ -429,6 +440,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         nonnegative=values.get("nonnegative", True),
         projector=values.get("projector", "siddon"),
         subsets=values.get("subsets", 1),
+        tv_weight=values.get("tv_weight"),
         lines=dict(lines),
     )
 

@@ -1034,6 +1034,21 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
     joseph, _ = cgls(projections, config.geometry, config.grid, iterations=4, projector="joseph", device="cpu")
     np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), joseph)
     assert not np.array_equal(joseph, expected)
+    # total variation: needs its weight, which only it takes
+    cfg.write_text(text.replace("algorithm: CGLS", "algorithm: fista-tv") + "tv weight: 0.02\n")
+    assert main(["backproject", str(cfg)]) == 0
+    assert "FISTA-TV, 4 iterations, x >= 0, TV weight 0.02" in capsys.readouterr().err
+    from cbct.iterative import fista_tv
+
+    tv, _ = fista_tv(projections, config.geometry, config.grid, tv_weight=0.02, iterations=4, lower=0.0, device="cpu")
+    np.testing.assert_array_equal(_imagej_import_raw(tmp_path / "recon.raw", 12, 12, 12), tv)
+    for body, message in ((text.replace("algorithm: CGLS", "algorithm: fista-tv"), "'algorithm: fista-tv' needs a 'tv weight:' line"),
+                          (text + "tv weight: 0.02\n", "'tv weight': only for 'algorithm: fista-tv'"),
+                          (text.replace("algorithm: CGLS", "algorithm: fista-tv") + "tv weight: -1\n", "expected a positive number")):
+        cfg.write_text(body)
+        assert main(["backproject", str(cfg)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
     cfg.write_text(text + "projector: josef\n")
     assert main(["backproject", str(cfg)]) == 2
     assert "unknown projector 'josef', expected one of siddon, joseph" in capsys.readouterr().err
@@ -1054,7 +1069,7 @@ def test_backproject_iterative_algorithms_from_the_config(tmp_path, capsys):
     text = cfg.read_text().replace("device: cpu\ndevice: cpu\n", "device: cpu\n")
     cfg.write_text(text)
     assert main(["backproject", str(cfg)]) == 2
-    assert "only for 'algorithm: sirt' or 'cgls'" in capsys.readouterr().err
+    assert "only for the iterative algorithms (sirt, cgls, fista-tv" in capsys.readouterr().err
     _replace_line(cfg, "iterations", "algorithm: sirt")
     assert main(["backproject", str(cfg), "--memory", "64KB"]) == 2
     assert "keeps the whole projection stack" in capsys.readouterr().err

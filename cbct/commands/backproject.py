@@ -21,7 +21,7 @@ import os
 from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, say
 
 HELP = ("FDK reconstruction from a back-projector config file (dissertation appendix format); "
-        "'algorithm: sirt' or 'cgls' in the config reconstructs iteratively")
+        "'algorithm: sirt', 'cgls' or 'fista-tv' in the config reconstructs iteratively")
 
 
 def add_arguments(parser) -> None:
@@ -75,8 +75,10 @@ def run(args) -> int:
 
 
 def _iterative_bytes(cfg) -> int:
-    """Memory SIRT / CGLS hold (bytes, on the host and again on a GPU): the projections, two
-    more stacks (residual and weights or A p) and four volumes, float32; ``projector: joseph``
+    """Memory the iterative algorithms hold (bytes, on the host and again on a GPU), float32:
+    SIRT / CGLS the projections, two more stacks (residual and weights or A p) and four volumes;
+    FISTA-TV five stacks (b, its residual, A x, A x_prev and A y) and eleven volumes (x, x_prev,
+    y, the gradient step, its gradient and the TV dual's two vec3 fields); ``projector: joseph``
     also its plane copies (at most one per axis)."""
     stack = 4 * cfg.n_projections * cfg.detector_shape[0] * cfg.detector_shape[1]
     copies = 0
@@ -84,15 +86,17 @@ def _iterative_bytes(cfg) -> int:
         from cbct.projectors import _plane_copy_bytes
 
         copies = _plane_copy_bytes(cfg.grid, (0, 1, 2))[0]
-    return 3 * stack + 4 * 4 * cfg.grid.n_voxels + copies
+    stacks, volumes = (5, 11) if cfg.algorithm == "fista-tv" else (3, 4)
+    return stacks * stack + volumes * 4 * cfg.grid.n_voxels + copies
 
 
 def _run_iterative(args, cfg, notes, device, budget) -> int:
-    """``algorithm: sirt`` / ``cgls``: the whole stack in memory, the volume written at the end."""
+    """``algorithm: sirt`` / ``cgls`` / ``fista-tv``: the whole stack in memory, the volume
+    written at the end."""
     import numpy as np
 
     from cbct import io
-    from cbct.iterative import cgls, sirt
+    from cbct.iterative import cgls, fista_tv, sirt
     from cbct.progress import ProgressBar
     from cbct.streaming import _apply_nan_policy, format_bytes
 
@@ -118,6 +122,10 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
                                      lower=0.0 if cfg.nonnegative else None, subsets=cfg.subsets,
                                      projector=cfg.projector, device=device,
                                      progress=bar)
+        elif cfg.algorithm == "fista-tv":
+            volume, residuals = fista_tv(projections, cfg.geometry, cfg.grid, tv_weight=cfg.tv_weight,
+                                         iterations=cfg.iterations, lower=0.0 if cfg.nonnegative else None,
+                                         projector=cfg.projector, device=device, progress=bar)
         else:
             volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
                                      projector=cfg.projector, device=device, progress=bar)
