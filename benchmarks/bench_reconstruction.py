@@ -23,6 +23,8 @@ ray-marching steps.  Rows (``python -m benchmarks --only reconstruction``):
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .timing import synchronize, time_call
@@ -307,8 +309,10 @@ def run(quick: bool = False, device=None) -> list[dict]:
         # projection and one matched backprojection
         # (the Joseph pair: one sample per voxel along each ray's axis, max(grid.shape) planes)
         b_dev = wp.array(projections, dtype=wp.float32, device=device)
+        # (FISTA-TV: the same pair plus its TV step, 10 FGP steps on the volume)
+        fista_tv = functools.partial(cbct.fista_tv, tv_weight=1.0)
         for method, fn, projector in (("sirt", cbct.sirt, "siddon"), ("cgls", cbct.cgls, "siddon"),
-                                      ("cgls", cbct.cgls, "joseph")):
+                                      ("cgls", cbct.cgls, "joseph"), ("fista-tv", fista_tv, "siddon")):
             steps = {"n_steps": max(grid.shape)} if projector == "joseph" else {}
             times = {}
             for k in (1, 3):
