@@ -158,9 +158,9 @@ def _check_projector(projector, n_steps, grid: VolumeGrid) -> tuple[str, int | N
 
 
 def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_steps=None):
-    """The vector algebra, the start ``x`` (checked finite, like ``b``) and the operators
-    ``A`` (forward projection by ``projector``) and ``A^T`` (its matched backprojection) on
-    ``device``, both taking and returning ``wp.array`` objects."""
+    """The vector algebra, the start ``x`` (checked finite, like ``b``), the operators ``A``
+    (forward projection by ``projector``) and ``A^T`` (its matched backprojection) on
+    ``device``, both taking and returning ``wp.array`` objects, and the :class:`Projector`."""
     alg = _Algebra(device)
     x = _start(x0, grid, device)
     _check_finite(alg, "projections", projections, b.flatten())
@@ -173,7 +173,7 @@ def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_ste
     def At(proj):
         return pair.adjoint(proj, return_device=True)
 
-    return alg, x, A, At
+    return alg, x, A, At, pair
 
 
 def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
@@ -271,7 +271,7 @@ def sirt(
         order = np.concatenate([np.arange(s, geometry.n_views, subsets) for s in range(subsets)])
         geometry = geometry[order]
         b = wp.array(b.numpy()[order], dtype=wp.float32, device=device)
-    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    alg, x, A, At, pair = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     if lower is not None or upper is not None:
@@ -294,9 +294,9 @@ def sirt(
         if subsets == 1:
             A_s, At_s = A, At
         else:
-            pair = Projector(geometry[first:last], grid, method=projector, n_steps=n_steps, device=device)
-            A_s, At_s = (lambda v, pair=pair: pair(v, return_device=True)), (
-                lambda y, pair=pair: pair.adjoint(y, return_device=True))
+            part = pair[first:last]
+            A_s, At_s = (lambda v, part=part: part(v, return_device=True)), (
+                lambda y, part=part: part.adjoint(y, return_device=True))
         seen = At_s(wp.full((last - first, *geometry.shape), 1.0, dtype=wp.float32, device=device)).flatten()
         alg.launch(alg.K.maximum, n_vox, seen, col)
         blocks.append((first * per_view, last * per_view, A_s, At_s))
@@ -375,7 +375,7 @@ def cgls(
         raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
     projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
 
@@ -575,7 +575,7 @@ def fista_tv(
     lo, hi = _box(lower, upper)
     projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     if lower is not None or upper is not None:

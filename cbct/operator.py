@@ -9,6 +9,8 @@ holds the geometry, the grid, the method and the device, applies
     x = scipy.sparse.linalg.lsqr(A.as_linear_operator(), projections.ravel(), iter_lim=20)[0]
     volume = x.reshape(A.domain_shape)
 
+``A[views]`` is the pair for a subset of the views (ordered-subsets methods).
+
 Units as for the functions: volumes in attenuation per mm, projections in line-integral units
 (attenuation x mm).
 """
@@ -93,6 +95,12 @@ class Projector:
 
         return backproject(projections, self.geometry, self.grid, method=self.method, device=self.device,
                            return_device=return_device, **self._steps())
+
+    def __getitem__(self, views) -> "Projector":
+        """The pair for a subset of the views (integer, slice, index array or boolean mask, as
+        :meth:`Geometry.__getitem__`): ``A[views](x)`` is ``A(x)[views]``; what ordered-subsets
+        methods apply one subset at a time."""
+        return Projector(self.geometry[views], self.grid, self.method, self.n_steps, self.device)
 
     @property
     def T(self) -> "_Transpose":

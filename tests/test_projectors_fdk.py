@@ -1224,6 +1224,8 @@ def test_projector_object_applies_the_pair_and_drives_scipy_solvers(explicit_sys
     np.testing.assert_array_equal(op(x), forward_project(x, geometry, grid, device=device))
     np.testing.assert_array_equal(op.T(y), backproject(y, geometry, grid, device=device))
     assert op.T.T is op and op.T.domain_shape == op.range_shape
+    np.testing.assert_array_equal(op[1::2](x), op(x)[1::2])  # the pair for a subset of the views
+    assert op[[0, 3]].range_shape == (2, *geometry.shape) and op[[0, 3]].method == op.method
     np.testing.assert_allclose(op(x).ravel(), A @ x.ravel(), rtol=0, atol=1e-5 * np.abs(A @ x.ravel()).max())
     b = A @ truth.ravel() + 0.01 * rng.normal(size=A.shape[0])
     solution = lsqr(op.as_linear_operator(), b.astype(np.float32), atol=1e-7, btol=1e-7, iter_lim=500)[0]
