@@ -480,11 +480,16 @@ def tv_denoise(volume, tv_weight: float, *, grid: VolumeGrid | None = None, iter
     grid : VolumeGrid, optional
         For the voxel sizes (the gradient is per mm); default 1 mm cubes.
     iterations : int
-        FGP steps (its error falls as 1/k^2).
+        FGP steps (the dual objective's error falls as 1/k^2).
     lower, upper : float, optional
         Box constraints (e.g. ``lower=0``).
     device, return_device
         As for :func:`sirt`.
+
+    Returns
+    -------
+    ndarray (nz, ny, nx) float32 (or ``wp.array`` with ``return_device=True``), in the volume's
+    units.
     """
     wp = init_warp()
     device = resolve_device(device)
