@@ -822,8 +822,12 @@ _QUAD_KERNELS = {"quads": (8, False, False, False, False), "quads16": (16, False
 # kernel; benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False.  (The
 # streaming planner books the quad stack of each view chunk: cbct.streaming._kernel_copy_bytes.)
 CUDA_COLUMNS_KERNEL = "quads-wide"
-# "half": float16 quads (8-byte loads): 55 ms, FDK 70 ms, max error 3.3e-4 on the same card
-HALF_KERNEL = "quads-half-wide"
+# "half": float16 quads with half2 arithmetic for the bilinear blend (8-byte loads): on an H200,
+# 512^3 x 360 views of 1014 x 374 in 47.3 ms (1022 GUPS; 47.9 ms in a second call), FDK on the
+# device 66 ms, max error 5.2e-4 of the float64 reference, vs 53.8 ms / 3.3e-4 for the float16
+# quads with float32 arithmetic ("quads-half-wide", the H100's 55 ms) in the same run
+# (benchmarks/runs/gpu-h200-reconstruction-*.json)
+HALF_KERNEL = "quads-half2"
 
 
 def _resolve_kernel(kernel: str, device: str, cpu_tuned: bool | None) -> str:
@@ -859,7 +863,8 @@ class _Backprojector:
     ``kernel``: ``"columns"`` (default; exact bilinear, a column of voxels per thread: on the
     CPU :mod:`kernels.cpu_backprojection`, on CUDA :data:`CUDA_COLUMNS_KERNEL` of
     :mod:`kernels.quad_backprojection`, with ``cpu_tuned=False`` :mod:`kernels.fast_backprojection`),
-    ``"half"`` (the quad-stack kernel on float16 quads: faster on CUDA, ~3e-4 relative error),
+    ``"half"`` (the quad-stack kernel on float16 quads, blended in half2 arithmetic: fastest on
+    CUDA, ~5e-4 relative error),
     ``"texture"`` (the same with the texture unit's bilinear filter: on CUDA its weights have
     8 fractional bits, so it is approximate), or ``"voxel"`` (the plain one-voxel-per-thread
     reference kernel).  ``cpu_tuned=False`` runs the GPU-oriented column kernel on the CPU too
@@ -1045,7 +1050,8 @@ def fdk_backproject(
         Return a ``wp.array`` on ``device``.
     backprojector : ``"columns"`` (default, exact bilinear in float32; on CUDA the float32
         quad-stack kernel), ``"half"`` (the quad-stack kernel on float16 copies of the filtered
-        views: fastest on CUDA, about 3e-4 relative error), ``"texture"`` (CUDA texture-unit
+        views, blended in half2 arithmetic: fastest on CUDA, about 5e-4 relative error, within
+        the 1e-3 of issue 8), ``"texture"`` (CUDA texture-unit
         bilinear filtering: its interpolation weights have 8 fractional bits) or ``"voxel"``
         (the plain one-voxel-per-thread reference kernel).  All compute the same sum.
 

@@ -1112,8 +1112,9 @@ def test_cgls_and_sirt_match_textbook_iterations_on_the_explicit_matrix(explicit
         norms = sirt(consistent.reshape(proj.shape).astype(np.float32), geometry, grid, iterations=120,
                      subsets=subsets, device=device).residual_norms
         assert norms[-1] < 1e-3 * norms[0]
-    np.testing.assert_array_equal(sirt(proj, geometry, grid, iterations=3, subsets=1, device=device).volume,
-                                  sirt(proj, geometry, grid, iterations=3, device=device).volume)
+    one = sirt(proj, geometry, grid, iterations=3, device=device).volume  # atomics on CUDA: to rounding
+    np.testing.assert_allclose(sirt(proj, geometry, grid, iterations=3, subsets=1, device=device).volume, one, rtol=0,
+                               atol=0 if device == "cpu" else 1e-6 * np.abs(one).max())
     for bad in (0, 7, 2.0, True):
         with pytest.raises(ValueError, match=r"subsets: expected an integer from 1 to the number of views \(6\)"):
             sirt(proj, geometry, grid, subsets=bad, device=device)
@@ -1222,7 +1223,9 @@ def test_projector_object_applies_the_pair_and_drives_scipy_solvers(explicit_sys
     y = rng.normal(size=op.range_shape).astype(np.float32)
     assert op.domain_shape == grid.shape and op.range_shape == (geometry.n_views, *geometry.shape)
     np.testing.assert_array_equal(op(x), forward_project(x, geometry, grid, device=device))
-    np.testing.assert_array_equal(op.T(y), backproject(y, geometry, grid, device=device))
+    # (on CUDA the adjoint's atomic adds come in any order: equal to rounding, not bit for bit)
+    expected_t = backproject(y, geometry, grid, device=device)
+    np.testing.assert_allclose(op.T(y), expected_t, rtol=0, atol=0 if device == "cpu" else 1e-6 * np.abs(expected_t).max())
     assert op.T.T is op and op.T.domain_shape == op.range_shape
     np.testing.assert_array_equal(op[1::2](x), op(x)[1::2])  # the pair for a subset of the views
     assert op[[0, 3]].range_shape == (2, *geometry.shape) and op[[0, 3]].method == op.method
