@@ -8,7 +8,7 @@ ray-marching steps.  Rows (``python -m benchmarks --only reconstruction``):
   on the device, for the ``columns`` (the scalar 8-voxel column kernel, the baseline),
   ``columns-long`` (the CPU's 32-voxel kernel), ``texture`` (hardware bilinear), ``voxel``
   (plain one-voxel-per-thread) and, on CUDA, the quad-stack kernels (``quads-wide`` is what
-  ``backprojector="columns"`` runs on CUDA, ``quads-half-wide`` is ``"half"``); rate in GUPS =
+  ``backprojector="columns"`` runs on CUDA, ``quads-half2`` is ``"half"``); rate in GUPS =
   voxels x views / s.
 * ``backprojection accuracy``: the columns kernel against a float64 numpy bilinear reference on
   random voxels, and the texture kernel against the columns kernel (relative to the max).
@@ -67,10 +67,8 @@ VARIANTS = {
 # the quad-stack column kernels (kernels.quad_backprojection): 8 or 16 voxels per thread,
 # float32 or float16 quads, element-wise or wide loads; timed on CUDA only (on the CPU the
 # columns-long kernel is the one used)
-QUAD_VARIANTS = {name: (name, None) for name in ("quads", "quads16", "quads-half", "quads16-half", "quads-wide",
-                                                 "quads16-wide", "quads-half-wide", "quads16-half-wide",
-                                                 "quads-wide-clamp", "quads-half-wide-clamp",
-                                                 "quads16-half-wide-clamp", "quads-half2", "quads16-half2")}
+QUAD_VARIANTS = {name: (name, None) for name in ("quads-wide", "quads-half2", "quads-half-wide", "quads-half-wide-clamp",
+                                                 "quads16-half2")}
 VARIANTS.update(QUAD_VARIANTS)
 
 
@@ -197,7 +195,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
         tilted = geometry.transformed(rotation=Rotation.from_rotvec([np.radians(20.0), 0.0, 0.0]).as_matrix(),
                                       translation=[3.0, -2.0, 5.0])
-        tilted_kernels = [k for k in ("columns", "quads-wide", "quads-half-wide", "quads-wide-clamp", "quads-half2")
+        tilted_kernels = [k for k in ("columns", "quads-wide", "quads-half-wide", "quads-half2")
                           if k in kernels]
         t_rows, t_vols, _, t_weights = _backprojection_rows(tilted, grid, device, filtered, tilted_kernels,
                                                             label + " tilted", repeat)
@@ -235,7 +233,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                                        backprojector="half"), device=device, repeat=repeat)
         rows.append({"name": "fdk device->device (half)", "size": label, "seconds": t["seconds"],
                      "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-        for name in [k for k in ("quads-wide-clamp", "quads-half-wide-clamp", "quads-half2") if on_gpu and k in kernels]:
+        for name in [k for k in ("quads-half-wide-clamp", "quads-half2") if on_gpu and k in kernels]:
             t = time_call(lambda: cbct.fdk(proj_dev, geometry, grid, device=device, return_device=True,
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
@@ -329,7 +327,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
     # the size ladder: backprojection of the same views with the data on the device
     ladder_kernels = [k for k in ["columns", "columns-long", "texture"]
-                      + (["quads-wide", "quads16-wide", "quads-half-wide"] if on_gpu else []) if k in kernels]
+                      + (["quads-wide", "quads-half-wide", "quads-half2"] if on_gpu else []) if k in kernels]
     for size in ladder:
         g = cbct.VolumeGrid(size, main["voxel"] * main["size"] / size)
         need = 4 * (g.n_voxels + filtered.size * 1.1) * 1.2

@@ -805,15 +805,14 @@ def _zero_negligible_z_steps(matrices: np.ndarray, shape: tuple[int, int, int]) 
 # internal kernel names of _Backprojector (benchmarked against the public ones):
 # the quad-stack column kernels of kernels.quad_backprojection, name -> (voxels per column,
 # half-precision quads, wide loads, rows clamped instead of tested, f16x2 row interpolation)
-_QUAD_KERNELS = {"quads": (8, False, False, False, False), "quads16": (16, False, False, False, False),
-                 "quads-half": (8, True, False, False, False), "quads16-half": (16, True, False, False, False),
-                 "quads-wide": (8, False, True, False, False), "quads16-wide": (16, False, True, False, False),
+_QUAD_KERNELS = {"quads-wide": (8, False, True, False, False),  # CUDA "columns"
+                 "quads-half2": (8, True, True, True, True),  # "half"
+                 # runners-up on the H200 (2026-12-17): 53.8, 50.7 and 51.2 ms vs quads-half2's 47.3
                  "quads-half-wide": (8, True, True, False, False),
-                 "quads16-half-wide": (16, True, True, False, False),
-                 "quads-wide-clamp": (8, False, True, True, False),
                  "quads-half-wide-clamp": (8, True, True, True, False),
-                 "quads16-half-wide-clamp": (16, True, True, True, False),
-                 "quads-half2": (8, True, True, True, True), "quads16-half2": (16, True, True, True, True)}
+                 "quads16-half2": (16, True, True, True, True)}
+# (pruned after that run: the narrow-load variants, the 16-voxel columns of float32 and float16
+# quads without half2, and the clamped float32 quads, all slower; see benchmarks/NOTES-gpu.md)
 
 
 # What "columns" runs on CUDA unless told otherwise: float32 quads of the filtered stack, one
