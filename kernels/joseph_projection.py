@@ -389,6 +389,13 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
 
 # -- the matched backprojection ---------------------------------------------------------------------
 @wp.func
+def scatter_row(copy: wp.array3d(dtype=wp.float32), p: int, b: int, a: int, t0: float, w: float):
+    """Adds ``w`` times the weights ``(1 - t0, t0)`` to the row's two voxels ``a``, ``a + 1``."""
+    wp.atomic_add(copy, p, b, a, w * (1.0 - t0))
+    wp.atomic_add(copy, p, b, a + 1, w * t0)
+
+
+@wp.func
 def scatter_sample(copy: wp.array3d(dtype=wp.float32), c: wp.vec3, value: float):
     """Adds ``value`` times the trilinear weights at copy cell coordinates ``c`` to the cell's
     eight voxels: the transpose of ``soft_sample`` (same cell, same weights)."""
@@ -403,25 +410,10 @@ def scatter_sample(copy: wp.array3d(dtype=wp.float32), c: wp.vec3, value: float)
     p = int(fz)
     w0 = value * (1.0 - t2)
     w1 = value * t2
-    w00 = w0 * (1.0 - t1)
-    w01 = w0 * t1
-    w10 = w1 * (1.0 - t1)
-    w11 = w1 * t1
-    wp.atomic_add(copy, p, b, a, w00 * (1.0 - t0))
-    wp.atomic_add(copy, p, b, a + 1, w00 * t0)
-    wp.atomic_add(copy, p, b + 1, a, w01 * (1.0 - t0))
-    wp.atomic_add(copy, p, b + 1, a + 1, w01 * t0)
-    wp.atomic_add(copy, p + 1, b, a, w10 * (1.0 - t0))
-    wp.atomic_add(copy, p + 1, b, a + 1, w10 * t0)
-    wp.atomic_add(copy, p + 1, b + 1, a, w11 * (1.0 - t0))
-    wp.atomic_add(copy, p + 1, b + 1, a + 1, w11 * t0)
-
-
-@wp.func
-def scatter_row(copy: wp.array3d(dtype=wp.float32), p: int, b: int, a: int, t0: float, w: float):
-    """Adds ``w`` times the weights ``(1 - t0, t0)`` to the row's two voxels ``a``, ``a + 1``."""
-    wp.atomic_add(copy, p, b, a, w * (1.0 - t0))
-    wp.atomic_add(copy, p, b, a + 1, w * t0)
+    scatter_row(copy, p, b, a, t0, w0 * (1.0 - t1))
+    scatter_row(copy, p, b + 1, a, t0, w0 * t1)
+    scatter_row(copy, p + 1, b, a, t0, w1 * (1.0 - t1))
+    scatter_row(copy, p + 1, b + 1, a, t0, w1 * t1)
 
 
 @wp.func
