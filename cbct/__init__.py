@@ -1,17 +1,25 @@
 """Robotic cone-beam CT toolkit: arbitrary-pose projectors and FDK on Warp, with the metrics,
 I/O and command line around them.
 
-Geometry types are plain numpy and load at once; the Warp-backed operators load on first use.
+Every public name loads on first use (``import cbct`` and the foundation modules
+``cbct.geometry``, ``cbct.device``, ``cbct.atomic`` load nothing of the CT layer; see
+ARCHITECTURE.md for the layers).
 """
 
-from importlib import import_module
+import sys
+import types
 
-from .geometry import Geometry, VolumeGrid, circular_geometry, concatenate, rotation_matrix
+from .lazy import lazy_exports
 
 __version__ = "0.1.0"
 
 # public name -> module that defines it (imported on first access, so `import cbct` stays light)
 _LAZY = {
+    "Geometry": "cbct.geometry",
+    "VolumeGrid": "cbct.geometry",
+    "circular_geometry": "cbct.geometry",
+    "concatenate": "cbct.geometry",
+    "rotation_matrix": "cbct.geometry",
     "resolve_device": "cbct.device",
     "forward_project": "cbct.projectors",
     "backproject": "cbct.projectors",
@@ -34,18 +42,19 @@ _LAZY = {
     "expected_variance": "cbct.noise",
 }
 
-# The submodule cbct.fdk shares its name with the function: import the function now, so that
-# `cbct.fdk` stays the function even after something imports the submodule (cheap: numpy only,
-# Warp loads on first use).
-from .fdk import fdk  # noqa: E402
-
-__all__ = ["Geometry", "VolumeGrid", "circular_geometry", "concatenate", "rotation_matrix", "__version__", *_LAZY]
+__all__ = [*_LAZY, "__version__"]
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, ("__version__",))
 
 
-def __getattr__(name):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'cbct' has no attribute {name!r}")
-    value = getattr(import_module(module), name)
-    globals()[name] = value
-    return value
+class _Package(types.ModuleType):
+    """The submodule ``cbct.fdk`` shares its name with the function ``cbct.fdk``: importing the
+    submodule would rebind the package attribute to the module, so that binding is dropped and
+    ``cbct.fdk`` stays the function (the module is ``sys.modules["cbct.fdk"]``)."""
+
+    def __setattr__(self, name, value):
+        if name == "fdk" and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -49,6 +49,25 @@ def _as_vectors(name: str, value, n: int | None = None) -> np.ndarray:
     return arr
 
 
+def _as_poses(name: str, value, n: int | None = None) -> np.ndarray:
+    """``(n_views, 4, 4)`` float64 rigid-transform stack; errors name ``name``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected 4x4 poses, got {type(value).__name__}") from None
+    if arr.shape == (4, 4):
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4) or arr.shape[0] == 0:
+        raise ValueError(f"{name}: expected shape (n_views, 4, 4), got {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"{name}: expected {n} poses to match source_poses, got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or Inf)")
+    if not np.allclose(arr[:, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
+        raise ValueError(f"{name}: bottom row must be (0, 0, 0, 1) (homogeneous rigid transforms)")
+    return arr
+
+
 def _check_shape(shape) -> tuple[int, int]:
     try:
         nv, nu = (int(x) for x in shape)
@@ -186,6 +205,72 @@ class Geometry:
             raise ValueError("source_to_detector_mm: expected positive distances (and the isocentre in front of the source)")
         k = target / depth
         return cls(source, source + k[:, None] * centre_dir, k[:, None] * u, k[:, None] * v, (nv, nu))
+
+    @classmethod
+    def from_poses(cls, source_poses, detector_poses, detector_shape, pitch) -> "Geometry":
+        """Geometry from rigid 4x4 poses of the source and the detector, as robots return them.
+
+        Parameters
+        ----------
+        source_poses : (n_views, 4, 4) or (4, 4)
+            World poses of the source frame (mm).  Only the origin, the focal spot, is used:
+            a point source has no orientation (the UTR's tube frame, whose x axis is the central
+            ray, and any other frame give the same view).
+        detector_poses : (n_views, 4, 4) or (4, 4)
+            World poses of the detector frame (mm): origin at the detector centre, x axis the
+            detector ``u`` direction (increasing column index), y axis ``v`` (increasing row
+            index), z axis ``u x v``, the detector normal.  For a detector facing the source
+            (as the PA-10 holds it, :mod:`robots.views`) z points towards the source, so the
+            beam travels along -z.  The rotation part must be orthonormal (1e-6).
+        detector_shape : (nv, nu)
+            Detector rows and columns.
+        pitch : float, (du, dv) or (n_views, 2)
+            Pixel pitch along ``u`` and ``v`` (mm).
+
+        Returns ``Geometry(s, d, du * x, dv * y, detector_shape)``; :meth:`to_poses` is the inverse.
+        """
+        S = _as_poses("source_poses", source_poses)
+        D = _as_poses("detector_poses", detector_poses, S.shape[0])
+        R = D[:, :3, :3]
+        err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        bad = np.flatnonzero(~(err <= 1e-6))
+        if bad.size:
+            raise ValueError(
+                f"detector_poses: rotation part is not orthonormal in view {int(bad[0])} "
+                f"(max |R^T R - I| = {err[bad[0]]:.3g})"
+            )
+        try:
+            du_dv = np.asarray(pitch, dtype=np.float64)
+            du_dv = np.broadcast_to(du_dv if du_dv.ndim == 2 else np.atleast_1d(du_dv), (S.shape[0], 2))
+        except (TypeError, ValueError):
+            raise ValueError(f"pitch: expected (du, dv) or (n_views, 2) in mm, got {np.shape(pitch)}") from None
+        if not np.all(np.isfinite(du_dv) & (du_dv > 0)):
+            raise ValueError("pitch: expected positive finite pixel pitches in mm")
+        return cls(S[:, :3, 3], D[:, :3, 3], du_dv[:, :1] * R[:, :, 0], du_dv[:, 1:] * R[:, :, 1], detector_shape)
+
+    def to_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(source_poses, detector_poses)``, each ``(n_views, 4, 4)``: the inverse of :meth:`from_poses`.
+
+        The detector frame has the axes ``u/|u|``, ``v/|v|`` and ``u x v`` (see :meth:`from_poses`);
+        the source frame is the detector frame moved to the focal spot.  Raises ``ValueError``
+        if ``u`` and ``v`` are not perpendicular (relative 1e-6): such a detector is no rigid pose.
+        Pixel pitches are :attr:`pixel_pitch_mm`.
+        """
+        uh = self.u / np.linalg.norm(self.u, axis=1)[:, None]
+        vh = self.v / np.linalg.norm(self.v, axis=1)[:, None]
+        skew = np.abs(np.einsum("ij,ij->i", uh, vh))
+        bad = np.flatnonzero(skew > 1e-6)
+        if bad.size:
+            raise ValueError(f"geometry: detector axes u and v are not perpendicular in view {int(bad[0])} "
+                             f"(|cos| = {skew[bad[0]]:.3g}), so there is no rigid detector pose")
+        n = self.n_views
+        D = np.zeros((n, 4, 4))
+        D[:, :3, 0], D[:, :3, 1] = uh, vh
+        D[:, :3, 2] = np.cross(uh, vh)
+        D[:, :3, 3], D[:, 3, 3] = self.detector, 1.0
+        S = D.copy()
+        S[:, :3, 3] = self.source
+        return S, D
 
     # -- basic properties ---------------------------------------------------------------------
     @property

@@ -9,7 +9,7 @@ integer programming), :mod:`planning.gtsp` (one IK branch per view chosen with t
 Units: mm, rad, s.
 """
 
-from importlib import import_module
+from cbct.lazy import lazy_exports  # the foundation's loader (imports nothing of the CT layer)
 
 # public name -> module (imported on first access, so `import planning` stays light)
 _LAZY = {
@@ -39,11 +39,4 @@ _LAZY = {
 
 __all__ = list(_LAZY)
 
-
-def __getattr__(name):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'planning' has no attribute {name!r}")
-    value = getattr(import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)

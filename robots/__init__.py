@@ -6,7 +6,7 @@ solver, room placement), :mod:`robots.calibration` (chapter 2 calibration), :mod
 (Table 5-1 and robot-derived positioning errors).  Units: mm and rad.
 """
 
-from importlib import import_module
+from cbct.lazy import lazy_exports  # the foundation's loader (imports nothing of the CT layer)
 
 # public name -> module (imported on first access, so `import robots` stays light)
 _LAZY = {
@@ -29,11 +29,4 @@ _LAZY = {
 
 __all__ = list(_LAZY)
 
-
-def __getattr__(name):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'robots' has no attribute {name!r}")
-    value = getattr(import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)

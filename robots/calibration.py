@@ -431,7 +431,7 @@ def write_measurements_csv(path, chain: DHChain, q, measured, angle_unit: str = 
     q = np.atleast_2d(chain.check_configuration(q))
     meas = np.asarray(measured, dtype=np.float64)
     vals = np.where(chain.revolute & (angle_unit == "deg"), np.rad2deg(q), q)
-    from cbct.io import atomic_write  # names the file on errors, keeps the usual permissions
+    from cbct.atomic import atomic_write  # names the file on errors, keeps the usual permissions
 
     with atomic_write(path, "w") as f:
         w = csv.writer(f)

@@ -162,3 +162,77 @@ def test_volume_grid_default_is_centred_and_matches_appendix_isocenter():
 def test_public_api_names():
     assert cbct.Geometry is Geometry and cbct.VolumeGrid is VolumeGrid
     assert cbct.circular_geometry is circular_geometry
+
+
+# -- poses (4x4) <-> geometry --------------------------------------------------------------------
+
+def test_from_poses_inverts_to_poses_and_z_points_back_along_the_beam():
+    g = circular_geometry(np.deg2rad([0.0, 75.0, 200.0]), 647.7, 647.7 + 520.7, (0.388, 0.776), (6, 10))
+    S, D = g.to_poses()
+    assert S.shape == D.shape == (3, 4, 4)
+    np.testing.assert_allclose(D[:, :3, :3] @ np.swapaxes(D[:, :3, :3], 1, 2), np.tile(np.eye(3), (3, 1, 1)), atol=1e-12)
+    # circular scan: u is the tangent, v the rotation axis and z = u x v points from the detector to the source
+    beta = np.deg2rad([0.0, 75.0, 200.0])
+    np.testing.assert_allclose(D[:, :3, 2], np.stack([np.cos(beta), np.sin(beta), 0 * beta], 1), atol=1e-12)
+    np.testing.assert_allclose(D[:, :3, 2], -g.normal, atol=1e-12)
+    h = Geometry.from_poses(S, D, g.shape, g.pixel_pitch_mm)
+    assert h.shape == g.shape
+    for key in ("source", "detector", "u", "v"):
+        np.testing.assert_allclose(getattr(h, key), getattr(g, key), atol=1e-12)
+    # one pose, scalar pitch; the source pose's rotation is ignored (a point source)
+    one = Geometry.from_poses(np.eye(4), D[1], (6, 10), 0.5)
+    np.testing.assert_allclose(one.u[0], 0.5 * D[1, :3, 0])
+    np.testing.assert_allclose(one.v[0], 0.5 * D[1, :3, 1])
+    np.testing.assert_allclose(one.source[0], 0.0)
+
+
+def test_from_poses_matches_the_robots_constructions():
+    """The same views as robots.views.realised_geometry and robots.errors.robot_derived_geometry build."""
+    from robots.errors import robot_derived_geometry
+    from robots.views import default_placement, detector_pose, realised_geometry, solve_views
+
+    g = circular_geometry(np.deg2rad(np.linspace(-190.0, 10.0, 5)), 647.7, 647.7 + 520.7, (0.388, 0.776), (374, 1014))
+    qu, qp = solve_views(g).first_pairs()
+    placement = default_placement()
+    Ts, Td = placement.utr().chain.fk(qu), placement.pa10().chain.fk(qp)
+    h = Geometry.from_poses(Ts, Td, g.shape, (0.388, 0.776))
+    r = realised_geometry(qu, qp, g.shape, (0.388, 0.776))
+    for key in ("source", "detector", "u", "v"):
+        np.testing.assert_allclose(getattr(h, key), getattr(r, key), atol=1e-9)
+        np.testing.assert_allclose(getattr(h, key), getattr(g, key), atol=1e-6)
+    np.testing.assert_allclose(g.to_poses()[1], detector_pose(g.detector, g.u, g.v), atol=1e-12)
+    exact, info = robot_derived_geometry(g, seed=0, encoder=False, dh_residual_mm=0.0, dh_residual_deg=0.0)
+    e = Geometry.from_poses(placement.utr().chain.fk(info["q_utr"]), placement.pa10().chain.fk(info["q_pa10"]),
+                            g.shape, g.pixel_pitch_mm)
+    for key in ("source", "detector", "u", "v"):
+        np.testing.assert_allclose(getattr(e, key), getattr(exact, key), atol=1e-9)
+
+
+def test_from_poses_and_to_poses_refuse_bad_input():
+    D = np.eye(4)
+    D[:3, 3] = (0.0, 0.0, -500.0)
+    S = np.eye(4)
+    S[:3, 3] = (0.0, 0.0, 600.0)
+    with pytest.raises(ValueError, match=r"detector_poses: expected shape \(n_views, 4, 4\)"):
+        Geometry.from_poses(S, D[:3], (4, 4), 1.0)
+    with pytest.raises(ValueError, match="detector_poses: expected 1 poses"):
+        Geometry.from_poses(S, np.stack([D, D]), (4, 4), 1.0)
+    sheared = D.copy()
+    sheared[0, 1] = 0.1
+    with pytest.raises(ValueError, match="not orthonormal in view 0"):
+        Geometry.from_poses(S, sheared, (4, 4), 1.0)
+    bottom = S.copy()
+    bottom[3, 0] = 1.0
+    with pytest.raises(ValueError, match="source_poses: bottom row"):
+        Geometry.from_poses(bottom, D, (4, 4), 1.0)
+    nan = S.copy()
+    nan[0, 3] = np.nan
+    with pytest.raises(ValueError, match="source_poses: contains non-finite"):
+        Geometry.from_poses(nan, D, (4, 4), 1.0)
+    with pytest.raises(ValueError, match="pitch"):
+        Geometry.from_poses(S, D, (4, 4), (1.0, -1.0))
+    with pytest.raises(ValueError, match="pitch"):
+        Geometry.from_poses(S, D, (4, 4), (1.0, 2.0, 3.0))
+    skewed = Geometry((0, 0, 600.0), (0, 0, -500.0), (1.0, 0, 0), (0.1, 1.0, 0), (4, 4))
+    with pytest.raises(ValueError, match="not perpendicular in view 0"):
+        skewed.to_poses()
