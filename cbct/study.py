@@ -58,6 +58,9 @@ REFERENCE_PIXEL_PITCH_MM = (0.388, 0.776)
 REFERENCE_DETECTOR = (1014, 374)  # (nu, nv)
 REFERENCE_SIZE = 512
 REFERENCE_VIEWS = 360
+# Smallest study volume: the metrics correlate the centre slice inside the field of view, and a
+# grid of fewer than 8 voxels a side leaves too few (size 1: a single voxel, r undefined).
+MIN_SIZE = 8
 REFERENCE_RAY_STEPS = 2048
 
 METRIC_NAMES = ("r", "rms_eq53", "rms", "relative_error_percent")
@@ -212,6 +215,9 @@ class StudyConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+        if self.size < MIN_SIZE:
+            raise ValueError(f"size: expected at least {MIN_SIZE} voxels a side (the centre-slice metrics need "
+                             f"them), got {self.size}")
         for name in ("voxel_size_mm", "source_to_isocentre_mm", "isocentre_to_detector_mm", "mtf_voxel_size_mm", "cutoff"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -289,6 +295,9 @@ class StudyConfig:
                 raise ValueError(f"cases: unknown case number(s) {unknown}; defined: {numbers}")
             if not self.cases:
                 raise ValueError("cases: expected at least one case")
+            repeated = sorted({c for c in self.cases if list(self.cases).count(c) > 1})
+            if repeated:
+                raise ValueError(f"cases: case number(s) {repeated} given more than once")
 
     @classmethod
     def full(cls, **overrides) -> "StudyConfig":
@@ -407,15 +416,43 @@ def detector_covering(grid: VolumeGrid, sid_mm: float, sdd_mm: float, pitch_mm, 
     return nu, nv
 
 
+def _detector_shape(config: StudyConfig, grid: VolumeGrid) -> tuple[int, int]:
+    """``(nu, nv)`` of the study's detector: given, or the smallest one covering the grid."""
+    if config.detector is None:
+        sid = config.source_to_isocentre_mm
+        return detector_covering(grid, sid, sid + config.isocentre_to_detector_mm, config.pixel_pitch_mm,
+                                 config.detector_margin_px)
+    return tuple(int(n) for n in config.detector)
+
+
+def memory_estimate(config: StudyConfig) -> int:
+    """A lower bound on the host memory (bytes) a study holds at once, computed before any
+    work: three float32 copies of one case's projections (projected, noise or filtering copy,
+    the filtered views), the per-view geometry (about 0.5 KiB a view: poses, matrices,
+    weights) and five volumes (phantom, gold standard, the case, mask, the FDK accumulator)."""
+    grid = VolumeGrid(config.size, config.voxel_size_mm)
+    nu, nv = _detector_shape(config, grid)
+    views = int(config.views)
+    return 3 * views * nu * nv * 4 + views * 512 + 5 * int(np.prod(grid.shape, dtype=np.int64)) * 4
+
+
+def check_memory(config: StudyConfig, available: int | None = None) -> None:
+    """Refuse, in one line and before any work, a study that cannot fit the host's memory."""
+    from .limits import check_host_memory
+
+    grid = VolumeGrid(config.size, config.voxel_size_mm)
+    nu, nv = _detector_shape(config, grid)
+    check_host_memory(f"views: {config.views} views of {nu} x {nv} pixels and a {config.size}^3 volume",
+                      memory_estimate(config), "use fewer views, a smaller detector or a smaller size",
+                      available=available)
+
+
 def nominal_scan(config: StudyConfig) -> tuple[Geometry, VolumeGrid]:
     """The error-free circular scan and the reconstruction grid of a study."""
     grid = VolumeGrid(config.size, config.voxel_size_mm)
     sid = config.source_to_isocentre_mm
     sdd = sid + config.isocentre_to_detector_mm
-    if config.detector is None:
-        nu, nv = detector_covering(grid, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
-    else:
-        nu, nv = (int(n) for n in config.detector)
+    nu, nv = _detector_shape(config, grid)
     if config.trajectory == "circle":
         angles = np.linspace(0.0, 2 * np.pi, config.views, endpoint=False)
     else:
@@ -592,6 +629,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     from . import metrics as m
     from .device import resolve_device
 
+    check_memory(config)  # before anything is allocated or written
     device = resolve_device(config.device)
     log = log or (lambda line: None)
     out_dir = os.path.abspath(out_dir)
@@ -653,7 +691,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
         return m.mtf(full, sine.layout, reference=sine.volume, half_band=config.mtf_half_band), rec
 
     gold_path = os.path.join(partial_dir, "gold.npz")
-    gold = _load_npz(gold_path, fingerprint) if resume else None
+    gold = _load_npz(gold_path, fingerprint, lambda a: _check_gold(a, grid, sine is not None)) if resume else None
     if gold is None:
         gold_projections = project(nominal, tracker.stage)
         if noisy:
@@ -673,7 +711,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     for case, seed in tasks:
         key = f"case{case.number}_seed{seed}"
         path = os.path.join(partial_dir, key + ".npz")
-        saved = _load_npz(path, fingerprint) if resume else None
+        saved = _load_npz(path, fingerprint, lambda a: _check_case(a, grid, sine is not None, case.number, seed)) if resume else None
         if saved is None:
             t0 = time.perf_counter()
             actual, info = actual_geometry(case, nominal, seed)
@@ -766,16 +804,43 @@ def _save_npz(path: str, fingerprint: str, arrays: dict) -> None:
         np.savez(fh, fingerprint=np.array(fingerprint), **arrays)
 
 
-def _load_npz(path: str, fingerprint: str):
+def _load_npz(path: str, fingerprint: str, check: Callable[[dict], None] | None = None):
+    """The arrays of a partial result saved by :func:`_save_npz` for this configuration, or
+    None when there is none to reuse: absent, of another configuration, or damaged in any way
+    (empty, truncated, bit-flipped, not an npz, or missing what ``check(arrays)`` -- which
+    raises on a bad entry -- looks for).  A damaged partial file is recomputed and replaced."""
     if not os.path.exists(path):
         return None
     try:
         with np.load(path, allow_pickle=False) as data:
-            if str(data["fingerprint"]) != fingerprint:
+            if "fingerprint" not in data.files or str(data["fingerprint"]) != fingerprint:
                 return None
-            return {k: data[k] for k in data.files}
-    except (OSError, ValueError, KeyError):
-        return None  # a damaged partial file is recomputed
+            arrays = {k: data[k] for k in data.files}
+        if check is not None:
+            check(arrays)
+        return arrays
+    except Exception:  # noqa: BLE001 - zipfile.BadZipFile, EOFError, zlib.error, KeyError, ...: all mean damaged
+        return None
+
+
+def _check_gold(arrays: dict, grid: VolumeGrid, mtf: bool) -> None:
+    if arrays["volume"].shape != grid.shape or arrays["volume"].dtype.kind != "f":
+        raise ValueError("gold volume of the wrong shape")
+    if mtf:
+        arrays["mtf"], arrays["mtf_slab"]  # noqa: B018 - a KeyError marks the file damaged
+
+
+def _check_case(arrays: dict, grid: VolumeGrid, mtf: bool, number: int, seed: int) -> None:
+    record = json.loads(str(arrays["record"]))
+    if record["case"] != number or record["seed"] != seed or not isinstance(record["errors"], dict):
+        raise ValueError("another case's record")
+    float(record["seconds"])
+    for key in METRIC_NAMES:
+        float(record["vs_gold"][key]), float(record["vs_phantom"][key])
+    if mtf:
+        record["mtf"], record["mtf_raw"]  # noqa: B018
+    if arrays["centre"].shape != grid.shape[1:] or arrays["profile_row"].shape != (grid.nx,):
+        raise ValueError("centre slice or profile of the wrong shape")
 
 
 def _stats(values: Sequence[float]) -> dict:

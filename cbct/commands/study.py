@@ -75,7 +75,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from ..progress import ProgressBar
-    from ..study import StudyConfig, load_config, run_study
+    from ..study import StudyConfig, check_memory, load_config, run_study
     from ._common import cli_device
 
     if args.device is not None:
@@ -99,6 +99,7 @@ def run(args) -> int:
         overrides = {**full, **overrides}
     try:
         config = load_config(args.config, **overrides) if args.config else StudyConfig(**overrides)
+        check_memory(config)  # a study that cannot fit is refused before any work
     except ValueError as exc:
         raise ValueError(_name_option(str(exc), given)) from None
     if args.ray_steps is not None and config.projector != "raymarch":
