@@ -5,7 +5,9 @@ Modules: :mod:`planning.costs` (synchronised rest-to-rest move times, Table 4-3 
 variation, nearest neighbour, iterated Lin–Kernighan search with tour merging, proven-optimal
 integer programming), :mod:`planning.gtsp` (one IK branch per view chosen with the order),
 :mod:`planning.views`
-(CSV files, random views, imaging views -> joint configurations via :mod:`robots`).
+(CSV files, random views, imaging views -> joint configurations via :mod:`robots`),
+:mod:`planning.salient` (views from a prior volume: edge points, Hough clusters, tangent views;
+Tuy coverage).
 Units: mm, rad, s.
 """
 
@@ -35,6 +37,12 @@ _LAZY = {
     "solve_gtsp": "planning.gtsp",
     "nearest_branch_plan": "planning.gtsp",
     "configurations_from_geometry": "planning.views",
+    "salient_views": "planning.salient",
+    "SalientViews": "planning.salient",
+    "edge_points": "planning.salient",
+    "hough_clusters": "planning.salient",
+    "sphere_directions": "planning.salient",
+    "view_poses": "planning.salient",
 }
 
 __all__ = list(_LAZY)
