@@ -309,8 +309,10 @@ def run(quick: bool = False, device=None) -> list[dict]:
         b_dev = wp.array(projections, dtype=wp.float32, device=device)
         # (FISTA-TV: the same pair plus its TV step, 10 FGP steps on the volume)
         fista_tv = functools.partial(cbct.fista_tv, tv_weight=1.0)
-        for method, fn, projector in (("sirt", cbct.sirt, "siddon"), ("cgls", cbct.cgls, "siddon"),
-                                      ("cgls", cbct.cgls, "joseph"), ("fista-tv", fista_tv, "siddon")):
+        solvers = [(method, fn, projector) for method, fn in (("sirt", cbct.sirt), ("cgls", cbct.cgls),
+                                                              ("fista-tv", fista_tv))
+                   for projector in ("siddon", "joseph")]
+        for method, fn, projector in solvers:
             steps = {"n_steps": max(grid.shape)} if projector == "joseph" else {}
             times = {}
             for k in (1, 3):

@@ -7,6 +7,7 @@
 #   bash benchmarks/gpu-check.sh probe              # which tile-FFT lengths / block sizes compile
 #   bash benchmarks/gpu-check.sh texture            # the texture unit's 3-D / 2-D filtering rates
 #   bash benchmarks/gpu-check.sh study              # the sensitivity study at the dissertation's sizes (issue 7)
+#   bash benchmarks/gpu-check.sh astra              # ASTRA's FP3D/BP3D/FDK_CUDA beside ours (benchmarks/NOTES-astra.md)
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
 #   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
 # STEP_TIMEOUT (seconds, default 580) bounds each step, so one failure does not eat the call.
@@ -38,8 +39,10 @@ for step in $steps; do
                    | tee "$out/probe-texture.log" | tail -10 ;;
         probe) timeout "$limit" python3 -m benchmarks.probe_tile_fft --json "$out/gpu-probe-tile-fft.json" 2>&1 \
                    | tee "$out/probe-tile-fft.log" | tail -40 ;;
+        astra) timeout "$limit" python3 -m benchmarks --only astra --device cuda --json "$out/gpu-astra.json" 2>&1 \
+                   | tee "$out/bench-astra.log" | tail -60 ;;
         phantoms|scale) timeout "$limit" python3 -m benchmarks --only "$step" --device cuda \
                    --json "$out/gpu-$step.json" 2>&1 | tee "$out/bench-$step.log" | tail -20 ;;
-        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, texture, study)"; exit 2 ;;
+        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, texture, study, astra)"; exit 2 ;;
     esac
 done

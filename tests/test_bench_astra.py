@@ -1,0 +1,32 @@
+"""The ASTRA benchmark peer: its skip note and its layout conversion (ASTRA itself only where installed)."""
+
+import numpy as np
+import pytest
+
+import cbct
+from benchmarks import bench_astra
+
+
+def test_projection_layout_round_trip_is_a_transpose():
+    rng = np.random.default_rng(3)
+    ours = rng.random((5, 3, 7), dtype=np.float32)  # (n_views, nv, nu)
+    theirs = bench_astra.to_astra_projections(ours)
+    assert theirs.shape == (3, 5, 7) and theirs.flags.c_contiguous
+    assert theirs[2, 4, 6] == ours[4, 2, 6]
+    np.testing.assert_array_equal(bench_astra.from_astra_projections(theirs), ours)
+
+
+def test_without_a_cuda_astra_the_rows_are_skipped_with_a_note():
+    rows = bench_astra.run(quick=True, device="cpu")
+    assert len(rows) == 1 and rows[0]["skipped"] and rows[0]["note"]
+
+
+def test_volume_window_is_the_grids_outer_faces():
+    astra = pytest.importorskip("astra")
+    grid = cbct.VolumeGrid((4, 5, 6), 2.0, origin_mm=(-3.0, 1.0, 10.0))  # (nz, ny, nx); centre of voxel 0
+    geom = bench_astra.astra_vol_geom(astra, grid)
+    assert (geom["GridRowCount"], geom["GridColCount"], geom["GridSliceCount"]) == (5, 6, 4)
+    o = geom["option"]
+    assert (o["WindowMinX"], o["WindowMaxX"]) == (-4.0, 8.0)
+    assert (o["WindowMinY"], o["WindowMaxY"]) == (0.0, 10.0)
+    assert (o["WindowMinZ"], o["WindowMaxZ"]) == (9.0, 17.0)
