@@ -29,7 +29,10 @@ import numpy as np
 
 from cbct.device import cpu_parallel_map, cpu_workers, resolve_device
 
-__all__ = ["local_search_tour", "neighbour_lists", "alpha_neighbour_lists", "fast_tsp_available"]
+from .branch_cut import merge_union
+from .held_karp import held_karp_tour
+
+__all__ = ["local_search_tour", "merge_tours", "neighbour_lists", "alpha_neighbour_lists", "fast_tsp_available"]
 
 
 def fast_tsp_available() -> bool:
@@ -206,7 +209,7 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         Candidate lists of the moves (each row a city's candidates, best first); default the
         ``k_neighbours`` cheapest cities. The exact solver passes LP reduced-cost neighbours.
     merge : bool, optional
-        Merge the chains' best tours at the end (:func:`planning.exact.merge_tours`: the best
+        Merge the chains' best tours at the end (:func:`merge_tours`: the best
         tour of the graph of their edges). Default: with a time limit and n >= 100.
     merge_chains : int
         Chains when merging and ``chains`` is not given (diverse tours to merge).
@@ -246,10 +249,8 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         start = _nearest_neighbour(costs, 0)
     if n < 8:
         # too small for the kernel's moves (and trivial for dynamic programming)
-        from .tsp import _held_karp_tour
-
         info["seeded_by"] = "held_karp"
-        return _held_karp_tour(costs)[0], info
+        return held_karp_tour(costs)[0], info
 
     if merge is None:
         merge = time_limit is not None and kicks is None and n >= 100
@@ -279,8 +280,6 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         if r == 0 or tour_costs[c] < tour_cost:
             tour, tour_cost = tours[c].astype(np.int64), float(tour_costs[c])
         if merge and len(tours) > 1:
-            from .exact import merge_tours
-
             left = None
             if time_limit is not None:
                 left = (time_limit - (time.perf_counter() - t0)) / (rounds - r)
@@ -297,6 +296,24 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
     info["kicks_per_chain"] = total_kicks
     info["tracked_cost"] = tour_cost
     return tour, info
+
+
+def merge_tours(m: np.ndarray, tours, time_limit: float | None = None, node_rounds: int = 6,
+                fix_common: bool = False, polish_kicks: int | None = None, node_flows: int | None = 30,
+                device=None, verbose: bool = False):
+    """Best tour of the graph formed by the edges of ``tours`` (tour merging), with rounded LP
+    points polished by this module's local search: :func:`planning.branch_cut.merge_union` with
+    ``polish`` set.  ``device`` is the Warp device of that local search; the other parameters and
+    the ``(tour, info)`` result are :func:`~planning.branch_cut.merge_union`'s.
+    """
+
+    def polish(initial_tour, kicks, seed):
+        tour, _ = local_search_tour(m, time_limit=None, kicks=kicks, chains=1, merge=False, seed=seed,
+                                    initial_tour=initial_tour, use_fast_tsp=False, device=device)
+        return tour
+
+    return merge_union(m, tours, time_limit=time_limit, node_rounds=node_rounds, fix_common=fix_common,
+                       polish=polish, polish_kicks=polish_kicks, node_flows=node_flows, verbose=verbose)
 
 
 def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, round_kicks, neighbours, k_deep,

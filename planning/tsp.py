@@ -37,12 +37,13 @@ proven lower bound on the optimum; ``optimal`` is true only when the bound meets
 
 from __future__ import annotations
 
-import heapq
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .held_karp import held_karp_tour
 
 __all__ = [
     "TourResult",
@@ -314,46 +315,6 @@ def solve_brute_force(costs, open_path: bool = False, start=None, max_n: int = 1
 # Held–Karp dynamic programming
 
 
-def _held_karp_tour(m: np.ndarray):
-    """Optimal closed tour of ``m`` by DP over subsets; returns (tour, cost)."""
-    size = m.shape[0]
-    if size <= 3:
-        tour = np.arange(size)
-        return tour, _tour_matrix_cost(m, tour)
-    k = size - 1  # nodes 1..size-1 are bits 0..k-1; node 0 is the fixed start
-    full = (1 << k) - 1
-    sub = m[1:, 1:]
-    dp = np.full((1 << k, k), np.inf)
-    parent = np.zeros((1 << k, k), dtype=np.int8)
-    bits = 1 << np.arange(k)
-    dp[bits, np.arange(k)] = m[0, 1:]
-    masks = np.arange(1 << k)
-    popcount = np.zeros(1 << k, dtype=np.int8)
-    for b in range(k):
-        popcount += ((masks >> b) & 1).astype(np.int8)
-    for size_s in range(2, k + 1):
-        layer = masks[popcount == size_s]
-        for j in range(k):
-            sel = layer[(layer >> j) & 1 == 1]
-            prev = sel ^ (1 << j)
-            vals = dp[prev] + sub[:, j][None, :]  # non-members of prev are inf in dp
-            arg = np.argmin(vals, axis=1)
-            dp[sel, j] = vals[np.arange(len(sel)), arg]
-            parent[sel, j] = arg
-    final = dp[full] + m[1:, 0]
-    last = int(np.argmin(final))
-    cost = float(final[last])
-    tour = [last]
-    mask = full
-    while mask != (1 << last):
-        p = int(parent[mask, last])
-        mask ^= 1 << last
-        last = p
-        tour.append(last)
-    tour = np.array([0] + [t + 1 for t in reversed(tour)])
-    return tour, cost
-
-
 def solve_held_karp(costs, open_path: bool = False, start=None, max_n: int = 18) -> TourResult:
     """Exact solution by Held–Karp dynamic programming, O(2ⁿ n²) time and O(2ⁿ n) memory.
 
@@ -363,7 +324,7 @@ def solve_held_karp(costs, open_path: bool = False, start=None, max_n: int = 18)
     prob = _Problem(costs, open_path, start)
     if prob.size > max_n + (1 if prob.open_path else 0):
         raise ValueError(f"costs: Held-Karp is limited to {max_n} views (got {prob.n}); use method 'exact'")
-    tour, cost = _held_karp_tour(prob.tour_matrix)
+    tour, cost = held_karp_tour(prob.tour_matrix)
     return prob.result(tour, cost, t0, "held_karp")
 
 
@@ -628,7 +589,7 @@ def solve_exact(costs, open_path: bool = False, start=None, time_limit: float | 
     prob = _Problem(costs, open_path, start)
     if prob.size <= 15:
         # small: dynamic programming is exact and faster than building an LP
-        tour, cost = _held_karp_tour(prob.tour_matrix)
+        tour, cost = held_karp_tour(prob.tour_matrix)
         return prob.result(tour, cost, t0, "exact", {"solver": "held_karp"})
     init = None if initial_order is None else prob.tour_from_order(np.asarray(initial_order, dtype=np.int64))
     remaining = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))

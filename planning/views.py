@@ -12,7 +12,7 @@ with ``degrees=True``):
 * ``both``: the UTR's 5 then the PA-10's 6 (11 columns).
 
 :func:`view_branches` is the hook from imaging views (source/detector poses, :class:`cbct.Geometry`,
-e.g. read from a SPEC pose file by :func:`read_view_poses`) to joint configurations through the
+e.g. read from a pose file by :func:`cbct.io.read_poses`) to joint configurations through the
 robots' inverse kinematics (:func:`robots.solve_views`): every (UTR, PA-10) solution pair of a
 view is one branch of it, and a move between two pairs takes as long as the slower robot
 (:data:`planning.costs.BOTH_LIMITS` over the 11 joints side by side). Views the robots cannot
@@ -32,7 +32,6 @@ __all__ = [
     "read_costs_csv",
     "read_view_configurations",
     "random_views",
-    "read_view_poses",
     "ViewBranches",
     "view_branches",
     "configurations_from_geometry",
@@ -122,18 +121,6 @@ def read_view_configurations(path, robot: str = "utr", degrees: bool = False):
 def random_views(n: int, rng=None, ranges=UTR_JOINT_RANGES) -> np.ndarray:
     """``n`` random UTR views drawn uniformly in joint space, as in ch. 2 Methods (mm, rad)."""
     return random_configurations(n, ranges, rng)
-
-
-def read_view_poses(path):
-    """Read a SPEC pose file (one view per line: ``sx sy sz dx dy dz ux uy uz vx vy vz``, mm), as
-    written by :func:`cbct.io.write_poses` or used by the config file's ``input file geometry``.
-
-    Returns a :class:`cbct.Geometry` (its detector shape is a placeholder 1 × 1: planning needs only
-    the poses). Errors name the file and line.
-    """
-    from cbct.io import read_poses
-
-    return read_poses(path, (1, 1))
 
 
 @dataclass(frozen=True, eq=False)

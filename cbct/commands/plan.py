@@ -97,9 +97,11 @@ def _run(args) -> int:
     labels = None  # file view index of each planned view (--views)
     unreachable = []
     if args.views is not None:
-        from planning.views import read_view_poses, view_branches
+        from planning.views import view_branches
 
-        geometry = read_view_poses(args.views)
+        from ..io import read_poses
+
+        geometry = read_poses(args.views, (1, 1))  # planning needs only the poses: a 1 x 1 placeholder detector
         vb = view_branches(geometry, robot)
         if vb.unreachable and not args.skip_unreachable:
             raise ValueError(_unreachable_message(args.views, vb.unreachable, vb.n_views))
