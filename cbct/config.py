@@ -25,7 +25,9 @@ little-endian ``(number of projections, detectors y, detectors x)``.
 Extensions, all optional:
 
 * ``input file geometry: FILE`` -- per-view poses, one view per line with 12 numbers
-  ``sx sy sz dx dy dz ux uy uz vx vy vz`` in mm (:func:`cbct.io.read_poses`), replacing
+  ``sx sy sz dx dy dz ux uy uz vx vy vz`` in mm (:func:`cbct.io.read_poses`), or an imaging
+  plan ``FILE.json`` written by ``cbct plan`` (its views in visiting order, with the config's
+  detector element sizes, which are then required: :func:`cbct.planfile.plan_geometry`), replacing
   ``input file angles``.  The poses then define the geometry, so ``source to isocenter``,
   ``isocenter to detector`` and the detector element sizes become optional; where given they
   are checked against the poses (pixel sizes to 1e-6, distances to 1 % of the median view).
@@ -58,6 +60,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import Geometry, VolumeGrid, circular_geometry
+from .planfile import is_plan_file, plan_geometry
 
 __all__ = [
     "BackprojectorConfig",
@@ -411,7 +414,14 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
                     raise ValueError(f"{where(key)}: file {p} does not exist")
                 if not os.path.isfile(p):
                     raise ValueError(f"{where(key)}: {p} is not a file")
-        if pose_mode:
+        if pose_mode and is_plan_file(values["geometry_path"]):
+            # an imaging plan from `cbct plan`: poses without a pixel pitch, so the config gives it
+            if pixel is None:
+                raise ValueError(f"{where('input file geometry')}: a plan file needs 'detector element size x (mm)' "
+                                 "and 'detector element size y (mm)' (its poses carry no pixel pitch)")
+            geom = plan_geometry(values["geometry_path"], (nv, nu), pixel, expected_count=n_views)
+            _check_pose_consistency(geom, pixel, sid, iso_det, where)
+        elif pose_mode:
             geom = io.read_poses(values["geometry_path"], (nv, nu), expected_count=n_views)
             _check_pose_consistency(geom, pixel, sid, iso_det, where)
         else:

@@ -7,7 +7,8 @@ integer programming), :mod:`planning.gtsp` (one IK branch per view chosen with t
 :mod:`planning.views`
 (CSV files, random views, imaging views -> joint configurations via :mod:`robots`),
 :mod:`planning.salient` (views from a prior volume: edge points, Hough clusters, tangent views;
-Tuy coverage).
+Tuy coverage), :mod:`planning.imaging` (requested views as poses -> both robots' IK, the
+fastest order, an :class:`ImagingPlan`).
 Units: mm, rad, s.
 """
 
@@ -43,6 +44,8 @@ _LAZY = {
     "hough_clusters": "planning.salient",
     "sphere_directions": "planning.salient",
     "view_poses": "planning.salient",
+    "plan_poses": "planning.imaging",
+    "ImagingPlan": "planning.imaging",
 }
 
 __all__ = list(_LAZY)

@@ -41,7 +41,8 @@ from .chain import homogeneous
 from .pa10 import PA10
 from .utr import UTR
 
-__all__ = ["RoomPlacement", "default_placement", "ViewSolutions", "solve_views", "realised_geometry", "detector_pose"]
+__all__ = ["RoomPlacement", "default_placement", "ViewSolutions", "solve_poses", "solve_view_arrays", "solve_views",
+           "realised_poses", "realised_geometry", "detector_pose"]
 
 
 @dataclass(frozen=True)
@@ -161,14 +162,57 @@ class ViewSolutions:
         return qu, qp
 
 
-def solve_views(geometry, placement: RoomPlacement | None = None, *, turns: str = "nearest",
+def solve_poses(source_poses, detector_poses, placement: RoomPlacement | None = None, *, turns: str = "nearest",
                 theta3_hint: float = 0.0, pa10_ref=None) -> ViewSolutions:
-    """All (UTR, PA-10) configuration pairs that realise each view of ``geometry``.
+    """All (UTR, PA-10) configuration pairs that put the focal spot and the detector at given poses.
 
     Parameters
     ----------
-    geometry : cbct.Geometry
-        The views (mm).
+    source_poses : (N, 4, 4) or (N, 3)
+        World poses of the focal spot (mm); only the position is used (the UTR points the
+        central ray at the detector centre itself).
+    detector_poses : (N, 4, 4)
+        World poses of the detector (mm): origin at its centre, x axis along ``u`` (columns),
+        y axis along ``v`` (rows), z axis ``u x v`` towards the source (as
+        ``cbct.Geometry.to_poses`` returns them).
+    placement, turns, theta3_hint, pa10_ref : see :func:`solve_view_arrays`.
+
+    Returns
+    -------
+    ViewSolutions; unreachable views have a reason such as the robot, the joint and its limit.
+    """
+    S = np.asarray(source_poses, dtype=np.float64)
+    D = np.asarray(detector_poses, dtype=np.float64)
+    if S.ndim == 2 and S.shape[1] == 3:
+        src = S
+    elif S.ndim == 3 and S.shape[1:] == (4, 4):
+        src = S[:, :3, 3]
+    else:
+        raise ValueError(f"source_poses: expected shape (N, 4, 4) or (N, 3), got {S.shape}")
+    if D.ndim != 3 or D.shape[1:] != (4, 4) or D.shape[0] != src.shape[0]:
+        raise ValueError(f"detector_poses: expected shape ({src.shape[0]}, 4, 4), got {D.shape}")
+    return solve_view_arrays(src, D[:, :3, 3], D[:, :3, 0], D[:, :3, 1], placement, turns=turns,
+                             theta3_hint=theta3_hint, pa10_ref=pa10_ref)
+
+
+def solve_views(geometry, placement: RoomPlacement | None = None, *, turns: str = "nearest",
+                theta3_hint: float = 0.0, pa10_ref=None) -> ViewSolutions:
+    """:func:`solve_view_arrays` for a ``cbct.Geometry`` (or anything with ``source``, ``detector``,
+    ``u`` and ``v`` arrays of shape ``(n, 3)``, mm); kept for callers holding a geometry."""
+    if not all(hasattr(geometry, name) for name in ("source", "detector", "u", "v")):
+        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    return solve_view_arrays(geometry.source, geometry.detector, geometry.u, geometry.v, placement,
+                             turns=turns, theta3_hint=theta3_hint, pa10_ref=pa10_ref)
+
+
+def solve_view_arrays(source, detector, u, v, placement: RoomPlacement | None = None, *, turns: str = "nearest",
+                      theta3_hint: float = 0.0, pa10_ref=None) -> ViewSolutions:
+    """All (UTR, PA-10) configuration pairs that realise each view given as arrays.
+
+    Parameters
+    ----------
+    source, detector, u, v : (n, 3) arrays
+        Focal spots, detector centres and detector axes (columns, rows) in the world (mm).
     placement : RoomPlacement, optional
         Robot bases and mounts; default :func:`default_placement`.
     turns : {"nearest", "all"}
@@ -182,20 +226,17 @@ def solve_views(geometry, placement: RoomPlacement | None = None, *, turns: str 
     -------
     ViewSolutions; unreachable views have a reason such as the robot, the joint and its limit.
     """
-    from cbct.geometry import Geometry
-
-    if not isinstance(geometry, Geometry):
-        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    source, detector, u, v = (np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (source, detector, u, v))
     placement = default_placement() if placement is None else placement
     utr, pa10 = placement.utr(), placement.pa10()
-    n = geometry.n_views
-    utr_sols = utr.ik_batch(geometry.source, geometry.detector, theta3_hint=theta3_hint, turns=turns)
+    n = source.shape[0]
+    utr_sols = utr.ik_batch(source, detector, theta3_hint=theta3_hint, turns=turns)
 
-    uh = geometry.u / np.linalg.norm(geometry.u, axis=1)[:, None]
-    vh = geometry.v / np.linalg.norm(geometry.v, axis=1)[:, None]
+    uh = u / np.linalg.norm(u, axis=1)[:, None]
+    vh = v / np.linalg.norm(v, axis=1)[:, None]
     skew = np.abs(np.einsum("ij,ij->i", uh, vh))
     w = np.cross(uh, vh)
-    facing = np.einsum("ij,ij->i", geometry.source - geometry.detector, w)
+    facing = np.einsum("ij,ij->i", source - detector, w)
     ok = (skew <= 1e-6) & (facing > 0)
     pa10_q = [np.zeros((0, 6)) for _ in range(n)]
     pa10_reason = [""] * n
@@ -206,7 +247,7 @@ def solve_views(geometry, placement: RoomPlacement | None = None, *, turns: str 
     if idx.size:
         poses = np.zeros((idx.size, 4, 4))
         poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = uh[idx], vh[idx], w[idx] / np.linalg.norm(w[idx], axis=1)[:, None]
-        poses[:, :3, 3], poses[:, 3, 3] = geometry.detector[idx], 1.0
+        poses[:, :3, 3], poses[:, 3, 3] = detector[idx], 1.0
         for i, res in zip(idx, pa10.ik_batch(poses, turns=turns, q_ref=pa10_ref)):
             pa10_q[i], pa10_reason[i] = res.q, res.reason
     reasons = []
@@ -216,17 +257,19 @@ def solve_views(geometry, placement: RoomPlacement | None = None, *, turns: str 
     return ViewSolutions([s.q for s in utr_sols], pa10_q, reasons)
 
 
-def realised_geometry(q_utr, q_pa10, shape, pixel_pitch_mm, placement: RoomPlacement | None = None,
-                      utr_chain=None, pa10_chain=None):
-    """The views the two robots produce at the given configurations (forward kinematics).
+def realised_poses(q_utr, q_pa10, placement: RoomPlacement | None = None, utr_chain=None, pa10_chain=None):
+    """Forward kinematics of both robots: the poses they put the focal spot and the detector at.
 
-    ``q_utr`` (N, 5), ``q_pa10`` (N, 6), within the joint limits (else ``ValueError``);
-    ``shape`` (nv, nu); ``pixel_pitch_mm`` ``(du, dv)`` or ``(N, 2)`` (mm).  ``utr_chain``/``pa10_chain`` override the placed nominal chains (e.g. with
-    perturbed ones); they must include base and tool as :meth:`RoomPlacement.utr` does.
-    Returns a :class:`cbct.Geometry`.
+    ``q_utr`` (N, 5), ``q_pa10`` (N, 6), within the joint limits (else ``ValueError``).
+    ``utr_chain``/``pa10_chain`` override the placed nominal chains (e.g. with perturbed ones);
+    they must include base and tool as :meth:`RoomPlacement.utr` does.
+
+    Returns
+    -------
+    source_poses : (N, 4, 4) -- the UTR's tool frame (origin: the focal spot; mm)
+    detector_poses : (N, 4, 4) -- the PA-10's tool frame: detector centre, x = u, y = v,
+        z = u x v towards the source (``cbct.Geometry.from_poses`` turns the pair into views)
     """
-    from cbct.geometry import Geometry
-
     placement = default_placement() if placement is None else placement
     uc = placement.utr().chain if utr_chain is None else utr_chain
     pc = placement.pa10().chain if pa10_chain is None else pa10_chain
@@ -234,6 +277,19 @@ def realised_geometry(q_utr, q_pa10, shape, pixel_pitch_mm, placement: RoomPlace
     qp = np.atleast_2d(pc.check_configuration(q_pa10, "q_pa10", enforce_limits=True))
     if qu.shape[0] != qp.shape[0]:
         raise ValueError(f"q_pa10: expected {qu.shape[0]} configurations to match q_utr, got {qp.shape[0]}")
-    Ts, Td = uc.fk(qu), pc.fk(qp)
-    pitch = np.broadcast_to(np.asarray(pixel_pitch_mm, dtype=np.float64), (Td.shape[0], 2))
-    return Geometry(Ts[:, :3, 3], Td[:, :3, 3], pitch[:, :1] * Td[:, :3, 0], pitch[:, 1:] * Td[:, :3, 1], shape)
+    return uc.fk(qu), pc.fk(qp)
+
+
+def realised_geometry(q_utr, q_pa10, shape, pixel_pitch_mm, placement: RoomPlacement | None = None,
+                      utr_chain=None, pa10_chain=None):
+    """The views the two robots produce at the given configurations, as a ``cbct.Geometry``.
+
+    Kept for existing callers: it is ``cbct.Geometry.from_poses(*realised_poses(...), shape,
+    pixel_pitch_mm)`` (the CT side of the house builds views from the robots' 4x4 poses; new code
+    should call :func:`realised_poses` and ``Geometry.from_poses`` itself).  ``shape`` (nv, nu);
+    ``pixel_pitch_mm`` ``(du, dv)`` or ``(N, 2)`` (mm).
+    """
+    from cbct.geometry import Geometry  # deprecated path: the only CT import left in robots/
+
+    Ts, Td = realised_poses(q_utr, q_pa10, placement, utr_chain, pa10_chain)
+    return Geometry.from_poses(Ts, Td, shape, pixel_pitch_mm)

@@ -13,7 +13,11 @@ import numpy as np
 from ._common import run_with_option_names
 
 HELP = (
-    "Order views for the shortest imaging time. From imaging views (--views POSES, the SPEC pose "
+    "Order views for the shortest imaging time. From a prior volume (--prior VOLUME --views N: N views "
+    "chosen from its edges, Hough clusters of edge orientations and views tangent to the dominant "
+    "edges, or --select tuy for coverage of Tuy's condition; then both robots' IK, the fastest order "
+    "and --output PLAN.json, which a config's 'input file geometry' accepts for cbct project and "
+    "cbct backproject), from imaging views (--views POSES, the SPEC pose "
     "file: 12 numbers per line, source, detector centre, u, v in mm) planned through the robots' "
     "inverse kinematics (every UTR x PA-10 solution pair is a branch; a move takes as long as the "
     "slower robot), from joint configurations (--configs CSV, or --random-views N) or from a cost "
@@ -24,20 +28,43 @@ HELP = (
 )
 
 METHOD_CHOICES = ("exact", "bnb", "to-the-right", "nearest", "local")
+SOURCES = ("views", "configs", "costs", "random_views", "prior")
+#: reference distances (SPEC section 8): source to isocentre, isocentre to detector (mm)
+DEFAULT_SID_MM, DEFAULT_ISO_DET_MM = 647.7, 520.7
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--views", metavar="POSES",
-                     help="imaging views, one per line: sx sy sz dx dy dz ux uy uz vx vy vz (mm), as cbct's "
-                          "pose files / the config key 'input file geometry'; planned through the robots' IK")
-    src.add_argument("--configs", metavar="CONFIGS.csv",
-                     help="joint configurations, one per row with a header; an optional 'view' column "
-                          "groups IK branches of one view")
-    src.add_argument("--costs", metavar="COSTS.csv", help="square matrix of move costs (s), comma separated")
-    src.add_argument("--random-views", type=int, metavar="N",
-                     help="draw N random UTR views uniformly over the imaging workspace (ch. 2 Methods)")
-    p.add_argument("--method", choices=METHOD_CHOICES, default="exact", help="ordering method (default exact)")
+    p.add_argument("--views", metavar="POSES|N",
+                   help="imaging views, one per line: sx sy sz dx dy dz ux uy uz vx vy vz (mm), as cbct's "
+                        "pose files / the config key 'input file geometry'; planned through the robots' IK. "
+                        "With --prior: the number of views to choose")
+    p.add_argument("--configs", metavar="CONFIGS.csv",
+                   help="joint configurations, one per row with a header; an optional 'view' column "
+                        "groups IK branches of one view")
+    p.add_argument("--costs", metavar="COSTS.csv", help="square matrix of move costs (s), comma separated")
+    p.add_argument("--random-views", type=int, metavar="N",
+                   help="draw N random UTR views uniformly over the imaging workspace (ch. 2 Methods)")
+    p.add_argument("--prior", metavar="VOLUME",
+                   help="prior scan (HDF5/TIFF with its grid, or raw with its sidecar): choose --views N views "
+                        "from it, solve both robots' IK and order them; --output writes the plan")
+    prior = p.add_argument_group("with --prior")
+    prior.add_argument("--select", choices=("hough", "tuy"), default=None,
+                       help="how views are chosen: hough (default; edge points, Hough clusters, views tangent to "
+                            "the dominant edges, dissertation ch. 4) or tuy (greedy coverage of Tuy's condition)")
+    prior.add_argument("--candidates", choices=("reachable", "sphere"), default=None,
+                       help="directions to choose from: reachable (default: those both robots reach) or sphere "
+                            "(all; unreachable choices are then reported, see --skip-unreachable)")
+    prior.add_argument("--n-candidates", type=int, default=None, metavar="M",
+                       help="candidate directions on the sphere (default 1000)")
+    prior.add_argument("--source-distance", type=float, default=None, metavar="MM",
+                       help=f"source to isocentre (default {DEFAULT_SID_MM})")
+    prior.add_argument("--detector-distance", type=float, default=None, metavar="MM",
+                       help=f"isocentre to detector centre (default {DEFAULT_ISO_DET_MM})")
+    prior.add_argument("--output", metavar="PLAN.json", default=None,
+                       help="write the plan (poses, joints, order, move times, bound, unreachable views)")
+    p.add_argument("--method", choices=METHOD_CHOICES, default="exact",
+                   help="ordering method (default exact; with several branches per view: exact, or any other "
+                        "for the heuristic)")
     p.add_argument("--open", action="store_true", help="open path (no return to the first view)")
     p.add_argument("--start", type=int, default=None, help="first view (0-based; one branch per view only)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
@@ -47,7 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="joints planned and their limits: --views default both (UTR x PA-10 pairs), "
                         "--configs/--random-views default utr")
     p.add_argument("--skip-unreachable", action="store_true",
-                   help="--views: plan the reachable views and list the others (default: refuse)")
+                   help="--views/--prior: plan the reachable views and list the others (default: refuse)")
     p.add_argument("--degrees", action="store_true", help="revolute joints in --configs are in degrees")
     p.add_argument("--seed", type=int, default=0, help="seed for --random-views and the random order")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -66,10 +93,37 @@ def _unreachable_message(path, unreachable, n_views) -> str:
 
 
 # Python parameter names in the planners' messages -> the options that set them
-_OPTION_OF = {"start": "--start", "time_limit": "--time-limit"}
+_OPTION_OF = {"start": "--start", "time_limit": "--time-limit", "n_views": "--views", "source_distance_mm": "--source-distance",
+              "detector_distance_mm": "--detector-distance", "n": "--n-candidates"}
+
+
+def _check_sources(args) -> None:
+    given = [name for name in SOURCES if getattr(args, name) is not None]
+    if args.prior is not None:
+        given.remove("prior")
+        if args.views is None:
+            raise ValueError("--prior: give the number of views with --views N")
+        given.remove("views")
+        if given:
+            raise ValueError(f"--{given[0].replace('_', '-')}: not with --prior (the views come from the prior)")
+        for option in ("start", "robot"):
+            if getattr(args, option) is not None:
+                raise ValueError(f"--{option}: not with --prior (both robots are planned, every IK branch pair)")
+        if args.degrees:
+            raise ValueError("--degrees: only for --configs")
+        return
+    for option in ("select", "candidates", "n_candidates", "source_distance", "detector_distance", "output"):
+        if getattr(args, option) is not None:
+            raise ValueError(f"--{option.replace('_', '-')}: only with --prior")
+    if len(given) != 1:
+        raise ValueError("expected one of --views, --configs, --costs, --random-views or --prior" if not given else
+                         f"--{given[1].replace('_', '-')}: not with --{given[0].replace('_', '-')} (one source of views)")
 
 
 def run(args) -> int:
+    _check_sources(args)
+    if args.prior is not None:
+        return run_with_option_names(_run_prior, args, _OPTION_OF)
     for option in ("costs", "views", "configs"):
         path = getattr(args, option)
         if path is not None and not os.path.isfile(path):
@@ -167,6 +221,113 @@ def _run(args) -> int:
         out["branch_counts"] = {str(int(labels[m])): int(views[m].shape[0]) for m in range(n)}
         out["unreachable"] = [{"view": int(i), "reason": r} for i, r in unreachable]
     _emit(args, out)
+    return 0
+
+
+def _run_prior(args) -> int:
+    from planning.imaging import plan_poses
+    from planning.salient import salient_views, sphere_directions, view_poses
+
+    try:
+        n_views = int(args.views)
+    except ValueError:
+        raise ValueError(f"--views: with --prior expected a number of views, got {args.views!r}") from None
+    if n_views < 2:
+        raise ValueError(f"--views: expected at least 2 views, got {n_views}")
+    _positive_time(args.time_limit)
+    sid = DEFAULT_SID_MM if args.source_distance is None else args.source_distance
+    iso_det = DEFAULT_ISO_DET_MM if args.detector_distance is None else args.detector_distance
+    for option, value in (("--source-distance", sid), ("--detector-distance", iso_det)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{option}: expected a positive distance in mm, got {value}")
+    n_cand = 1000 if args.n_candidates is None else args.n_candidates
+    if n_cand < n_views:
+        raise ValueError(f"--n-candidates: expected at least --views ({n_views}) candidate directions, got {n_cand}")
+    if args.output is not None:
+        from cbct.planfile import is_plan_file
+
+        if not is_plan_file(args.output):
+            raise ValueError(f"--output: {args.output}: expected a .json plan file")
+        folder = os.path.dirname(os.path.abspath(args.output))
+        if not os.path.isdir(folder):
+            raise ValueError(f"--output: {args.output}: folder {folder} does not exist")
+    if not os.path.isfile(args.prior):
+        raise ValueError(f"--prior: {args.prior}: " + ("file does not exist" if not os.path.exists(args.prior) else "is not a file"))
+    from cbct import io
+
+    volume, grid = io.read_volume(args.prior)
+    if grid is None:
+        raise ValueError(f"--prior: {args.prior}: no volume grid stored (expected an HDF5/TIFF volume written by cbct, "
+                         "or a raw file with its sidecar)")
+    select = args.select or "hough"
+    candidates = args.candidates or "reachable"
+    t0 = time.perf_counter()
+    directions = sphere_directions(n_cand)
+    n_reachable = None
+    if candidates == "reachable":
+        from robots import solve_poses
+
+        reach = solve_poses(*view_poses(directions, sid, iso_det)).reachable
+        n_reachable = int(reach.sum())
+        if n_reachable < n_views:
+            raise ValueError(f"--views: the robots reach {n_reachable} of {n_cand} candidate directions, fewer than "
+                             f"{n_views} (more with --n-candidates)")
+        directions = directions[reach]
+    chosen = salient_views(volume, grid, n_views, method=select, candidates=directions, source_distance_mm=sid)
+    select_seconds = time.perf_counter() - t0
+    if chosen.n_views < n_views:
+        raise ValueError(f"--views: only {chosen.n_views} of {n_views} views are more than 3 deg apart among the "
+                         f"{directions.shape[0]} candidates (more with --n-candidates)")
+    info = {
+        "prior": os.path.abspath(args.prior),
+        "select": select,
+        "candidates": candidates,
+        "n_candidates": n_cand,
+        "n_reachable_candidates": n_reachable,
+        "source_to_isocentre_mm": sid,
+        "isocentre_to_detector_mm": iso_det,
+        "requested_directions": chosen.directions.tolist(),
+        "scores": chosen.scores.tolist(),
+        "gains": chosen.gains.tolist(),
+        "coverage": chosen.coverage,
+        "select_seconds": select_seconds,
+    }
+    src, det = view_poses(chosen.directions, sid, iso_det)
+    try:
+        plan = plan_poses(src, det, method="exact" if args.method == "exact" else "heuristic", open_path=args.open,
+                          time_limit=10.0 if args.time_limit is None else args.time_limit,
+                          skip_unreachable=args.skip_unreachable, seed=args.seed, info=info)
+    except ValueError as exc:
+        message = str(exc)
+        if message.startswith("views: view"):
+            raise ValueError(f"--prior: chosen {message[len('views: '):]}; --skip-unreachable plans the others, "
+                             "--candidates reachable chooses among reachable views only") from None
+        raise
+    if args.output is not None:
+        from cbct.planfile import write_plan
+
+        from ._common import provenance
+
+        write_plan(args.output, plan, provenance("plan", args))
+    out = plan.to_dict()
+    if args.json:
+        out["output"] = args.output
+        print(json.dumps(out))
+        return 0
+    w = sys.stdout.write
+    w(f"views        {plan.n_views} of {plan.n_requested} chosen by {select} from {directions.shape[0]} "
+      f"{'reachable ' if candidates == 'reachable' else ''}directions (coverage {chosen.coverage:.3f})\n")
+    w(f"order        {' '.join(str(i) for i in plan.view_index)} ({'closed tour' if plan.closed else 'open path'})\n")
+    w(f"moves        {' '.join(f'{t:.2f}' for t in plan.move_times_s)} s\n")
+    w(f"given order  {plan.given_order_s:.3f} s\n")
+    w(f"random order {plan.random_order_s:.3f} s\n")
+    w(f"optimised    {plan.total_time_s:.3f} s\n")
+    w(f"lower bound  {plan.lower_bound_s:.3f} s ({'optimal' if plan.optimal else 'not proven optimal'})\n")
+    w(f"solver time  {plan.solve_seconds:.3f} s (view choice {select_seconds:.3f} s)\n")
+    for i, reason in plan.unreachable:
+        w(f"unreachable  view {i}: {reason}\n")
+    if args.output is not None:
+        w(f"wrote        {args.output}\n")
     return 0
 
 
