@@ -40,6 +40,9 @@ _LAZY = {
     "tv_denoise": "cbct.iterative",
     "transmission_noise": "cbct.noise",
     "expected_variance": "cbct.noise",
+    "calibrate_from_markers": "cbct.marker_calibration",
+    "detect_markers": "cbct.marker_calibration",
+    "pose_errors": "cbct.marker_calibration",
 }
 
 __all__ = [*_LAZY, "__version__"]

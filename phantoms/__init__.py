@@ -4,7 +4,8 @@
   primitives (densities add where they overlap) with ``.voxelize(grid)`` (supersampled partial
   volume) and ``.line_integrals(geometry)`` (exact chords, Warp kernel on CPU or CUDA);
 * :func:`shepp_logan_3d`, :func:`ball`, :func:`cylinder` -- ready-made phantoms;
-* :func:`sine_phantom` -- the chapter-5 sine-wave bar phantom for :func:`cbct.metrics.mtf`.
+* :func:`sine_phantom` -- the chapter-5 sine-wave bar phantom for :func:`cbct.metrics.mtf`;
+* :func:`marker_phantom` -- steel balls on a helix or two rings, for geometry calibration.
 """
 
 from .analytic import Cylinder, Ellipsoid, EllipsoidPhantom, Phantom, ball, cylinder, euler_zxz
@@ -14,6 +15,7 @@ from .shepp_logan import (
     SHEPP_LOGAN_DENSITIES,
     shepp_logan_3d,
 )
+from .markers import PMMA_DENSITY_PER_MM, STEEL_DENSITY_PER_MM, MarkerPhantom, marker_phantom
 from .sine import DEFAULT_MTF_FREQUENCIES, SineLayout, SinePhantom, sine_phantom
 
 __all__ = [
@@ -32,4 +34,8 @@ __all__ = [
     "SinePhantom",
     "SineLayout",
     "DEFAULT_MTF_FREQUENCIES",
+    "MarkerPhantom",
+    "marker_phantom",
+    "STEEL_DENSITY_PER_MM",
+    "PMMA_DENSITY_PER_MM",
 ]
