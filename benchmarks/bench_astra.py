@@ -341,10 +341,12 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
         for key, out in ours_fp.items():
             rows.append({"name": f"forward accuracy/ours {key} vs analytic line integrals", **base, "seconds": None,
                          "rate": _rel(out, exact), "rate_unit": "rel. L2 error"})
-        for key, ref in ((f"joseph-texture-half-quads ({one} planes)", "astra fp d2d"),
-                         (f"joseph-texture-half-quads ({p['planes'][1]} planes)", "astra fp d2d"),
-                         (f"h2h {one}", "astra fp h2h")):
-            rows.append({"name": f"speed/ASTRA FP3D time over ours {key}", **base, "seconds": None,
+        for key, ref, what in ((f"joseph-texture-half-quads ({one} planes)", "astra fp d2d", "device->device"),
+                               (f"joseph-texture-half-quads ({p['planes'][1]} planes)", "astra fp d2d",
+                                "device->device"),
+                               (f"h2h {one}", "astra fp h2h", "host->host")):
+            label = key if key.startswith("joseph") else f"joseph-texture-half-quads ({one} planes)"
+            rows.append({"name": f"speed/ASTRA FP3D time over ours {label}, {what}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
         del ours_fp, astra_fp, sino_dev, fp_host, vol_dev
     except Exception as exc:
@@ -372,8 +374,10 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
                               time_call(lambda: cbct.fdk_backproject(proj_host, geometry, grid, view_weights=1.0,
                                                                      device=device, backprojector="half"),
                                         device=device, repeat=max(2, repeat // 2)), updates, "GUPS")
-        for key, ref in (("bp half", "astra bp d2d"), ("bp columns", "astra bp d2d"), ("bp h2h", "astra bp h2h")):
-            rows.append({"name": f"speed/ASTRA BP3D time over ours {key}", **base, "seconds": None,
+        for key, ref, label in (("bp half", "astra bp d2d", "fdk_backproject (half), device->device"),
+                                ("bp columns", "astra bp d2d", "fdk_backproject (columns), device->device"),
+                                ("bp h2h", "astra bp h2h", "fdk_backproject (half), host->host")):
+            rows.append({"name": f"speed/ASTRA BP3D time over ours {label}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
         del bp_dev, bp_host, sino_dev
     except Exception as exc:
@@ -421,8 +425,10 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
                          "note": f"best-fit scale {scale:.4g}"})
         rows.append({"name": "fdk agreement/ours (columns) vs ASTRA FDK_CUDA (central FOV)", **base, "seconds": None,
                      "rate": _rel(ours_vol["columns"], astra_vol, mask), "rate_unit": "rel. L2 diff"})
-        for key, ref in (("fdk columns", "astra fdk d2d"), ("fdk half", "astra fdk d2d"), ("fdk h2h", "astra fdk h2h")):
-            rows.append({"name": f"speed/ASTRA FDK time over ours {key}", **base, "seconds": None,
+        for key, ref, label in (("fdk columns", "astra fdk d2d", "cbct.fdk (columns), device->device"),
+                                ("fdk half", "astra fdk d2d", "cbct.fdk (half), device->device"),
+                                ("fdk h2h", "astra fdk h2h", "cbct.fdk (columns), host->host")):
+            rows.append({"name": f"speed/ASTRA FDK time over ours {label}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
     except Exception as exc:
         failed("fdk", exc)
