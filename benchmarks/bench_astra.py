@@ -123,18 +123,32 @@ class AstraOps:
                                 volume, sinogram)
         return self._links[key][:2]
 
+    @staticmethod
+    def _settle(*arrays):
+        """Wait for Warp's queued work on device arrays before ASTRA reads or writes them (Warp
+        runs on its own stream, ASTRA on its own)."""
+        for a in arrays:
+            if not isinstance(a, np.ndarray) and hasattr(a, "device"):
+                import warp as wp
+
+                wp.synchronize_device(a.device)
+                return
+
     def fp(self, volume, sinogram):
         """``sinogram[:] = FP(volume)`` (ASTRA layouts)."""
+        self._settle(volume, sinogram)
         vid, pid = self._ids(volume, sinogram)
         self.astra.experimental.do_composite_FP(self.projector, [vid], [pid])
 
     def bp(self, sinogram, volume):
         """``volume[:] = BP(sinogram)``."""
+        self._settle(volume, sinogram)
         vid, pid = self._ids(volume, sinogram)
         self.astra.experimental.do_composite_BP(self.projector, [vid], [pid])
 
     def fdk(self, sinogram, volume):
         """``volume[:] = FDK_CUDA(sinogram)`` with the Ram-Lak filter, full scan."""
+        self._settle(volume, sinogram)
         vid, pid = self._ids(volume, sinogram)
         cfg = self.astra.astra_dict("FDK_CUDA")
         cfg["ReconstructionDataId"] = vid
