@@ -27,7 +27,10 @@ import functools
 
 import numpy as np
 
+from . import quad_variants
 from .timing import synchronize, time_call
+
+quad_variants.register()  # the runners-up become _Backprojector kernel names in this process
 
 REFERENCE = dict(views=360, detector=(374, 1014), pitch=(0.388, 0.776), sid=647.7, sdd=647.7 + 520.7, voxel=0.5)
 
@@ -64,11 +67,11 @@ VARIANTS = {
     "texture": ("texture", None),
     "voxel": ("voxel", None),
 }
-# the quad-stack column kernels (kernels.quad_backprojection): 8 or 16 voxels per thread,
-# float32 or float16 quads, element-wise or wide loads; timed on CUDA only (on the CPU the
-# columns-long kernel is the one used)
-QUAD_VARIANTS = {name: (name, None) for name in ("quads-wide", "quads-half2", "quads-half-wide", "quads-half-wide-clamp",
-                                                 "quads16-half2")}
+# the quad-stack column kernels (kernels.quad_backprojection): the library's two (quads-wide is
+# CUDA "columns", quads-half2 is "half") and the runners-up of benchmarks/quad_variants.py, 8 or 16
+# voxels per thread, float32 or float16 quads; timed on CUDA only (on the CPU the columns-long
+# kernel is the one used)
+QUAD_VARIANTS = {name: (name, None) for name in ("quads-wide", "quads-half2", *quad_variants.VARIANTS)}
 VARIANTS.update(QUAD_VARIANTS)
 
 

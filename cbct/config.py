@@ -115,7 +115,6 @@ ALGORITHMS = ("fdk", "sirt", "cgls", "fista-tv")
 PROJECTORS = ("siddon", "joseph")  # cbct.operator.MATCHED_METHODS (not imported: the config loads without Warp)
 #: iterations when the config does not say
 DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20, "fista-tv": 50}
-_FIELD_KEY = {f: k for k, (f, _) in ALL_KEYS.items()}
 
 
 def _norm_key(key: str) -> str:

@@ -802,30 +802,20 @@ def _zero_negligible_z_steps(matrices: np.ndarray, shape: tuple[int, int, int]) 
     return m
 
 
-# internal kernel names of _Backprojector (benchmarked against the public ones):
-# the quad-stack column kernels of kernels.quad_backprojection, name -> (voxels per column,
-# half-precision quads, wide loads, rows clamped instead of tested, f16x2 row interpolation)
-_QUAD_KERNELS = {"quads-wide": (8, False, True, False, False),  # CUDA "columns"
-                 "quads-half2": (8, True, True, True, True),  # "half"
-                 # runners-up on the H200 (2026-12-17): 53.8, 50.7 and 51.2 ms vs quads-half2's 47.3
-                 "quads-half-wide": (8, True, True, False, False),
-                 "quads-half-wide-clamp": (8, True, True, True, False),
-                 "quads16-half2": (16, True, True, True, True)}
-# (pruned after that run: the narrow-load variants, the 16-voxel columns of float32 and float16
-# quads without half2, and the clamped float32 quads, all slower; see benchmarks/NOTES-gpu.md)
+# The quad-stack column kernels of kernels.quad_backprojection that the library runs, internal
+# name of _Backprojector -> (voxels per column, float16 quads, rows clamped into the border
+# instead of tested, f16x2 row interpolation).  Benchmarks time other settings of the same
+# kernel factory beside these (benchmarks/quad_variants.py; figures in benchmarks/NOTES-gpu.md).
+_QUAD_KERNELS = {"quads-wide": (8, False, False, False),
+                 "quads-half2": (8, True, True, True)}
 
-
-# What "columns" runs on CUDA unless told otherwise: float32 quads of the filtered stack, one
-# 16-byte load per sample (H100, 512^3 x 360 views of 1014 x 374: 78 ms and FDK on the device in
-# 83 ms, max error 1.6e-4 of the float64 reference, vs 125 ms / 151 ms for the scalar column
-# kernel; benchmarks/RESULTS.md).  The scalar kernel stays for cpu_tuned=False.  (The
-# streaming planner books the quad stack of each view chunk: cbct.streaming._kernel_copy_bytes.)
+# What "columns" runs on CUDA unless told otherwise (cpu_tuned=False keeps the scalar column
+# kernel): float32 quads of the filtered stack, one 16-byte load per sample, exact bilinear
+# weights; the fastest exact kernel in benchmarks/RESULTS.md.  (The streaming planner books the
+# quad stack of each view chunk: cbct.streaming._kernel_copy_bytes.)
 CUDA_COLUMNS_KERNEL = "quads-wide"
-# "half": float16 quads with half2 arithmetic for the bilinear blend (8-byte loads): on an H200,
-# 512^3 x 360 views of 1014 x 374 in 47.3 ms (1022 GUPS; 47.9 ms in a second call), FDK on the
-# device 66 ms, max error 5.2e-4 of the float64 reference, vs 53.8 ms / 3.3e-4 for the float16
-# quads with float32 arithmetic ("quads-half-wide", the H100's 55 ms) in the same run
-# (benchmarks/runs/gpu-h200-reconstruction-*.json)
+# "half": float16 quads with half2 arithmetic for the bilinear blend (8-byte loads), the fastest
+# kernel in benchmarks/RESULTS.md at a relative error of about 5e-4 of the float64 reference.
 HALF_KERNEL = "quads-half2"
 
 
@@ -894,9 +884,8 @@ class _Backprojector:
 
             self.wp.load_module(quad, device=device)
             self.quad = quad
-            self.quad_column, self.quad_half, wide, clamped, self.quad_packed = _QUAD_KERNELS[kernel]
-            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half, wide, clamped,
-                                                             self.quad_packed)
+            self.quad_column, self.quad_half, clamped, self.quad_packed = _QUAD_KERNELS[kernel]
+            self.quad_kernel = quad.backproject_quads_kernel(self.quad_column, self.quad_half, clamped, self.quad_packed)
         if kernel != "voxel":
             from kernels import fast_backprojection as fast
 

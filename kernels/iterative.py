@@ -148,10 +148,3 @@ def tv_dual(x: wp.array3d(dtype=wp.float32), step: float, inv_h: wp.vec3, moment
         candidate = candidate / size
     r[z, y, i] = candidate + momentum * (candidate - q[z, y, i])
     q[z, y, i] = candidate
-
-
-@wp.kernel
-def tv_magnitude(x: wp.array3d(dtype=wp.float32), inv_h: wp.vec3, out: wp.array3d(dtype=wp.float32)):
-    """``out <- |grad x|`` per voxel (its sum is the total variation)."""
-    z, y, i = wp.tid()
-    out[z, y, i] = wp.length(neighbour_difference(x, z, y, i, inv_h))

@@ -3,10 +3,9 @@
 The bilinear sample at detector point ``(col, row)`` needs the four pixels around it.  Here
 they come in one load: ``quads[k, r, c]`` holds pixels ``(r, c), (r, c + 1), (r + 1, c),
 (r + 1, c + 1)`` of view ``k`` of the zero-bordered stack ``(n_views, nv + 2, nu + 2)``
-(:func:`quads_from_padded`), so a sample needs one address computation instead of four and,
-in the ``wide`` variants, one 16-byte load (8 bytes for the half-precision stack) instead of
-four 4-byte ones.  The interpolation is
-done in float32 arithmetic with exact weights, as in
+(:func:`quads_from_padded`), so a sample needs one address computation instead of four and
+one 16-byte load (8 bytes for the half-precision stack) instead of four 4-byte ones.  The
+interpolation is done in float32 arithmetic with exact weights, as in
 :func:`kernels.fast_backprojection.backproject_columns_padded`: this is an exact path (the
 texture unit's 8-bit weights are not used).  ``fast_math``: ``1 / w`` is the hardware
 reciprocal (about 1 ulp), far below the 1e-3 the path must keep.
@@ -184,51 +183,44 @@ def packed_quads_from_padded(
 
 
 @functools.lru_cache(maxsize=None)
-def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False, clamped: bool = False,
-                             packed: bool = False):
-    """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``;
-    ``wide``: quads and matrix rows are read by one wide load each (``matrices`` then is a
-    ``(n_views, 3, 1)`` array of vec4); ``clamped``: sample coordinates are clamped into the
+def backproject_quads_kernel(column: int, half: bool = False, clamped: bool = False, packed: bool = False):
+    """The kernel for columns of ``column`` voxels; ``half``: the quads are ``vec4h``.  Quads and
+    matrix rows are read by one wide load each (``matrices`` is a ``(n_views, 3, 1)`` array of
+    vec4).  ``clamped``: sample coordinates are clamped into the
     zero border instead of tested, so a column's loads carry no branch and are all issued
     before the first is used (a row or column before the stack samples its first border line
     with weight 0, one past it the last border line with weight 1: exactly zero either way; on
     the general path only for views whose depth is positive along the whole column, else the
-    tested loop runs); ``packed`` (with ``half``, ``wide``, ``clamped``): the quads of
+    tested loop runs); ``packed`` (with ``half`` and ``clamped``): the quads of
     :func:`packed_quads_from_padded`, interpolated along the detector row in f16x2 arithmetic.
 
     Launch with ``dim = n_columns * tiles_y * tiles_x * TILE_X * TILE_Y`` (1-D) where
     ``n_columns = ceil((z_stop - z_start) / column)``, ``tiles_x = ceil(nx / TILE_X)``,
     ``tiles_y = ceil(ny / TILE_Y)``."""
-    assert not packed or (half and wide and clamped), "packed quads need half, wide and clamped"
+    assert not packed or (half and clamped), "packed quads need half and clamped"
     quad_type = wp.vec4h if half else wp.vec4
     # what a sample's load leaves in registers until it is interpolated: the float16 bits
-    # (two words) for wide half loads, else four float32
-    raw_words, raw_dtype = (2, wp.uint32) if half and wide else (4, wp.float32)
+    # (two words) for half quads, else four float32
+    raw_words, raw_dtype = (2, wp.uint32) if half else (4, wp.float32)
     raw_type = wp.types.vector(length=raw_words, dtype=raw_dtype)
 
     @wp.func
     def fetch(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
-        if wp.static(wide and half):
+        if wp.static(half):
             return halves_to_float(load_half_quad_raw(quads, k, r, c))
-        elif wp.static(wide):
-            return load_quad(quads, k, r, c)
         else:
-            q = quads[k, r, c]
-            return wp.vec4(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+            return load_quad(quads, k, r, c)
 
     @wp.func
     def fetch_raw(quads: wp.array3d(dtype=quad_type), k: int, r: int, c: int):
-        if wp.static(wide and half):
+        if wp.static(half):
             return load_half_quad_raw(quads, k, r, c)
         else:
             return fetch(quads, k, r, c)
 
     @wp.func
     def row_of(matrices: wp.array3d(dtype=wp.vec4), view: int, r: int):
-        if wp.static(wide):
-            return load_quad(matrices, view, r, 0)
-        else:
-            return matrices[view, r, 0]
+        return load_quad(matrices, view, r, 0)
 
     @wp.func
     def lerp4(q: wp.vec4, fc: float, fr: float):
@@ -240,7 +232,7 @@ def backproject_quads_kernel(column: int, half: bool = False, wide: bool = False
     def interpolate(raw: raw_type, fc: float, fr: float):
         if wp.static(packed):
             return packed_lerp(raw, pack_fraction(fc), fr)
-        elif wp.static(wide and half):
+        elif wp.static(half):
             return lerp4(halves_to_float(raw), fc, fr)
         else:
             return lerp4(raw, fc, fr)

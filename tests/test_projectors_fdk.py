@@ -578,9 +578,9 @@ def test_cpu_column_kernels_match_the_bilinear_reference_on_both_paths(monkeypat
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
+def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device, monkeypatch):
     """The quad-stack column kernels (8 and 16 voxels per thread, float32 and float16 quads,
-    element-wise and wide loads, rows tested or clamped into the border)
+    rows tested or clamped into the border, f16x2 row interpolation)
     on circular views (constant column and depth along z) and tilted random poses in one
     call, in two view chunks, with a grid whose planes are not a multiple of the column length
     and whose x, y are not multiples of the 32 x 8 thread tiles, against the float64 reference."""
@@ -595,7 +595,16 @@ def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device):
     weights = rng.uniform(0.5, 1.5, g.n_views)
     ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
     m = _voxel_matrices(g, grid)
-    for name, (column, half, wide, clamped, packed) in _QUAD_KERNELS.items():
+    kernels = dict(_QUAD_KERNELS)  # the library's settings, and the benchmarks' where the tree has them
+    try:
+        from benchmarks import quad_variants
+    except ImportError:  # the installed package without the source tree's benchmarks/
+        pass
+    else:
+        quad_variants.register(kernels)
+        assert len(kernels) == 5 and {c for c, *_ in kernels.values()} == {8, 16}
+    for name, (column, half, clamped, packed) in kernels.items():
+        monkeypatch.setitem(_QUAD_KERNELS, name, (column, half, clamped, packed))
         bp = _Backprojector(grid, device, name)
         bp.add(filtered[:3], m[:3], weights[:3])
         bp.add(filtered[3:], m[3:], weights[3:])
