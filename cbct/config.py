@@ -229,6 +229,7 @@ def parse_config(text: str, source: str = "<config>") -> tuple[dict, dict]:
     """
     values: dict[str, str] = {}
     lines: dict[str, int] = {}
+    text = text[1:] if text.startswith("\ufeff") else text  # a byte-order mark is not part of the first key
     for number, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
@@ -333,7 +334,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         if not os.path.isfile(path):
             raise ValueError(f"{path}: config file does not exist" if not os.path.exists(path) else f"{path}: is not a file")
         try:
-            with open(path, encoding="utf-8") as f:
+            with open(path, encoding="utf-8-sig") as f:  # a byte-order mark is not part of the first key
                 text = f.read()
         except UnicodeDecodeError:
             raise ValueError(f"{path}: not a text file (expected 'key: value' lines)") from None

@@ -68,6 +68,12 @@ def _as_poses(name: str, value, n: int | None = None) -> np.ndarray:
     return arr
 
 
+# Warp arrays hold their strides in bytes as 32-bit integers: one detector image or one volume
+# plane of float32 quads (16 bytes a sample, as the quad samplers store them) must stay below
+# 2**31 bytes, i.e. 2**26 samples (8192 x 8192) with a margin for padding.
+MAX_PLANE_ELEMENTS = 2**26
+
+
 def _check_shape(shape) -> tuple[int, int]:
     try:
         nv, nu = (int(x) for x in shape)
@@ -75,6 +81,8 @@ def _check_shape(shape) -> tuple[int, int]:
         raise ValueError(f"detector shape: expected (nv, nu) of two positive integers, got {shape!r}") from None
     if nv <= 0 or nu <= 0 or (nv, nu) != tuple(shape):
         raise ValueError(f"detector shape: expected (nv, nu) of two positive integers, got {shape!r}")
+    if nv * nu > MAX_PLANE_ELEMENTS:
+        raise ValueError(f"detector shape: expected at most {MAX_PLANE_ELEMENTS} pixels (nv x nu), got {nv} x {nu}")
     return nv, nu
 
 
@@ -530,6 +538,12 @@ def _triple(name: str, value, kind=float) -> tuple:
     return tuple(kind(x) for x in arr)
 
 
+# Voxel sizes the float32 kernels resolve (1 nm to 1 km): outside, positions and their
+# differences lose all precision or underflow to zero.
+VOXEL_SIZE_RANGE_MM = (1e-6, 1e6)
+_MAX_GRID_SIDE = 2**31 - 1
+
+
 @dataclass(frozen=True)
 class VolumeGrid:
     """A regular voxel grid in the world frame.
@@ -556,9 +570,16 @@ class VolumeGrid:
         shape = _triple("grid shape", self.shape, int)
         if any(n <= 0 for n in shape) or not np.allclose(np.atleast_1d(self.shape), np.atleast_1d(self.shape).astype(int)):
             raise ValueError(f"grid shape: expected positive integers (nz, ny, nx), got {self.shape!r}")
+        if any(n > _MAX_GRID_SIDE for n in shape) or shape[1] * shape[2] > MAX_PLANE_ELEMENTS:
+            raise ValueError(f"grid shape: expected at most {_MAX_GRID_SIDE} voxels a side and {MAX_PLANE_ELEMENTS} a "
+                             f"plane (ny x nx; the kernels index in 32-bit integers), got {shape}")
         size = _triple("voxel_size_mm", self.voxel_size_mm)
         if not all(np.isfinite(s) and s > 0 for s in size):
             raise ValueError(f"voxel_size_mm: expected positive finite sizes, got {self.voxel_size_mm!r}")
+        if not all(VOXEL_SIZE_RANGE_MM[0] <= s <= VOXEL_SIZE_RANGE_MM[1] for s in size):
+            # the kernels work in float32: a size like 1e-320 is zero there and gives an all-zero volume
+            raise ValueError(f"voxel_size_mm: expected sizes from {VOXEL_SIZE_RANGE_MM[0]:g} to "
+                             f"{VOXEL_SIZE_RANGE_MM[1]:g} mm, got {self.voxel_size_mm!r}")
         if self.origin_mm is None:
             nz, ny, nx = shape
             origin = tuple(-(n - 1) / 2.0 * s for n, s in zip((nx, ny, nz), size))

@@ -139,6 +139,68 @@ _RAW_DTYPE = "<f4"
 _WRITE_BLOCK_BYTES = 64 << 20  # raw writes go out in slabs of about this size (bounded extra memory)
 
 
+# -- damaged files ------------------------------------------------------------------------------
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+_FORMAT_NAMES = {"raw": "raw file", "hdf5": "HDF5 file", "tiff": "TIFF"}
+
+
+@contextlib.contextmanager
+def _file_errors(path: str, library_value_errors: bool = False):
+    """Whatever a reading library raises on a damaged file -- Pillow's ``TypeError: Missing
+    dimensions``, ``SyntaxError``, ``KeyError``, ``EOFError``, ``struct.error``, ``zlib.error``,
+    h5py's ``OSError``/``RuntimeError``/``KeyError`` -- becomes one ``ValueError`` naming the
+    file (an operating-system error keeps its reason: permission denied, I/O error).  Pillow's
+    warnings about damaged tags are dropped (the error says what matters).  ``MemoryError``
+    passes through (the command line reports it with its own advice)."""
+    import warnings
+
+    kind = _FORMAT_NAMES.get(FORMATS.get(os.path.splitext(path)[1].lower(), ""), "file")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            yield
+        except ValueError as exc:
+            # ours (naming the file, or an argument) pass; inside a library call (library_value_errors)
+            # a ValueError such as Pillow's "broken data stream" means a damaged file
+            if not library_value_errors or str(exc).startswith(path):
+                raise
+            raise ValueError(f"{path}: damaged or unsupported {kind} ({_first_line(exc)})") from None
+        except MemoryError:
+            raise
+        except OSError as exc:
+            if exc.errno is not None and exc.strerror:
+                raise ValueError(f"{path}: {exc.strerror}") from None
+            raise ValueError(f"{path}: damaged or unsupported {kind} ({_first_line(exc)})") from None
+        except Exception as exc:  # noqa: BLE001 - any other failure inside the library means a damaged file
+            raise ValueError(f"{path}: damaged or unsupported {kind} ({_first_line(exc)})") from None
+
+
+def _tiff_errors(path: str):
+    """:func:`_file_errors` around Pillow calls (whose ValueErrors mean a damaged file)."""
+    return _file_errors(path, library_value_errors=True)
+
+
+def _names_damaged_file(func):
+    """Decorator for a reader whose first argument is a file name (or an array, passed through):
+    every failure reading the file is a ``ValueError`` naming it (:func:`_file_errors`)."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(source, *args, **kwargs):
+        if not isinstance(source, (str, bytes, os.PathLike)):
+            return func(source, *args, **kwargs)
+        path = os.fsdecode(source)
+        library = FORMATS.get(os.path.splitext(path)[1].lower()) in ("hdf5", "tiff")
+        with _file_errors(path, library_value_errors=library):
+            return func(source, *args, **kwargs)
+
+    return wrapper
+
+
 def file_format(path, what: str | None = None) -> str:
     """``"raw"``, ``"hdf5"`` or ``"tiff"`` from the extension of ``path`` (case-insensitive).
 
@@ -246,6 +308,7 @@ def _raw_dtype(dtype) -> np.dtype:
     return d
 
 
+@_names_damaged_file
 def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = False) -> np.ndarray:
     """Read a headerless raw file of ``shape`` samples of ``dtype`` (C order).
 
@@ -316,7 +379,7 @@ def _numeric_lines(path, what: str) -> list[tuple[int, str]]:
     """(line number, content) of the non-blank, non-comment lines of a text file."""
     path = _require_file(path)
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8-sig") as f:  # a byte-order mark is not part of the first line
             text = f.read()
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text file (expected {what})") from None
@@ -328,6 +391,7 @@ def _numeric_lines(path, what: str) -> list[tuple[int, str]]:
     return lines
 
 
+@_names_damaged_file
 def read_angles(path, expected_count: int | None = None) -> np.ndarray:
     """Read an angles file: one view angle per line, in DEGREES.  Returns float64 degrees.
 
@@ -416,6 +480,7 @@ def _geometry_from_rows(path, rows, line_numbers, shape) -> Geometry:
         raise ValueError(f"{path}: {exc}") from None
 
 
+@_names_damaged_file
 def read_poses(path, shape, expected_count: int | None = None) -> Geometry:
     """Read a pose file (one view per line, ``sx sy sz dx dy dz ux uy uz vx vy vz`` in mm).
 
@@ -444,6 +509,7 @@ def write_poses(path, geometry: Geometry) -> None:
     )
 
 
+@_names_damaged_file
 def read_cone_vec(path, shape, expected_count: int | None = None) -> Geometry:
     """Read an ASTRA ``cone_vec`` text file (rows of 12 numbers, whitespace- or comma-separated).
 
@@ -560,6 +626,7 @@ def _read_geometry_h5(f, path) -> Geometry:
         raise ValueError(f"{path}: {exc}") from None
 
 
+@_names_damaged_file
 def read_projections_h5(path, *, geometry: bool = True):
     """Read ``(projections float32 (n_views, nv, nu), Geometry)`` from an HDF5 file.
 
@@ -588,6 +655,7 @@ def write_volume_h5(path, volume, grid: VolumeGrid, *, compression=None, compres
             out.write(start, volume[start : start + 16])
 
 
+@_names_damaged_file
 def read_volume_h5(path):
     """Read ``(volume float32 (nz, ny, nx), VolumeGrid)`` from an HDF5 file.
 
@@ -607,6 +675,7 @@ def read_volume_h5(path):
     return data, grid
 
 
+@_names_damaged_file
 def provenance_h5(path) -> dict:
     """The root attributes (provenance) of an HDF5 file written by this module."""
     with _open_h5(path) as f:
@@ -630,6 +699,10 @@ def write_tiff_stack(path, stack, *, metadata: dict | None = None, compression: 
         raise ValueError(f"stack: expected a non-empty 3-D array (pages, rows, columns), got shape {stack.shape}")
     if compression not in (None, "deflate"):
         raise ValueError(f"compression: expected None or 'deflate', got {compression!r}")
+    if compression is None:
+        from .limits import check_free_disk
+
+        check_free_disk(path, 4.0 * stack.size + 8192 * stack.shape[0])  # pixels and page headers
     description = json.dumps({"cbct": metadata or {}}, separators=(",", ":"))
 
     def page(k):
@@ -645,6 +718,34 @@ def write_tiff_stack(path, stack, *, metadata: dict | None = None, compression: 
         page(0).save(tmp, append_images=(page(k) for k in range(1, stack.shape[0])), **save)
 
 
+def _open_tiff(path: str):
+    """``PIL.Image.open(path)`` checked to be a TIFF; errors as :func:`_tiff_errors` (call it inside)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        im = Image.open(path)
+    except UnidentifiedImageError:
+        raise ValueError(f"{path}: not a TIFF image") from None
+    if im.format != "TIFF":
+        im.close()
+        raise ValueError(f"{path}: not a TIFF image (found {im.format})")
+    return im
+
+
+def _check_tiff_pages(path: str, im) -> tuple[int, tuple[int, int]]:
+    """``(pages, (columns, rows))`` of an open TIFF, with its pixel data bounded: a damaged or
+    crafted header claiming more pixels than the host has memory for is refused."""
+    from .limits import check_host_memory
+
+    n = int(getattr(im, "n_frames", 1))
+    size = tuple(int(x) for x in im.size)
+    if n < 1 or min(size) < 1:
+        raise ValueError(f"{path}: TIFF with {n} pages of {size[0]} x {size[1]} pixels, expected a non-empty stack")
+    check_host_memory(f"{path}: {n} pages of {size[0]} x {size[1]} float32 pixels", 4.0 * n * size[0] * size[1],
+                      "read it block by block (the streaming paths, --memory) or check the file")
+    return n, size
+
+
 def _description_metadata(im) -> dict:
     raw = im.tag_v2.get(_TIFF_DESCRIPTION) if hasattr(im, "tag_v2") else None
     if isinstance(raw, str) and raw.startswith('{"cbct"'):
@@ -655,43 +756,42 @@ def _description_metadata(im) -> dict:
 
 def _tiff_metadata(path) -> dict:
     """The cbct metadata of a TIFF file's first page (without reading the pixels)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
+    path = _require_file(path)
+    with _tiff_errors(path):
+        with _open_tiff(path) as im:
             return _description_metadata(im)
-    except UnidentifiedImageError:
-        raise ValueError(f"{path}: not a TIFF image") from None
 
 
+@_names_damaged_file
 def read_tiff_stack(path):
     """Read a multi-page greyscale TIFF as ``(float32 array (pages, rows, columns), metadata)``.
 
     ``metadata`` is the dict this module stored in the ImageDescription, or ``{}``.  Integer
-    pages are converted to float32 exactly (up to 24-bit values); colour pages are an error.
+    pages are converted to float32 exactly (up to 24-bit values); colour pages are an error,
+    and so is a damaged file (a ``ValueError`` naming it, whatever Pillow raised).
     """
-    from PIL import Image, UnidentifiedImageError
-
     path = _require_file(path)
-    try:
-        im = Image.open(path)
-    except UnidentifiedImageError:
-        raise ValueError(f"{path}: not a TIFF image") from None
-    with im:
-        if im.format != "TIFF":
-            raise ValueError(f"{path}: not a TIFF image (found {im.format})")
+    with _tiff_errors(path), _open_tiff(path) as im:
         metadata = _description_metadata(im)
-        n = getattr(im, "n_frames", 1)
-        size = im.size
+        n, size = _check_tiff_pages(path, im)
         out = np.empty((n, size[1], size[0]), dtype=np.float32)
         for k in range(n):  # pages (slices or views), not pixels
-            im.seek(k)
-            if im.size != size:
-                raise ValueError(f"{path}: page {k} is {im.size[0]}x{im.size[1]}, expected {size[0]}x{size[1]} like page 0")
-            if im.mode not in ("F", "I", "I;16", "I;16B", "I;16L", "L"):
-                raise ValueError(f"{path}: page {k} has pixel mode {im.mode}, expected greyscale")
-            out[k] = np.asarray(im)
+            _read_tiff_page(path, im, k, size, out[k])
     return out, metadata
+
+
+def _read_tiff_page(path: str, im, k: int, size, out) -> None:
+    im.seek(k)
+    if im.size != size:
+        raise ValueError(f"{path}: page {k} is {im.size[0]}x{im.size[1]}, expected {size[0]}x{size[1]} like page 0")
+    if im.mode not in ("F", "I", "I;16", "I;16B", "I;16L", "L"):
+        raise ValueError(f"{path}: page {k} has pixel mode {im.mode}, expected greyscale")
+    try:
+        out[...] = np.asarray(im)
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - Pillow's "broken data stream", a short page, a bad decoder
+        raise ValueError(f"{path}: cannot read page {k} ({_first_line(exc)})") from None
 
 
 def window_image(image, window=None, *, bits: int = 8) -> np.ndarray:
@@ -900,6 +1000,18 @@ def _tiff_writer(path, shape, metadata, compression):
             os.unlink(tmp)
 
 
+def _check_space(path, shape, compression) -> None:
+    """Refuse, before anything is written, an output the disk cannot hold: float32 ``shape``
+    (uncompressed; a compressed file's size is unknown and not checked), twice that for a TIFF
+    stack, which is staged in a raw file beside it."""
+    from .limits import check_free_disk
+
+    if compression:
+        return
+    nbytes = 4 * int(np.prod(shape, dtype=np.float64))
+    check_free_disk(path, nbytes * (2 if file_format(path) == "tiff" else 1))
+
+
 @contextlib.contextmanager
 def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
     """Context manager for writing a volume file slab by slab; yields a :class:`BlockWriter`.
@@ -909,6 +1021,7 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
     its previous contents.  Memory stays bounded by the blocks written.
     """
     fmt = file_format(path)
+    _check_space(path, grid.shape, compression)
     if fmt == "raw":
         with _raw_writer(path, grid.shape) as out:
             yield out
@@ -933,6 +1046,7 @@ def projections_writer(path, geometry: Geometry, *, compression=None, attrs=None
     :class:`BlockWriter` of shape ``(n_views, nv, nu)``.  Atomic like :func:`volume_writer`."""
     fmt = file_format(path)
     shape = (geometry.n_views, *geometry.shape)
+    _check_space(path, shape, compression)
     if fmt == "raw":
         with _raw_writer(path, shape) as out:
             yield out
@@ -951,6 +1065,7 @@ def projections_writer(path, geometry: Geometry, *, compression=None, attrs=None
             yield out
 
 
+@_names_damaged_file
 def read_volume(path, grid: VolumeGrid | None = None):
     """Read a volume by extension; returns ``(volume float32 (nz, ny, nx), VolumeGrid | None)``.
 
@@ -999,6 +1114,7 @@ def write_projections(path, projections, geometry: Geometry, *, compression=None
             out.write(start, projections[start : start + step])
 
 
+@_names_damaged_file
 def read_projections(path, shape=None, *, mmap: bool = False):
     """Read projections by extension; returns ``(float32 (n_views, nv, nu), Geometry | None)``.
 
@@ -1080,8 +1196,10 @@ def _array_reader(name: str, array, shape, what: str) -> BlockReader:
         def read_h5(a, b):
             try:
                 return np.asarray(array[a:b], dtype=np.float32)
-            except (OSError, RuntimeError) as exc:
-                raise ValueError(f"{dataset_name}: cannot read [{a}:{b}] ({str(exc).splitlines()[0] if str(exc) else exc})") from None
+            except MemoryError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - h5py's OSError, RuntimeError, KeyError on damaged data
+                raise ValueError(f"{dataset_name}: cannot read [{a}:{b}] ({_first_line(exc)})") from None
 
         reader = BlockReader(dataset_name, array.shape, read_h5)
     else:
@@ -1130,39 +1248,29 @@ def _h5_reader(path: str, dataset: str, what: str) -> tuple[BlockReader, object]
 
 
 def _tiff_reader(path: str) -> tuple[BlockReader, dict]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        im = Image.open(path)
-    except UnidentifiedImageError:
-        raise ValueError(f"{path}: not a TIFF image") from None
-    try:
-        if im.format != "TIFF":
-            raise ValueError(f"{path}: not a TIFF image (found {im.format})")
-        metadata = _description_metadata(im)
-        n = getattr(im, "n_frames", 1)
-        size = im.size
-    except BaseException:
-        im.close()
-        raise
+    with _tiff_errors(path):
+        im = _open_tiff(path)
+        try:
+            metadata = _description_metadata(im)
+            n = int(getattr(im, "n_frames", 1))
+            size = tuple(int(x) for x in im.size)
+            if n < 1 or min(size) < 1:
+                raise ValueError(f"{path}: TIFF with {n} pages of {size[0]} x {size[1]} pixels, expected a non-empty stack")
+        except BaseException:
+            im.close()
+            raise
 
     def read(a, b):
         out = np.empty((b - a, size[1], size[0]), dtype=np.float32)
-        for k in range(a, b):  # pages (slices or views), not pixels
-            try:
-                im.seek(k)
-                if im.size != size:
-                    raise ValueError(f"{path}: page {k} is {im.size[0]}x{im.size[1]}, expected {size[0]}x{size[1]} like page 0")
-                if im.mode not in ("F", "I", "I;16", "I;16B", "I;16L", "L"):
-                    raise ValueError(f"{path}: page {k} has pixel mode {im.mode}, expected greyscale")
-                out[k - a] = np.asarray(im)
-            except (OSError, EOFError, SyntaxError) as exc:
-                raise ValueError(f"{path}: cannot read page {k} ({exc})") from None
+        with _tiff_errors(path):
+            for k in range(a, b):  # pages (slices or views), not pixels
+                _read_tiff_page(path, im, k, size, out[k - a])
         return out
 
     return BlockReader(path, (n, size[1], size[0]), read, im.close), metadata
 
 
+@_names_damaged_file
 def open_projections_reader(source, shape=None) -> BlockReader:
     """A :class:`BlockReader` of projections ``(n_views, nv, nu)`` from a file or an array.
 
@@ -1206,6 +1314,7 @@ def open_projections_reader(source, shape=None) -> BlockReader:
     return reader
 
 
+@_names_damaged_file
 def open_volume_reader(source, grid: VolumeGrid | None = None) -> BlockReader:
     """A :class:`BlockReader` of a volume ``(nz, ny, nx)`` (z slabs) from a file or an array.
 
@@ -1256,6 +1365,7 @@ def open_volume_reader(source, grid: VolumeGrid | None = None) -> BlockReader:
     return reader
 
 
+@_names_damaged_file
 def projections_file_geometry(path) -> Geometry | None:
     """The geometry stored in an HDF5 or TIFF projections file (None for raw or when absent),
     read without the projection data."""
@@ -1275,11 +1385,13 @@ def projections_file_geometry(path) -> Geometry | None:
         raise ValueError(f"{path}: bad geometry metadata in the TIFF description ({exc})") from None
 
 
+@_names_damaged_file
 def projections_file_shape(path) -> tuple[int, ...] | None:
     """Shape stored in an HDF5 or TIFF projections file without reading the data (None for raw)."""
     return _stored_shape(path, "projections")
 
 
+@_names_damaged_file
 def volume_file_shape(path) -> tuple[int, ...] | None:
     """Shape stored in an HDF5 or TIFF volume file without reading the data (None for raw)."""
     return _stored_shape(path, "volume")
@@ -1293,10 +1405,8 @@ def _stored_shape(path, dataset: str):
     if fmt == "hdf5":
         with _open_h5(path) as f:
             return tuple(_dataset(f, path, dataset, 3, "a 3-D array").shape)
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return (getattr(im, "n_frames", 1), im.size[1], im.size[0])
-    except UnidentifiedImageError:
-        raise ValueError(f"{path}: not a TIFF image") from None
+    with _tiff_errors(path), _open_tiff(path) as im:
+        n, size = int(getattr(im, "n_frames", 1)), tuple(int(x) for x in im.size)
+    if n < 1 or min(size) < 1:
+        raise ValueError(f"{path}: TIFF with {n} pages of {size[0]} x {size[1]} pixels, expected a non-empty stack")
+    return (n, size[1], size[0])

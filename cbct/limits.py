@@ -15,6 +15,7 @@ import os
 __all__ = [
     "INT32_MAX",
     "MAX_RAY_STEPS",
+    "max_ray_steps",
     "check_kernel_count",
     "host_memory_available",
     "check_host_memory",
@@ -24,10 +25,18 @@ __all__ = [
 ]
 
 INT32_MAX = 2**31 - 1
-# Ray-marching steps per ray.  The kernels count steps in int32; far below that, the time is the
-# limit: 2**20 steps per ray is 512 times the dissertation's 2048 (and the step is then well
-# below a micrometre for any volume this package reconstructs).
-MAX_RAY_STEPS = 1 << 20
+# Steps (or planes) per ray of the ray-marching kernels.  They count in int32 and place the
+# samples at float32 fractions (k + 1/2) / n, exact only up to 2**24.  Below that the time is
+# the limit (it grows with the steps, and a launch cannot be interrupted): the cap is 1024 steps
+# per voxel of the longest side, 256 times the dissertation's density (2048 steps for 512
+# voxels), and at least 4096 for small grids.
+MAX_RAY_STEPS = 1 << 24
+RAY_STEPS_PER_VOXEL = 1024
+
+
+def max_ray_steps(grid_shape) -> int:
+    """The most steps per ray the projectors take for a grid of ``grid_shape`` voxels."""
+    return int(min(MAX_RAY_STEPS, max(4096, RAY_STEPS_PER_VOXEL * max(int(n) for n in grid_shape))))
 
 
 def format_bytes(n: float) -> str:

@@ -29,6 +29,7 @@ import numpy as np
 
 from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid  # noqa: F401 (shared with fdk, streaming)
+from .limits import max_ray_steps
 
 __all__ = ["forward_project", "backproject"]
 
@@ -330,11 +331,23 @@ def _ray_sampling(method: str, n_steps, step_mm, grid: VolumeGrid) -> tuple[int,
         if isinstance(step_mm, bool) or not isinstance(step_mm, (int, float, np.integer, np.floating)) \
                 or not np.isfinite(step_mm) or step_mm <= 0:
             raise ValueError(f"step_mm: expected a positive step length in mm, got {step_mm!r}")
+        # the longest chord is the grid's diagonal: its step count must stay countable (the kernel's
+        # int(ceil(chord / step)) would otherwise overflow and take one step)
+        diagonal = float(np.linalg.norm(np.asarray(grid.shape[::-1]) * np.asarray(grid.voxel_size_mm)))
+        shortest = diagonal / max_ray_steps(grid.shape)
+        if step_mm < shortest:
+            raise ValueError(f"step_mm: expected at least {shortest:.3g} mm (at most {max_ray_steps(grid.shape)} steps "
+                             f"over the grid's {diagonal:.4g} mm diagonal), got {step_mm!r}")
         return 1, float(step_mm)
     if n_steps is None:
         n_steps = 2 * max(grid.shape)
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
+    limit = max_ray_steps(grid.shape)
+    if n_steps > limit:
+        raise ValueError(f"n_steps: expected at most {limit} steps per ray for a grid of {max(grid.shape)} voxels a side "
+                         f"(cbct.limits.max_ray_steps: the kernels count in 32-bit integers and the time grows with "
+                         f"the steps), got {n_steps}")
     return int(n_steps), 0.0
 
 

@@ -246,6 +246,12 @@ class StudyConfig:
                              "use projector='raymarch'")
         if self.ray_steps is not None and not _positive_int(self.ray_steps):
             raise ValueError(f"ray_steps: expected a positive integer, got {self.ray_steps!r}")
+        if self.ray_steps is not None:
+            from .limits import max_ray_steps
+
+            if self.ray_steps > max_ray_steps((self.size,)):
+                raise ValueError(f"ray_steps: expected at most {max_ray_steps((self.size,))} steps per ray for size "
+                                 f"{self.size} (cbct.limits.max_ray_steps), got {self.ray_steps}")
         if not isinstance(self.mtf, bool):
             raise ValueError(f"mtf: expected true or false, got {self.mtf!r}")
         if self.cutoff > 1:
@@ -333,9 +339,13 @@ def load_config(path: str, **overrides) -> StudyConfig:
     """
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            content = fh.read()
+        # a byte-order mark (some editors write one) is not part of the first key
+        data = tomllib.loads(content.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
     except FileNotFoundError:
         raise ValueError(f"{path}: study config file not found") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a folder, expected a study config file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
     except UnicodeDecodeError:

@@ -52,7 +52,7 @@ def read_costs_csv(path) -> np.ndarray:
     checks are the solvers' :func:`planning.tsp.validate_costs`).
     """
     try:
-        with open(path, "r", encoding="utf-8") as fh:
+        with open(path, "r", encoding="utf-8-sig") as fh:
             text = fh.read()
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text CSV file") from None
@@ -82,7 +82,7 @@ def read_view_configurations(path, robot: str = "utr", degrees: bool = False):
     limits, revolute = ROBOTS[robot]
     n_joints = limits.shape[0]
     try:
-        with open(path, "r", encoding="utf-8") as fh:
+        with open(path, "r", encoding="utf-8-sig") as fh:
             lines = [ln.strip() for ln in fh.read().splitlines()]
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a text CSV file") from None

@@ -448,8 +448,13 @@ def read_measurements_csv(path, chain: DHChain) -> tuple[np.ndarray, np.ndarray]
     ``(q, measured)`` in mm / rad.  Malformed files raise ``ValueError`` naming file, line and column.
     """
     path = os.fspath(path)
-    with open(path, newline="") as f:
-        rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    try:  # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first column's name
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a UTF-8 text CSV file (byte {exc.start}: {exc.reason})") from None
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a CSV file ({exc})") from None
     if not rows:
         raise ValueError(f"{path}: empty file, expected a header line and data rows")
     header = [c.strip().lower() for c in rows[0]]

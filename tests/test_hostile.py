@@ -99,3 +99,163 @@ def test_study_resume_recomputes_damaged_partial_files(tmp_path):
     # the damaged files were replaced by good ones
     with np.load(partial / "case3_seed0.npz") as data:
         assert "record" in data.files
+
+
+# -- item 1: damaged TIFF (and HDF5) inputs are ValueErrors naming the file ----------------------
+def _tiny_tiff(path, compression=None):
+    from cbct import VolumeGrid, io
+
+    volume = np.arange(4 * 5 * 6, dtype=np.float32).reshape(4, 5, 6)
+    io.write_volume(path, volume, VolumeGrid((4, 5, 6), 1.0), compression=compression)
+    return volume
+
+
+def _damage_second_page(data: bytearray, tag: int, value: int) -> bytearray:
+    """Set ``tag``'s (SHORT or LONG) value in the second page's directory of a little-endian TIFF."""
+    ifd = int.from_bytes(data[4:8], "little")
+    n = int.from_bytes(data[ifd:ifd + 2], "little")
+    ifd = int.from_bytes(data[ifd + 2 + 12 * n:ifd + 6 + 12 * n], "little")
+    for k in range(int.from_bytes(data[ifd:ifd + 2], "little")):
+        entry = ifd + 2 + 12 * k
+        if int.from_bytes(data[entry:entry + 2], "little") == tag:
+            data[entry + 8:entry + 10] = value.to_bytes(2, "little")
+            return data
+    raise AssertionError(f"no tag {tag}")
+
+
+# each damage gave the issue's traceback (or another non-ValueError) from Pillow
+DAMAGES = {"truncated": lambda d: d[: len(d) // 2], "header": lambda d: d[:8],
+           "pixel-mode": lambda d: _damage_second_page(d, 262, 77),  # SyntaxError: unknown pixel mode
+           "width": lambda d: _damage_second_page(d, 256, 0),  # ValueError without the file name
+           "strip-offset": lambda d: _damage_second_page(d, 273, 60000)}  # OSError: image file is truncated
+
+
+@pytest.mark.parametrize("damage", sorted(DAMAGES))
+def test_damaged_tiff_is_a_value_error_naming_the_file(tmp_path, damage):
+    from cbct import io
+
+    path = tmp_path / "v.tif"
+    volume = _tiny_tiff(path)
+    data = DAMAGES[damage](bytearray(path.read_bytes()))
+    bad = tmp_path / "bad.tif"
+    bad.write_bytes(bytes(data))
+    raised = 0
+    for read in (io.read_volume, io.read_projections, io.volume_file_shape, io.projections_file_shape,
+                 lambda p: io.open_volume_reader(p).read(0, 4), io.projections_file_geometry):
+        try:
+            result = read(str(bad))
+        except ValueError as exc:
+            assert str(bad) in str(exc) and "\n" not in str(exc), exc
+            raised += 1
+        else:  # where the reader noticed nothing, what it returns is right
+            if isinstance(result, tuple) and isinstance(result[0], np.ndarray):
+                assert np.array_equal(result[0], volume)
+            elif isinstance(result, np.ndarray):
+                assert np.array_equal(result, volume)
+            elif isinstance(result, tuple):
+                assert result == volume.shape
+    assert raised >= 2, raised  # at least the two readers of the pixels
+    # the command line: one line naming the file, exit status 2
+    (tmp_path / "angles.txt").write_text("0\n90\n180\n270\n")
+    cfg = tmp_path / "scan.cfg"
+    cfg.write_text(_config_text(volume="bad.tif", output="out.raw", n_views=4, size=6, nu=6, nv=5))
+    message = one_error_line(run_cli(["backproject", str(cfg), "-q"]), "backproject")
+    assert str(bad) in message, message
+
+
+def _config_text(*, volume, output, n_views, size, nu=5, nv=6, angles="angles.txt", extra=""):
+    return ("input file volume: {v}\ninput file angles: {a}\noutput file: {o}\nnumber of projections: {n}\n"
+            "voxel size (isotropic): 1\nisocenter: {iso}\ndetector element size x (mm): 1\n"
+            "detector element size y (mm): 1\nnumber of detectors x: {nu}\nnumber of detectors y: {nv}\n"
+            "source to isocenter: 100\nisocenter to detector: 50\nvolume size: {s}\ndevice: cpu\n{extra}").format(
+        v=volume, a=angles, o=output, n=n_views, iso=-(size - 1) / 2, nu=nu, nv=nv, s=size, extra=extra)
+
+
+# -- items 3 and 8: step counts, voxel sizes and other numbers the kernels cannot take -----------
+def test_ray_step_counts_are_range_checked_before_any_kernel(tmp_path):
+    from cbct import VolumeGrid, circular_geometry, forward_project
+    from cbct.limits import max_ray_steps
+    from cbct.projectors import _ray_sampling
+
+    grid = VolumeGrid((6, 6, 6), 1.0)
+    geometry = circular_geometry(np.linspace(0, 3, 2), 100.0, 150.0, 1.0, (4, 5))
+    volume = np.ones(grid.shape, np.float32)
+    cap = max_ray_steps(grid.shape)
+    assert cap == 6 * 1024  # 1024 a voxel of the longest side, at least 4096, at most 2**24
+    assert max_ray_steps((2, 3)) == 4096 and max_ray_steps((512,)) == 512 * 1024 and max_ray_steps((10**6,)) == 2**24
+    assert _ray_sampling("raymarch", cap, None, grid) == (cap, 0.0)
+    for method in ("raymarch", "joseph"):
+        for steps in (cap + 1, 4294967360, 10**12):  # 4294967360 = 2**32 + 64 ran 64 steps; 10**12 gave -0.0
+            with pytest.raises(ValueError, match=rf"^n_steps: expected at most {cap} steps per ray"):
+                forward_project(volume, geometry, grid, method=method, n_steps=steps, device="cpu")
+    diagonal = np.sqrt(3) * 6
+    assert _ray_sampling("raymarch", None, diagonal / cap, grid)[1] == pytest.approx(diagonal / cap)
+    with pytest.raises(ValueError, match=r"^step_mm: expected at least 0\.00169 mm"):  # 1e-12 took one step a ray
+        forward_project(volume, geometry, grid, method="raymarch", step_mm=1e-12, device="cpu")
+    # the command line names the options
+    (tmp_path / "angles.txt").write_text("0\n90\n")
+    np.zeros((2, 6, 5), "<f4").tofile(tmp_path / "proj.raw")
+    volume.astype("<f4").tofile(tmp_path / "vol.raw")
+    cfg = tmp_path / "scan.cfg"
+    cfg.write_text(_config_text(volume="proj.raw", output="out.raw", n_views=2, size=6))
+    for options, option in ((["--method", "raymarch", "--steps", "1000000000000"], "--steps"),
+                            (["--method", "joseph", "--steps", "1000000000"], "--steps"),
+                            (["--method", "raymarch", "--step-mm", "1e-12"], "--step-mm")):
+        message = one_error_line(run_cli(["project", str(cfg), str(tmp_path / "vol.raw"), "-o", str(tmp_path / "p.raw"),
+                                          *options, "-q"]), "project")
+        assert message.startswith(option + ": expected at"), message
+    assert not (tmp_path / "p.raw").exists()
+
+
+def test_degenerate_grids_and_options_are_refused_naming_the_option(tmp_path):
+    from cbct import Geometry, VolumeGrid
+    from cbct.geometry import MAX_PLANE_ELEMENTS
+
+    with pytest.raises(ValueError, match="^voxel_size_mm: expected sizes from 1e-06 to 1e"):
+        VolumeGrid((8, 8, 8), 1e-320)  # was accepted: an all-zero volume
+    with pytest.raises(ValueError, match="^grid shape: expected at most"):
+        VolumeGrid((1, 8193, 8192), 1.0)
+    VolumeGrid((1, 8192, 8192), 1.0)
+    with pytest.raises(ValueError, match="^detector shape: expected at most"):
+        Geometry(np.zeros((1, 3)), np.ones((1, 3)), [[1, 0, 0]], [[0, 1, 0]], (MAX_PLANE_ELEMENTS, 2))
+    out = str(tmp_path / "ph.raw")
+    for options, option in ((["--voxel-size", "1e-320"], "--voxel-size"), (["--supersample", "100"], "--supersample")):
+        message = one_error_line(run_cli(["phantom", "ball", out, "--size", "8", *options, "-q"]), "phantom")
+        assert message.startswith(option + ": "), message
+    message = one_error_line(run_cli(["study", "--voxel-size", "1e-320", "--out", str(tmp_path / "s"), "-q"]), "study")
+    assert message.startswith("--voxel-size: "), message
+    # --memory too small: the planner's "memory:" is the option the user typed
+    (tmp_path / "angles.txt").write_text("0\n90\n")
+    np.zeros((2, 6, 5), "<f4").tofile(tmp_path / "proj.raw")
+    cfg = tmp_path / "scan.cfg"
+    cfg.write_text(_config_text(volume="proj.raw", output="out.raw", n_views=2, size=6))
+    message = one_error_line(run_cli(["backproject", str(cfg), "--memory", "100", "-q"]), "backproject")
+    assert message.startswith("--memory: 100 B is too small"), message
+    assert not (tmp_path / "out.raw").exists()
+
+
+# -- item 7: messages that name the file; byte-order marks -----------------------------------------
+def test_text_inputs_with_a_byte_order_mark_or_bad_bytes(tmp_path):
+    from cbct.config import load_config
+    from cbct.study import load_config as load_study
+    from robots.calibration import read_measurements_csv, robot_chain, write_measurements_csv
+
+    (tmp_path / "angles.txt").write_bytes(b"\xef\xbb\xbf0\n90\n")
+    np.zeros((2, 6, 5), "<f4").tofile(tmp_path / "proj.raw")
+    text = _config_text(volume="proj.raw", output="out.raw", n_views=2, size=6)
+    (tmp_path / "plain.cfg").write_text(text)
+    (tmp_path / "bom.cfg").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    plain, bom = load_config(tmp_path / "plain.cfg"), load_config(tmp_path / "bom.cfg")
+    assert bom.grid == plain.grid and np.array_equal(bom.geometry.source, plain.geometry.source)
+    (tmp_path / "s.toml").write_bytes(b"\xef\xbb\xbf[study]\nsize = 24\n")
+    assert load_study(str(tmp_path / "s.toml")).size == 24
+    chain = robot_chain("utr")
+    q = np.zeros((3, chain.n_joints))
+    csv_path = tmp_path / "m.csv"
+    write_measurements_csv(csv_path, chain, q, np.ones((3, 3)))
+    good = read_measurements_csv(csv_path, chain)
+    csv_path.write_bytes(b"\xef\xbb\xbf" + csv_path.read_bytes())  # spreadsheet export
+    assert all(np.array_equal(a, b) for a, b in zip(read_measurements_csv(csv_path, chain), good))
+    csv_path.write_bytes(csv_path.read_bytes() + b"\xff\xfe,1\n")
+    with pytest.raises(ValueError, match=rf"^{csv_path}: not a UTF-8 text CSV file"):
+        read_measurements_csv(csv_path, chain)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import os
 
-from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, say
+from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, run_with_option_names, say
 
 HELP = ("FDK reconstruction from a back-projector config file (dissertation appendix format); "
         "'algorithm: sirt', 'cgls' or 'fista-tv' in the config reconstructs iteratively")
@@ -34,6 +34,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    # the streaming planner names its budget "memory:"; the user typed --memory
+    return run_with_option_names(_run, args, {"memory": "--memory"})
+
+
+def _run(args) -> int:
     from cbct import io
     from cbct.config import check_backproject_files, load_config
     from cbct.progress import ProgressBar
@@ -105,6 +110,11 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
         raise ValueError(f"--memory: {format_bytes(budget)} is too small: {cfg.algorithm.upper()} keeps the whole "
                          f"projection stack and its work arrays in memory ({format_bytes(need)}); give at least that, "
                          "or use 'algorithm: fdk', which streams")
+    from cbct.limits import check_host_memory
+
+    check_host_memory(f"{cfg.path or 'config'}: {cfg.algorithm.upper()} on {cfg.n_projections} views and a "
+                      f"{' x '.join(map(str, cfg.grid.shape[::-1]))} volume (projections and work arrays)", need,
+                      "use fewer views or a smaller volume, or 'algorithm: fdk', which streams under --memory")
     say(args, f"cbct backproject: {cfg.summary()}; device {device}")
     for note in cfg.notes + notes:
         say(args, f"cbct backproject: note: {note}")

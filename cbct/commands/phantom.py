@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from ._common import add_common, analytic_phantom, cli_device, describe_output, provenance, say
+from ._common import add_common, analytic_phantom, cli_device, describe_output, provenance, run_with_option_names, say
 
 HELP = "write a Shepp-Logan, sine-wave or ball phantom volume"
 KINDS = ("shepp-logan", "sine", "ball")
@@ -74,14 +74,23 @@ def _grid(args):
     return VolumeGrid((size, size, size), voxel, origin), None
 
 
+# API argument names in errors -> the options the user typed
+_OPTION_OF = {"voxel_size_mm": "--voxel-size", "supersample": "--supersample", "grid shape": "--size",
+              "origin_mm": "--isocenter"}
+
+
 def run(args) -> int:
+    return run_with_option_names(_run, args, _OPTION_OF)
+
+
+def _run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path
     output = os.path.abspath(args.output)
     grid, config_path = _grid(args)
     check_output_path(output, [config_path], "output")
-    if args.supersample < 1:
-        raise ValueError(f"--supersample: expected a positive integer, got {args.supersample}")
+    if not 1 <= args.supersample <= 16:
+        raise ValueError(f"--supersample: expected an integer from 1 to 16, got {args.supersample}")
     if not np.isfinite(args.density) or args.density == 0:
         raise ValueError(f"--density: expected a non-zero finite number, got {args.density}")
     device = cli_device(args.device)

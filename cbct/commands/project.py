@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import os
 
-from ._common import add_common, add_memory, analytic_phantom, choose_device, describe_output, memory_budget, provenance, say
+from ._common import add_common, add_memory, analytic_phantom, choose_device, describe_output, memory_budget, provenance, run_with_option_names, say
 
 HELP = "forward-project a volume file with the geometry of a back-projector config file"
 
@@ -138,6 +138,11 @@ def _noisy(writer, noise: dict):
 
 
 def run(args) -> int:
+    # the streaming planner names its budget "memory:", the projectors "n_steps:"; the user typed the options
+    return run_with_option_names(_run, args, {"memory": "--memory", "n_steps": "--steps", "step_mm": "--step-mm"})
+
+
+def _run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path, load_config
     from cbct.progress import ProgressBar
@@ -170,6 +175,10 @@ def run(args) -> int:
             raise ValueError(f"--step-mm: expected a positive step length in mm, got {args.step_mm}")
         if args.method != "raymarch" or args.steps is not None:
             raise ValueError("--step-mm: only used with --method raymarch, and not with --steps")
+    if volume_path is not None:  # steps the kernels can count, before any work
+        from cbct.projectors import _ray_sampling
+
+        _ray_sampling(args.method, args.steps, args.step_mm, cfg.grid)
 
     head = cfg.geometry_summary()
     for note in cfg.notes:
