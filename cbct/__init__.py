@@ -43,6 +43,7 @@ _LAZY = {
     "calibrate_from_markers": "cbct.marker_calibration",
     "detect_markers": "cbct.marker_calibration",
     "pose_errors": "cbct.marker_calibration",
+    "refine_poses": "cbct.refine",
 }
 
 __all__ = [*_LAZY, "__version__"]

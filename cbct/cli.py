@@ -33,6 +33,7 @@ COMMANDS = {
     "phantom": "write a Shepp-Logan, sine-wave or ball phantom volume",
     "study": "positioning-error sensitivity study (dissertation chapter 5)",
     "calibrate": "simulate and fit a robot calibration (dissertation chapter 2)",
+    "refine": "marker-free correction of each view's pose from the projections (writes a pose file)",
     "plan": "order views for the shortest imaging time (dissertation chapter 4)",
 }
 

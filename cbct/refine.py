@@ -1,0 +1,254 @@
+"""Marker-free pose refinement: each view's pose corrected from the object's own projections.
+
+Alternates reconstruction and 2D/3D registration (as Wicklein et al.'s online calibration, which
+the dissertation cites for correcting misalignment), coarse to fine:
+
+1. reconstruct (FDK) with the current poses;
+2. for every view at once, a damped Gauss-Newton step on that view's pose parameters that
+   lowers ``|| A_v x - p_v ||^2``, the misfit between the measured projection ``p_v`` and the
+   reprojection of the reconstruction ``x`` with the matched projector ``A`` (Joseph or
+   Siddon, :class:`cbct.Projector`).  The Jacobian comes from forward differences: one
+   reprojection of *all* views per parameter (each view's parameter moved at once; the views
+   are independent), so a step costs ``1 + n_parameters`` reprojections plus one to check it.
+   A view whose misfit does not fall keeps its pose and gets more damping;
+3. the mean correction over the views is taken off every step: a correction common to all
+   views (the whole scanner moving) only moves the reconstruction, so the refined poses keep
+   the nominal geometry's position and orientation on average (the gauge);
+4. repeat; then the same on a finer detector binning and voxel grid.
+
+Parameters per view (any subset, :data:`PARAMETERS`), in the view's current detector frame
+(unit ``u``, unit ``v``, normal ``n`` towards the detector):
+``detector_u``, ``detector_v``, ``detector_n`` (mm), ``detector_roll`` (rad, right-handed about ``n``),
+``detector_tilt_u``, ``detector_tilt_v`` (rad, about ``u`` / ``v``), ``source_u``,
+``source_v``, ``source_n`` (mm).  The default fits the four a projection of a compact object
+determines best (shifts along u, v, the normal, and the roll of the detector): a source shift
+across the ray looks almost exactly like a detector shift (they differ only by the parallax
+across the object's depth), the detector's tilts are second-order, and the split of the
+magnification between source and detector distance is invisible.  Fitting more parameters
+lowers the misfit a little further but moves the poses along those near-degenerate directions:
+the refined geometry reproduces the *projections* (the reconstruction improves), not the
+robots' true source and detector positions.
+
+Units: mm and rad.  Everything that touches voxels or pixels runs in Warp kernels on ``device``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
+
+__all__ = ["PARAMETERS", "DEFAULT_PARAMETERS", "RefinementResult", "refine_poses", "apply_pose_corrections",
+           "bin_projections", "bin_geometry"]
+
+#: every pose parameter refine_poses can fit, with its finite-difference step at 1 mm pixels
+PARAMETERS = {
+    "detector_u": 0.05, "detector_v": 0.05, "detector_n": 0.5,
+    "detector_roll": 1e-4, "detector_tilt_u": 2e-3, "detector_tilt_v": 2e-3,
+    "source_u": 0.2, "source_v": 0.2, "source_n": 1.0,
+}
+DEFAULT_PARAMETERS = ("detector_u", "detector_v", "detector_roll", "detector_n")
+_ROTATIONS = {"detector_roll": 2, "detector_tilt_u": 0, "detector_tilt_v": 1}
+
+
+@dataclass(frozen=True, eq=False)
+class RefinementResult:
+    """Result of :func:`refine_poses`.
+
+    Attributes
+    ----------
+    geometry : the refined views (full resolution).
+    cost : the misfit ``sum_v ||A_v x - p_v||^2 / sum_v ||p_v||^2`` after each iteration (relative,
+        at that iteration's level), in order.
+    levels : the binning factor of each entry of ``cost``.
+    corrections : (n_views, n_parameters) total correction of each parameter (mm, rad).
+    parameters : the names of the columns of ``corrections``.
+    """
+
+    geometry: Geometry
+    cost: list = field(default_factory=list)
+    levels: list = field(default_factory=list)
+    corrections: np.ndarray | None = None
+    parameters: tuple = ()
+
+
+def _rotate(vectors, axes, angles):
+    """Rotate ``vectors`` (n, 3) about unit ``axes`` (n, 3) by ``angles`` (n,) (Rodrigues)."""
+    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    dot = np.einsum("ni,ni->n", axes, vectors)[:, None]
+    return vectors * c + np.cross(axes, vectors) * s + axes * dot * (1 - c)
+
+
+def apply_pose_corrections(geometry: Geometry, corrections, parameters=DEFAULT_PARAMETERS) -> Geometry:
+    """``geometry`` with per-view corrections ``(n_views, len(parameters))`` applied, each in the
+    view's own detector frame (see the module docstring): translations first, then the
+    detector's rotations about its centre."""
+    geometry = _check_geometry(geometry)
+    parameters = _check_parameters(parameters)
+    delta = np.asarray(corrections, dtype=np.float64).reshape(geometry.n_views, len(parameters))
+    uh = geometry.u / np.linalg.norm(geometry.u, axis=1)[:, None]
+    vh = geometry.v / np.linalg.norm(geometry.v, axis=1)[:, None]
+    nh = geometry.normal
+    frame = (uh, vh, nh)
+    source, detector, u, v = (np.array(a) for a in (geometry.source, geometry.detector, geometry.u, geometry.v))
+    for k, name in enumerate(parameters):
+        d = delta[:, k][:, None]
+        if name.startswith("source_"):
+            source += d * frame["uvn".index(name[-1])]
+        elif name in ("detector_u", "detector_v", "detector_n"):
+            detector += d * frame["uvn".index(name[-1])]
+    for k, name in enumerate(parameters):
+        if name in _ROTATIONS:
+            axis = frame[_ROTATIONS[name]]
+            u = _rotate(u, axis, delta[:, k])
+            v = _rotate(v, axis, delta[:, k])
+    return Geometry(source, detector, u, v, geometry.shape)
+
+
+def _check_parameters(parameters) -> tuple:
+    if isinstance(parameters, str):
+        parameters = (parameters,)
+    parameters = tuple(parameters)
+    bad = [p for p in parameters if p not in PARAMETERS]
+    if bad or not parameters or len(set(parameters)) != len(parameters):
+        raise ValueError(f"parameters: expected distinct names from {', '.join(PARAMETERS)}, got {parameters!r}")
+    return parameters
+
+
+def bin_projections(projections, factor: int) -> np.ndarray:
+    """Mean over ``factor x factor`` pixel blocks ``(n_views, nv // f, nu // f)`` (trailing rows and
+    columns that do not fill a block are dropped, as :func:`bin_geometry` does)."""
+    p = np.asarray(projections, dtype=np.float32)
+    if factor == 1:
+        return p
+    n, nv, nu = p.shape
+    mv, mu = nv // factor, nu // factor
+    return p[:, : mv * factor, : mu * factor].reshape(n, mv, factor, mu, factor).mean(axis=(2, 4))
+
+
+def bin_geometry(geometry: Geometry, factor: int) -> Geometry:
+    """The geometry of :func:`bin_projections`' output: pixels ``factor`` times larger, centred on
+    the blocks they average."""
+    if factor == 1:
+        return geometry
+    nv, nu = geometry.shape
+    mv, mu = nv // factor, nu // factor
+    # centre of the kept pixels (the first mu * factor columns, mv * factor rows)
+    shift_i = (mu * factor - 1) / 2.0 - (nu - 1) / 2.0
+    shift_j = (mv * factor - 1) / 2.0 - (nv - 1) / 2.0
+    detector = geometry.detector + shift_i * geometry.u + shift_j * geometry.v
+    return Geometry(geometry.source, detector, factor * geometry.u, factor * geometry.v, (mv, mu))
+
+
+def _bin_grid(grid: VolumeGrid, factor: int) -> VolumeGrid:
+    if factor == 1:
+        return grid
+    shape = tuple(max(1, n // factor) for n in grid.shape)
+    size = tuple(factor * s for s in grid.voxel_size_mm)
+    centre = grid.centre_mm
+    nz, ny, nx = shape
+    origin = tuple(c - (n - 1) / 2.0 * s for c, n, s in zip(centre, (nx, ny, nz), size))
+    return VolumeGrid(shape, size, origin)
+
+
+def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameters=DEFAULT_PARAMETERS,
+                 levels=(4, 2, 1), iterations=(6, 4, 3), method: str = "joseph", filter: str = "hann",
+                 device=None, callback=None) -> RefinementResult:
+    """Correct each view's pose so that the projections agree with a reconstruction from them.
+
+    Parameters
+    ----------
+    projections : (n_views, nv, nu) measured line integrals.
+    geometry : the poses the views were meant to have (the robots' nominal poses).
+    grid : the reconstruction grid (the registration reconstructs on it, binned per level).
+    parameters : names from :data:`PARAMETERS` to fit per view (default
+        :data:`DEFAULT_PARAMETERS`: the detector's shifts along u, v and the normal, and its roll).
+    levels : detector and voxel binning factors, coarse to fine (each a positive integer).
+    iterations : reconstruction + registration rounds at each level (one number or one per level).
+    method : the matched projector for the reprojections (``"joseph"`` or ``"siddon"``).
+    filter : FDK's ramp window for the intermediate reconstructions (see :func:`cbct.fdk`).
+    device : None (CUDA if present, else CPU), ``"cpu"``, ``"cuda"``...
+    callback : optional ``callback(level, iteration, cost)`` after each iteration.
+
+    Returns
+    -------
+    :class:`RefinementResult` with the refined geometry and the cost per iteration.
+    """
+    from .device import resolve_device
+    from .fdk import fdk
+    from .operator import Projector
+
+    geometry = _check_geometry(geometry)
+    grid = _check_grid(grid)
+    parameters = _check_parameters(parameters)
+    proj = np.asarray(projections)
+    if proj.shape != (geometry.n_views, *geometry.shape):
+        raise ValueError(f"projections: expected shape {(geometry.n_views, *geometry.shape)} (n_views, nv, nu), got {proj.shape}")
+    if not np.all(np.isfinite(proj)):
+        raise ValueError("projections: contain non-finite values")
+    levels = tuple(levels)
+    if not levels or any(isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1 for f in levels):
+        raise ValueError(f"levels: expected positive integer binning factors, got {levels!r}")
+    if isinstance(iterations, (int, np.integer)):
+        iterations = (int(iterations),) * len(levels)
+    iterations = tuple(iterations)
+    if len(iterations) != len(levels) or any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0
+                                             for i in iterations):
+        raise ValueError(f"iterations: expected one non-negative integer per level ({len(levels)}), got {iterations!r}")
+    if method not in ("joseph", "siddon"):
+        raise ValueError(f"method: expected 'joseph' or 'siddon', got {method!r}")
+    if geometry.n_views < 2:
+        raise ValueError("geometry: refinement needs at least 2 views (the mean correction is fixed at zero)")
+    device = resolve_device(device)
+    n_views, n_par = geometry.n_views, len(parameters)
+    total = np.zeros((n_views, n_par))
+    current = geometry
+    cost_log, level_log = [], []
+    for factor, n_iter in zip(levels, iterations):
+        measured = bin_projections(proj, factor)
+        sub_grid = _bin_grid(grid, factor)
+        norm = float(np.sum(measured.astype(np.float64) ** 2)) or 1.0
+        pitch = float(np.mean(bin_geometry(current, factor).pixel_pitch_mm))
+        steps = np.array([PARAMETERS[p] * (pitch if p not in _ROTATIONS else 1.0) for p in parameters])
+        damping = np.full(n_views, 1e-3)
+
+        def misfit(g, volume):
+            r = Projector(bin_geometry(g, factor), sub_grid, method, device=device)(volume) - measured
+            return r, np.einsum("vab,vab->v", r, r, dtype=np.float64)
+
+        for it in range(n_iter):
+            volume = fdk(measured, bin_geometry(current, factor), sub_grid, filter=filter, device=device)
+            r0, c0 = misfit(current, volume)
+            J = np.empty((n_par, *r0.shape), dtype=np.float32)
+            for k in range(n_par):  # parameters: few; each moves every view at once
+                e = np.zeros((n_views, n_par))
+                e[:, k] = steps[k]
+                rk, _ = misfit(apply_pose_corrections(current, e, parameters), volume)
+                J[k] = (rk - r0) / steps[k]
+            H = np.einsum("kvab,lvab->vkl", J, J, dtype=np.float64)
+            g = np.einsum("kvab,vab->vk", J, r0, dtype=np.float64)
+            # scale-free damping: Levenberg-Marquardt on the diagonal
+            diag = np.einsum("vkk->vk", H)
+            for _ in range(4):
+                A = H + damping[:, None, None] * np.einsum("vk,kl->vkl", diag, np.eye(n_par))
+                delta = -np.linalg.solve(A, g[..., None])[..., 0]
+                delta -= delta.mean(axis=0)  # the gauge: no correction common to all views
+                trial = apply_pose_corrections(current, delta, parameters)
+                _, c1 = misfit(trial, volume)
+                better = c1 < c0
+                if better.mean() > 0.5:
+                    break
+                damping *= 10.0
+            delta[~better] = 0.0
+            delta -= delta.mean(axis=0)
+            damping = np.where(better, np.maximum(damping / 3.0, 1e-6), damping * 10.0)
+            current = apply_pose_corrections(current, delta, parameters)
+            total += delta
+            cost = float(np.sum(np.where(better, c1, c0))) / norm
+            cost_log.append(cost)
+            level_log.append(int(factor))
+            if callback is not None:
+                callback(int(factor), it, cost)
+    return RefinementResult(current, cost_log, level_log, total, parameters)

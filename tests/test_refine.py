@@ -1,0 +1,117 @@
+"""Marker-free pose refinement (issue 26 part 3): cbct.refine_poses and `cbct refine`."""
+
+import json
+
+import numpy as np
+import pytest
+
+import cbct
+from cbct import io
+from cbct import metrics as m
+from cbct.cli import main
+from cbct.marker_calibration import pose_errors, project_points
+from cbct.refine import apply_pose_corrections, bin_geometry, bin_projections, refine_poses
+from phantoms import ball, shepp_logan_3d
+from robots.errors import apply_uniform_errors, draw_unit_errors, table_5_1_cases
+
+
+def test_pose_corrections_move_the_detector_in_its_own_frame():
+    g = cbct.circular_geometry(np.deg2rad([0.0, 90.0]), 600.0, 1100.0, (0.5, 0.8), (20, 30))
+    params = ("detector_u", "detector_v", "detector_n", "detector_roll", "source_u")
+    c = np.array([[1.0, 2.0, 3.0, 0.1, 0.5], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    h = apply_pose_corrections(g, c, params)
+    uh, vh, n = np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), np.array([-1.0, 0, 0])  # view 0's frame
+    assert np.allclose(h.detector[0], g.detector[0] + 1 * uh + 2 * vh + 3 * n)
+    assert np.allclose(h.source[0], g.source[0] + 0.5 * uh)
+    # roll: right-handed about the normal towards the detector (here -x, and u x v = +x), so u
+    # turns away from v by 0.1 rad; lengths kept
+    assert np.allclose(h.u[0], 0.5 * (np.cos(0.1) * uh - np.sin(0.1) * vh))
+    assert np.allclose(h.v[0], 0.8 * (np.sin(0.1) * uh + np.cos(0.1) * vh))
+    assert h[1] == g[1]
+    with pytest.raises(ValueError, match="parameters"):
+        apply_pose_corrections(g, c[:, :1], ("detector_x",))
+
+
+def test_binned_geometry_matches_binned_projections():
+    g = cbct.circular_geometry(np.deg2rad([0.0, 40.0]), 600.0, 1100.0, (0.4, 0.8), (41, 63))
+    ph = ball(6.0, 1.0, (1.0, -2.0, 0.5))
+    fine = ph.line_integrals(g, device="cpu")
+    coarse = ph.line_integrals(bin_geometry(g, 3), device="cpu")
+    binned = bin_projections(fine, 3)
+    assert binned.shape == coarse.shape == (2, 13, 21)
+    # the ball's shadow: the same total and the same centroid (to a small part of a binned pixel)
+    assert binned.sum() == pytest.approx(coarse.sum(), rel=3e-3)
+    jj, ii = np.mgrid[:13, :21]
+    for a in (binned, coarse):
+        a /= a.sum(axis=(1, 2))[:, None, None]
+    assert np.allclose((binned * ii).sum(axis=(1, 2)), (coarse * ii).sum(axis=(1, 2)), atol=0.02)
+    assert np.allclose((binned * jj).sum(axis=(1, 2)), (coarse * jj).sum(axis=(1, 2)), atol=0.02)
+
+
+@pytest.fixture(scope="module")
+def case_6():
+    """The study's scan at a CI size (48^3 voxels of 0.5 mm, 60 views, the reference detector
+    pitch and distances), the modified Shepp-Logan phantom's exact projections, Table 5-1's cases
+    2 and 6 drawn as the study draws them (seed 0), and case 6 refined."""
+    from cbct.study import StudyConfig, nominal_scan
+
+    nominal, grid = nominal_scan(StudyConfig(size=48, views=60, seeds=1, mtf=False))
+    phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
+    mask = m.fov_mask(grid, nominal, margin_px=1.0)
+    gold = cbct.fdk(phantom.line_integrals(nominal, device="cpu"), nominal, grid, device="cpu")
+    cases = {c.number: c for c in table_5_1_cases()}
+    unit = draw_unit_errors(nominal.n_views, 0)
+    error = {}
+    for n in (2, 6):
+        actual = apply_uniform_errors(nominal, unit, cases[n].position_mm, cases[n].orientation_rad)
+        projections = phantom.line_integrals(actual, device="cpu")
+        error[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device="cpu"), gold, mask=mask)
+    result = refine_poses(projections, nominal, grid, levels=(2, 1), iterations=(4, 2), device="cpu")
+    refined = cbct.fdk(projections, result.geometry, grid, device="cpu")
+    error["refined"] = m.relative_error_percent(refined, gold, mask=mask)
+    return nominal, actual, grid, result, error
+
+
+def test_refinement_brings_case_6_to_case_2_quality(case_6):
+    nominal, actual, grid, result, error = case_6
+    assert error[6] > 1.4 * error[2]  # case 6 is much worse than case 2 before refinement
+    assert error["refined"] <= 1.5 * error[2]
+    assert result.cost[-1] < 0.75 * result.cost[0] and result.levels == [2, 2, 2, 2, 1, 1]
+    # the views' projections of the object's points move about 3 pixels; after, under half that
+    pts = np.random.default_rng(0).uniform(-5.0, 5.0, (200, 3))
+    before = np.linalg.norm(project_points(nominal, pts) - project_points(actual, pts), axis=2).mean()
+    after = np.linalg.norm(project_points(result.geometry, pts) - project_points(actual, pts), axis=2).mean()
+    assert after < 0.5 * before
+
+
+@pytest.mark.xfail(strict=True, reason="issue 26's target of recovered source/detector positions within 200 um on "
+                   "average is not met: the images hardly separate source from detector shifts (measured: detector "
+                   "2.2 mm and source 1.7 mm mean error after refinement, 1.75 and 1.72 mm before)")
+def test_refinement_recovers_positions_within_200_um(case_6):
+    nominal, actual, grid, result, error = case_6
+    err = pose_errors(result.geometry, actual)
+    assert err["source_mm"].mean() < 0.2 and err["detector_mm"].mean() < 0.2
+
+
+def test_refine_cli(tmp_path):
+    n_views, shape = 24, (24, 40)
+    g = cbct.circular_geometry(np.linspace(0, 2 * np.pi, n_views, endpoint=False), 200.0, 300.0, (1.0, 1.0), shape)
+    actual = apply_uniform_errors(g, draw_unit_errors(n_views, 1), 1.0, 0.0)
+    io.write_raw(tmp_path / "proj.raw", shepp_logan_3d(fov_mm=20.0).line_integrals(actual, device="cpu"))
+    io.write_angles(tmp_path / "angles.txt", np.linspace(0, 360, n_views, endpoint=False))
+    (tmp_path / "scan.cfg").write_text(
+        "input file volume: proj.raw\ninput file angles: angles.txt\noutput file: out.raw\n"
+        f"number of projections: {n_views}\nvoxel size (isotropic): 1\nisocenter: -9.5\n"
+        "detector element size x (mm): 1\ndetector element size y (mm): 1\n"
+        f"number of detectors x: {shape[1]}\nnumber of detectors y: {shape[0]}\n"
+        "source to isocenter: 200\nisocenter to detector: 100\nvolume size: 20\n")
+    out, record = tmp_path / "refined.txt", tmp_path / "record.json"
+    assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--record", str(record),
+                 "--levels", "1", "--iterations", "2", "--device", "cpu", "-q"]) == 0
+    refined = io.read_poses(out, shape, expected_count=n_views)
+    rec = json.loads(record.read_text())
+    assert rec["levels"] == [1, 1] and rec["cost"][1] <= rec["cost"][0]
+    assert not np.allclose(refined.detector, g.detector)
+    assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--levels", "2,x"]) == 2
+    assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--parameters", "detector_x"]) == 2
+    assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(tmp_path / "no" / "p.txt")]) == 2
