@@ -221,14 +221,16 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         for it in range(n_iter):
             volume = fdk(measured, bin_geometry(current, factor), sub_grid, filter=filter, device=device)
             r0, c0 = misfit(current, volume)
-            J = np.empty((n_par, *r0.shape), dtype=np.float32)
+            n_pix = r0[0].size
+            J = np.empty((n_views, n_par, n_pix), dtype=np.float32)
             for k in range(n_par):  # parameters: few; each moves every view at once
                 e = np.zeros((n_views, n_par))
                 e[:, k] = steps[k]
                 rk, _ = misfit(apply_pose_corrections(current, e, parameters), volume)
-                J[k] = (rk - r0) / steps[k]
-            H = np.einsum("kvab,lvab->vkl", J, J, dtype=np.float64)
-            g = np.einsum("kvab,vab->vk", J, r0, dtype=np.float64)
+                J[:, k] = ((rk - r0) / steps[k]).reshape(n_views, n_pix)
+            # per-view normal equations by batched matrix products (float64 for the solve)
+            H = np.matmul(J, J.transpose(0, 2, 1)).astype(np.float64)
+            g = np.matmul(J, r0.reshape(n_views, n_pix, 1))[..., 0].astype(np.float64)
             # scale-free damping: Levenberg-Marquardt on the diagonal
             diag = np.einsum("vkk->vk", H)
             for _ in range(4):

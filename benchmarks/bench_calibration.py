@@ -1,0 +1,110 @@
+"""Geometry-correction benchmarks (issue 26): marker calibration and marker-free refinement.
+
+Rows (the projections are simulated before the clock starts; kernel compilation is kept out by
+a small warm-up run of the same functions):
+
+* ``marker calibration``: :func:`cbct.calibrate_from_markers` on a case-6 scan (Table 5-1,
+  1.8 mm / 1.2 deg) of a 64-ball helix on the dissertation's 1014 x 374 detector, 1e6 photons
+  per pixel: ball detection, DLT, the 9-parameter fits and the bias correction (numpy/scipy on
+  the host, whatever the device); the mean and largest pose errors after it.
+* ``refine_poses``: :func:`cbct.refine_poses` (default parameters, levels 4, 2, 1 with 4, 2, 1
+  rounds) on a case-6 scan of the modified Shepp-Logan phantom: full size is the dissertation's
+  problem (512^3 voxels of 0.5 mm, 360 views of 1014 x 374); quick (CI, CPU) 48^3 voxels, 60
+  views, the detector cropped to the volume, levels 2, 1 with 4, 2 rounds.  The row gives the
+  relative error against the gold standard (error-free FDK) before and after, and case 2's.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from benchmarks.timing import synchronize
+
+SID, SDD, PITCH = 647.7, 647.7 + 520.7, (0.388, 0.776)
+
+
+def _case(n):
+    from robots.errors import table_5_1_cases
+
+    return {c.number: c for c in table_5_1_cases()}[n]
+
+
+def _marker_row(quick: bool, device) -> dict:
+    import cbct
+    from cbct.marker_calibration import calibrate_from_markers, pose_errors
+    from phantoms import marker_phantom
+    from robots.errors import apply_uniform_errors, draw_unit_errors
+
+    n = 6 if quick else 60
+    nominal = cbct.circular_geometry(np.linspace(0, 2 * np.pi, n, endpoint=False), SID, SDD, PITCH, (374, 1014))
+    mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2)
+    c6 = _case(6)
+    actual = apply_uniform_errors(nominal, draw_unit_errors(n, 3), c6.position_mm, c6.orientation_rad)
+    projections = cbct.transmission_noise(mk.line_integrals(actual, device=device), 1e6, seed=1)
+    calibrate_from_markers(projections[:2], nominal[:2], mk)  # warm-up
+    t0 = time.perf_counter()
+    cal = calibrate_from_markers(projections, nominal, mk)
+    seconds = time.perf_counter() - t0
+    err = pose_errors(cal.geometry, actual)
+    return {"name": "marker calibration", "size": f"{n}x374x1014, 64 balls", "seconds": seconds,
+            "rate": n / seconds, "rate_unit": "views/s",
+            "source_error_mean_mm": float(err["source_mm"].mean()), "source_error_max_mm": float(err["source_mm"].max()),
+            "detector_error_mean_mm": float(err["detector_mm"].mean()),
+            "detector_error_max_mm": float(err["detector_mm"].max()),
+            "orientation_error_max_deg": float(err["orientation_deg"].max()),
+            "balls_used_min": int(cal.detections.n_used.min())}
+
+
+def _refine_row(quick: bool, device) -> dict:
+    import cbct
+    from cbct import metrics as m
+    from cbct.refine import refine_poses
+    from cbct.study import StudyConfig, nominal_scan
+    from phantoms import shepp_logan_3d
+    from robots.errors import apply_uniform_errors, draw_unit_errors
+
+    config = StudyConfig(size=48, views=60, seeds=1, mtf=False) if quick else StudyConfig.full(seeds=1, mtf=False)
+    nominal, grid = nominal_scan(config)
+    levels, iterations = ((2, 1), (4, 2)) if quick else ((4, 2, 1), (4, 2, 1))
+    phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
+    mask = m.fov_mask(grid, nominal, margin_px=1.0)
+    gold = cbct.fdk(phantom.line_integrals(nominal, device=device), nominal, grid, device=device)
+    unit = draw_unit_errors(nominal.n_views, 0)
+    errors = {}
+    for n in (2, 6):
+        c = _case(n)
+        actual = apply_uniform_errors(nominal, unit, c.position_mm, c.orientation_rad)
+        projections = phantom.line_integrals(actual, device=device)
+        errors[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device=device), gold, mask=mask)
+    # warm-up: the same kernels on a tiny problem
+    tiny_nominal, tiny_grid = nominal_scan(StudyConfig(size=16, views=8, seeds=1, mtf=False))
+    refine_poses(phantom.line_integrals(tiny_nominal, device=device), tiny_nominal, tiny_grid, levels=(2, 1),
+                 iterations=(1, 1), device=device)
+    synchronize(device)
+    t0 = time.perf_counter()
+    result = refine_poses(projections, nominal, grid, levels=levels, iterations=iterations, device=device)
+    synchronize(device)
+    seconds = time.perf_counter() - t0
+    refined = m.relative_error_percent(cbct.fdk(projections, result.geometry, grid, device=device), gold, mask=mask)
+    nv, nu = nominal.shape
+    return {"name": "refine_poses case 6", "size": f"{grid.nx}^3, {nominal.n_views}x{nv}x{nu}", "seconds": seconds,
+            "rate": sum(iterations) / seconds, "rate_unit": "rounds/s", "levels": list(levels),
+            "iterations": list(iterations), "relative_error_case6_percent": errors[6],
+            "relative_error_refined_percent": refined, "relative_error_case2_percent": errors[2],
+            "cost": result.cost}
+
+
+def run(quick: bool = False, device=None) -> list[dict]:
+    from cbct.device import resolve_device
+
+    dev = resolve_device(device)
+    return [_marker_row(quick, dev), _refine_row(quick, dev)]
+
+
+if __name__ == "__main__":
+    import sys
+
+    for row in run(quick="--quick" in sys.argv):
+        print(row)
