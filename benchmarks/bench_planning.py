@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+from cbct.device import seconds_since  # planner rows exclude a first run's kernel compilation
+
 from planning import costs as pc
 from planning import gtsp, tsp
 
@@ -71,7 +73,7 @@ def _peers(c, opt, n, seed, quick, rows):
         ints = np.rint(c * (65000.0 / c.max())).astype(np.int64)
         t0 = time.perf_counter()
         tour = fast_tsp.find_tour(ints, duration_seconds=budget)
-        dt = time.perf_counter() - t0
+        dt = seconds_since(t0)
         cost = tsp.tour_cost(c, tour)
         rows.append(_row("peer", n, dt, method="fast-tsp (MIT)", seed=seed, cost=cost, gap_percent=_gap(cost, opt)))
     except ImportError:
@@ -83,7 +85,7 @@ def _peers(c, opt, n, seed, quick, rows):
         ints = np.rint(c * 1e5).astype(np.int64).tolist()
         t0 = time.perf_counter()
         tour = elkai.DistanceMatrix(ints).solve_tsp(runs=1 if quick else 3)
-        dt = time.perf_counter() - t0
+        dt = seconds_since(t0)
         cost = tsp.tour_cost(c, tour[:-1] if tour[0] == tour[-1] else tour)
         rows.append(_row("peer", n, dt, method="elkai (LKH-3, research-only licence)", seed=seed, cost=cost,
                          gap_percent=_gap(cost, opt)))
@@ -96,7 +98,7 @@ def _peers(c, opt, n, seed, quick, rows):
                           ("python-tsp simulated annealing", solve_tsp_simulated_annealing)):
             t0 = time.perf_counter()
             perm, _ = fn(c, max_processing_time=2.0 if quick else 10.0)
-            dt = time.perf_counter() - t0
+            dt = seconds_since(t0)
             cost = tsp.tour_cost(c, perm)
             rows.append(_row("peer", n, dt, method=label, seed=seed, cost=cost, gap_percent=_gap(cost, opt)))
     except ImportError:
@@ -115,7 +117,7 @@ def _peers(c, opt, n, seed, quick, rows):
         params.time_limit.seconds = 2 if quick else 10
         t0 = time.perf_counter()
         sol = routing.SolveWithParameters(params)
-        dt = time.perf_counter() - t0
+        dt = seconds_since(t0)
         idx, tour = routing.Start(0), []
         while not routing.IsEnd(idx):
             tour.append(mgr.IndexToNode(idx))
@@ -139,7 +141,7 @@ def _run_quick(device=None) -> list[dict]:
     q = pc.random_configurations(300, rng=0)
     t0 = time.perf_counter()
     pc.move_time_matrix(q)
-    rows.append(_row("cost-matrix", 300, time.perf_counter() - t0, method="trapezoid, UTR"))
+    rows.append(_row("cost-matrix", 300, seconds_since(t0), method="trapezoid, UTR"))
     for n in (5, 9):
         c = _instance(n, n)
         r = tsp.solve_brute_force(c)
@@ -184,10 +186,10 @@ def run(quick: bool = False, device=None) -> list[dict]:
     q = pc.random_configurations(1000, rng=0)
     t0 = time.perf_counter()
     pc.move_time_matrix(q)
-    rows.append(_row("cost-matrix", 1000, time.perf_counter() - t0, method="trapezoid, UTR"))
+    rows.append(_row("cost-matrix", 1000, seconds_since(t0), method="trapezoid, UTR"))
     t0 = time.perf_counter()
     pc.move_time_matrix(np.c_[q, pc.random_configurations(1000, pc.PA10_JOINT_RANGES, rng=1)], pc.BOTH_LIMITS)
-    rows.append(_row("cost-matrix", 1000, time.perf_counter() - t0, method="trapezoid, UTR + PA-10"))
+    rows.append(_row("cost-matrix", 1000, seconds_since(t0), method="trapezoid, UTR + PA-10"))
 
     # Table 4-1 sizes
     for n in (5, 9, 10, 11, 12, 13, 14, 15):

@@ -6,12 +6,81 @@ Every public name loads on first use (``import cbct`` and the foundation modules
 ARCHITECTURE.md for the layers).
 """
 
+import os
 import sys
 import types
 
-from .lazy import lazy_exports
+__version__ = "0.1.0"  # the package's only version string (pyproject.toml reads it from here)
 
-__version__ = "0.1.0"
+# robotic-cbct installs five top-level packages; four of them have names that other distributions
+# on the package index use too (kernels is common in GPU and ML environments).  Finding another
+# distribution's module under one of those names would fail much later, deep inside a kernel
+# launch, so it is refused here, in one line, before anything else loads.
+_SIBLINGS = ("kernels", "phantoms", "robots", "planning")
+_MARKER = "robotic-cbct"  # each sibling's __init__.py names the distribution in its first lines
+
+
+def _check_siblings() -> None:
+    from importlib.util import find_spec
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the folder holding cbct/
+    fix = "install robotic-cbct into a virtual environment of its own (python -m venv ENV; ENV/bin/pip install ...)"
+    for name in _SIBLINGS:
+        try:
+            spec = find_spec(name)
+        except (ImportError, ValueError):
+            spec = None
+        origin = getattr(spec, "origin", None)
+        if origin is None or not os.path.isfile(origin):
+            raise ImportError(f"cbct: robotic-cbct's package '{name}' is missing from {here}; reinstall robotic-cbct")
+        try:
+            with open(origin, encoding="utf-8", errors="replace") as fh:
+                head = fh.read(2000)
+        except OSError:
+            head = ""
+        ours = os.path.dirname(os.path.dirname(os.path.abspath(origin))) == here and _MARKER in head
+        if not ours:
+            raise ImportError(f"cbct: 'import {name}' finds {origin}, a module of another distribution, not "
+                              f"robotic-cbct's '{name}' package; {fix}")
+    _check_no_other_distribution(here, fix)
+
+
+def _check_no_other_distribution(site_dir: str, fix: str) -> None:
+    """Another distribution installed into the same environment with one of our package names
+    shares the folder (its files mixed with ours); its metadata says so."""
+    try:
+        entries = os.listdir(site_dir)
+    except OSError:
+        return
+    if not any(e.startswith("robotic_cbct") and e.endswith((".dist-info", ".egg-info")) for e in entries):
+        return  # not an installed copy (a source tree): nothing else was installed beside it
+    names = set(_SIBLINGS) | {"cbct"}
+    for entry in entries:
+        if not entry.endswith((".dist-info", ".egg-info")) or entry.startswith("robotic_cbct"):
+            continue
+        meta = os.path.join(site_dir, entry)
+        top = _read_lines(os.path.join(meta, "top_level.txt"))
+        if top is None:  # wheels without top_level.txt list their files in RECORD
+            record = _read_lines(os.path.join(meta, "RECORD")) or []
+            top = {line.split("/", 1)[0] for line in record if "/" in line}
+        clash = sorted(names & set(top))
+        if clash:
+            dist = entry.rsplit(".", 1)[0]
+            raise ImportError(f"cbct: the distribution {dist} installed its own '{clash[0]}' package into "
+                              f"{site_dir}, where robotic-cbct's is; {fix}")
+
+
+def _read_lines(path: str):
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            return {line.strip() for line in fh if line.strip()}
+    except OSError:
+        return None
+
+
+_check_siblings()
+
+from .lazy import lazy_exports  # noqa: E402
 
 # public name -> module that defines it (imported on first access, so `import cbct` stays light)
 _LAZY = {

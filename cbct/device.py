@@ -11,10 +11,12 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable, Sequence, TypeVar
 
-__all__ = ["init_warp", "resolve_device", "cuda_available", "cpu_workers", "cpu_parallel_map"]
+__all__ = ["init_warp", "resolve_device", "cuda_available", "cpu_workers", "cpu_parallel_map",
+           "preload_kernels", "compile_seconds", "seconds_since"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -38,8 +40,116 @@ def init_warp():
                     wp.init()
                 else:
                     _init_without_driver_warning(wp)
+                _watch_compiles(wp)
                 _initialised = True
     return wp
+
+
+# --- first-run kernel compilation -------------------------------------------------------------
+# Warp compiles a module's kernels the first time they run on a device and caches the binary
+# (``wp.config.kernel_cache_dir``, ~/.cache/warp by default).  On a 2-core CPU a first run spends
+# up to a minute there, which a user must be told about, and which no reported timing may count.
+# Every compile in the process passes through ``Module._compile``; wrapping it lets us say so
+# once on stderr before the first compile starts, and record when compiles ran, so
+# :func:`seconds_since` can report compute time without them.
+
+_compile_lock = threading.Lock()
+_compile_intervals: list[tuple[float, float]] = []  # (start, end) of each compile, perf_counter s
+_compile_notice_given = False
+compile_notice_stream = None  # None: sys.stderr at the time of the notice (tests may set a stream)
+
+
+def _compile_notice(wp) -> None:
+    global _compile_notice_given
+    with _compile_lock:
+        if _compile_notice_given:
+            return
+        _compile_notice_given = True
+    stream = compile_notice_stream if compile_notice_stream is not None else sys.stderr
+    try:
+        cache = wp.config.kernel_cache_dir
+    except AttributeError:
+        cache = "~/.cache/warp"
+    # a leading newline ends a progress bar drawn in place, so the notice is never glued to it
+    lead = "\n" if getattr(stream, "isatty", lambda: False)() else ""
+    stream.write(f"{lead}cbct: compiling Warp kernels for this machine (first run only, up to a minute on "
+                 f"a 2-core CPU; cached in {cache})\n")
+    stream.flush()
+
+
+def _watch_compiles(wp) -> None:
+    """Wrap Warp's per-module compile step (once per process): a notice before the first real
+    compile, and the interval of every compile for :func:`seconds_since`."""
+    module_class = getattr(getattr(wp, "_src", None), "context", None)
+    module_class = getattr(module_class, "Module", None)
+    original = getattr(module_class, "_compile", None)
+    if original is None or getattr(original, "_cbct_watched", False):
+        return  # another Warp layout: no notice, timings as measured
+
+    def _compile(self, device=None, output_dir=None, output_name=None, *args, **kwargs):
+        try:
+            cached = (output_dir is not None and output_name is not None and wp.config.cache_kernels
+                      and os.path.exists(os.path.join(os.fspath(output_dir), output_name)))
+        except Exception:  # noqa: BLE001 - never let the notice break a compile
+            cached = False
+        if not cached:
+            _compile_notice(wp)
+        start = time.perf_counter()
+        try:
+            return original(self, device, output_dir, output_name, *args, **kwargs)
+        finally:
+            end = time.perf_counter()
+            if not cached:
+                with _compile_lock:
+                    _compile_intervals.append((start, end))
+
+    _compile._cbct_watched = True
+    module_class._compile = _compile
+
+
+def compile_seconds() -> float:
+    """Wall time this process has spent compiling Warp kernels so far (s; overlaps merged)."""
+    return _compile_time_between(-float("inf"), time.perf_counter())
+
+
+def _compile_time_between(t0: float, t1: float) -> float:
+    with _compile_lock:
+        spans = sorted((max(s, t0), min(e, t1)) for s, e in _compile_intervals if e > t0 and s < t1)
+    total, cur_start, cur_end = 0.0, None, None
+    for s, e in spans:  # merge overlapping compiles (several threads may compile at once)
+        if cur_end is None or s > cur_end:
+            if cur_end is not None:
+                total += cur_end - cur_start
+            cur_start, cur_end = s, e
+        else:
+            cur_end = max(cur_end, e)
+    if cur_end is not None:
+        total += cur_end - cur_start
+    return total
+
+
+def seconds_since(t0: float) -> float:
+    """``time.perf_counter() - t0`` less the time spent compiling Warp kernels meanwhile (s).
+
+    Every time the package reports (the planner's solver time, the study's per-case times,
+    benchmark rows) is measured with this, so a first run's compilation is never counted.
+    """
+    now = time.perf_counter()
+    return max(0.0, now - t0 - _compile_time_between(t0, now))
+
+
+def preload_kernels(modules: Iterable[str], device=None) -> None:
+    """Compile (first run) and load the named kernel modules now, e.g.
+    ``preload_kernels(["kernels.projectors"], "cpu")``, so that a command's compilation happens
+    at one visible moment, before its progress bar starts, rather than inside the first launch.
+    Kernels built per size at run time (``module="unique"``, e.g. the ramp filters) still compile
+    on first use."""
+    from importlib import import_module
+
+    wp = init_warp()
+    device = resolve_device(device)
+    for name in modules:
+        wp.load_module(import_module(name), device=device)
 
 
 def _init_without_driver_warning(wp) -> None:

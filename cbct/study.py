@@ -47,6 +47,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .geometry import Geometry, VolumeGrid, circular_geometry
+from .device import seconds_since
 
 __all__ = ["StudyCase", "StudyConfig", "default_cases", "load_config", "run_study", "study_noise", "noise_seed",
            "METRIC_NAMES"]
@@ -742,7 +743,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
                 result, _ = mtf_of(mtf_actual, None, seed if noisy else None)
                 record["mtf"] = [float(v) for v in result.mtf]
                 record["mtf_raw"] = [float(v) for v in result.raw]
-            record["seconds"] = time.perf_counter() - t0
+            record["seconds"] = seconds_since(t0)  # compute time: a first run's kernel compilation excluded
             saved = {"record": np.array(json.dumps(record)), "centre": volume[centre],
                      "profile_row": volume[centre, grid.ny // 2 + _profile_offset(grid)]}
             _save_npz(path, fingerprint, saved)
@@ -755,7 +756,7 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
             f"RMS={g['rms']:.4g} e={g['relative_error_percent']:.3f}%")
         tracker.next()
 
-    results = _summarise(config, cases, records, gold, grid, nominal, device, time.perf_counter() - started)
+    results = _summarise(config, cases, records, gold, grid, nominal, device, seconds_since(started))
     _write_outputs(out_dir, config, results, records, centre_slices, gold_volume, phantom_volume, grid, sine)
     return results
 

@@ -1,3 +1,4 @@
+# robotic-cbct's 'phantoms' package (import cbct looks for this line to tell it from another distribution's 'phantoms')
 """Analytic and voxel phantoms: 3D Shepp-Logan, sine-wave MTF phantom, balls and cylinders.
 
 * :class:`EllipsoidPhantom` -- an immutable set of :class:`Ellipsoid` and :class:`Cylinder`

@@ -1,3 +1,4 @@
+# robotic-cbct's 'planning' package (import cbct looks for this line to tell it from another distribution's 'planning')
 """View-ordering planner: move-time cost matrices and TSP / generalised-TSP solvers.
 
 Modules: :mod:`planning.costs` (synchronised rest-to-rest move times, Table 4-3 limits),

@@ -32,6 +32,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+# solver times exclude a first run's Warp kernel compilation (the local search is a Warp kernel)
+from cbct.device import seconds_since as _elapsed
 from scipy import sparse
 
 from .costs import UTR_LIMITS, move_time_matrix
@@ -268,7 +271,7 @@ def nearest_branch_plan(d, order, closed: bool = True, first_branch=None) -> Pla
         c = plan_cost(d, o, br, closed)
         if best is None or c < best[1]:
             best = (br, c)
-    return PlanResult(o, best[0], best[1], 0.0, False, time.perf_counter() - t0, "nearest-branch")
+    return PlanResult(o, best[0], best[1], 0.0, False, _elapsed(t0), "nearest-branch")
 
 
 def _tsp_order(m, closed, time_limit, initial=None, exact=True):
@@ -338,7 +341,7 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     from ._lp import RowLP
 
     t0 = time.perf_counter()
-    out_of_time = lambda: time_limit is not None and time.perf_counter() - t0 > time_limit  # noqa: E731
+    out_of_time = lambda: time_limit is not None and _elapsed(t0) > time_limit  # noqa: E731
     n0, k = d.shape[:2]
     dd, n = d, n0
     if not closed:
@@ -487,7 +490,7 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     if status != 0:
         raise RuntimeError("gtsp exact: the root LP is infeasible")
     info.update({"lp_bound": float(lower), "root_subtours": len(subtours), "root_fans": len(fans),
-                 "warm_lp": prob.lp.warm, "root_seconds": time.perf_counter() - t0})
+                 "warm_lp": prob.lp.warm, "root_seconds": _elapsed(t0)})
     best = (ub_order, ub_br)
     gap = ub - lower
     if gap <= tol:
@@ -605,7 +608,7 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
         while True:
             left = None
             if time_limit is not None:
-                left = time_limit - (time.perf_counter() - t0)
+                left = time_limit - (_elapsed(t0))
                 if left <= 0:
                     info["timed_out"] = True
                     done = True
@@ -622,7 +625,7 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
                 xr = xr[: prob.ncol]
             start = None  # a plan violates no cut; after the first round HiGHS keeps no incumbent
             info["milp_rounds"] = info.get("milp_rounds", 0) + 1
-            info.setdefault("milp_seconds", []).append(round(time.perf_counter() - t0, 2))
+            info.setdefault("milp_seconds", []).append(round(_elapsed(t0), 2))
             if status == "infeasible":
                 # nothing in the reduced problem below the cutoff, and every plan outside costs more
                 lower = max(lower, min(cutoff, ub))
@@ -741,7 +744,7 @@ def _local_gtsp(d, order, closed, time_limit, seed=0, lower=-np.inf):
 
     best = descend(np.asarray(order, dtype=np.int64))
     n = len(order)
-    while time.perf_counter() - t0 < time_limit and n >= 8 and best[2] > lower:
+    while _elapsed(t0) < time_limit and n >= 8 and best[2] > lower:
         o = best[0]
         cut = np.sort(rng.choice(np.arange(1, n), 3, replace=False))
         kicked = np.concatenate([o[:cut[0]], o[cut[2]:], o[cut[1]:cut[2]], o[cut[0]:cut[1]]])
@@ -806,16 +809,16 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
 
     if method == "brute_force":
         order, br, c = _brute_force(d, closed)
-        return PlanResult(order, br, plan_cost(d, order, br, closed), c, True, time.perf_counter() - t0,
+        return PlanResult(order, br, plan_cost(d, order, br, closed), c, True, _elapsed(t0),
                           "brute_force")
     if method == "exact":
         # a good plan first: its cost lets the LP fix most variables
         h_order, h_br, h_cost, _ = _heuristic(d, closed, lb_res, None if time_limit is None else 0.3 * time_limit,
                                               restarts, seed)
         if h_cost - lower <= tol(h_cost):
-            return PlanResult(h_order, h_br, h_cost, h_cost, True, time.perf_counter() - t0, "exact",
+            return PlanResult(h_order, h_br, h_cost, h_cost, True, _elapsed(t0), "exact",
                               {"solved_by": "heuristic"})
-        left = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
+        left = None if time_limit is None else max(0.0, time_limit - (_elapsed(t0)))
         (order, br), c, bc_lb, info = _exact_program(d, closed, left, (h_order, h_br, h_cost))
         info["min_pair_bound"] = lower
         info["branches_live"] = int(np.isfinite(d).any(axis=(2, 3)).sum())
@@ -823,13 +826,13 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
         if c > h_cost:
             order, br, c = h_order, h_br, h_cost
         lb = min(max(lower, bc_lb), c)
-        return PlanResult(order, br, c, lb, c - lb <= tol(c), time.perf_counter() - t0, "exact", info)
+        return PlanResult(order, br, c, lb, c - lb <= tol(c), _elapsed(t0), "exact", info)
     if method != "heuristic":
         raise ValueError(f"method: expected 'heuristic', 'exact' or 'brute_force', got {method!r}")
 
     order, br, c, rounds = _heuristic(d, closed, lb_res, time_limit, restarts, seed)
     optimal = c - lower <= tol(c)
-    return PlanResult(order, br, c, min(lower, c), optimal, time.perf_counter() - t0, "heuristic",
+    return PlanResult(order, br, c, min(lower, c), optimal, _elapsed(t0), "heuristic",
                       {"rounds": rounds, "min_pair_bound": lower})
 
 
@@ -856,7 +859,7 @@ def _heuristic(d, closed, lb_res, time_limit, restarts, seed):
         found.append((order, br, c))
         if min(f[2] for f in found) - lower <= tol(min(f[2] for f in found)):
             break
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+        if time_limit is not None and _elapsed(t0) > time_limit:
             break
     found.sort(key=lambda f: f[2])
     order, br, c = found[0]
@@ -866,7 +869,7 @@ def _heuristic(d, closed, lb_res, time_limit, restarts, seed):
     # the search's share counts from the heuristic's start, as the starts' time (the exact
     # solver calls this for its first upper bound and gains little from a longer search)
     search = min(2.0, 0.5 * time_limit) if time_limit is not None else 2.0
-    search = max(0.0, search - (time.perf_counter() - t0))
+    search = max(0.0, search - (_elapsed(t0)))
     if c - lower > tol(c) and n >= 8:
         t_ils = time.perf_counter()
         for i, (o_i, _, _) in enumerate(found):

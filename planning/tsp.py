@@ -43,6 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# solver times exclude a first run's Warp kernel compilation (the local search is a Warp kernel)
+from cbct.device import seconds_since as _elapsed
+
 from .held_karp import held_karp_tour
 
 __all__ = [
@@ -243,7 +246,7 @@ class _Problem:
         optimal = (cost - lb) <= tol if proven is None else bool(proven and (cost - lb) <= max(tol, 1e-7 * cost))
         if optimal:
             lb = cost
-        return TourResult(order, cost, lb, bool(optimal), time.perf_counter() - t0, method, dict(info or {}))
+        return TourResult(order, cost, lb, bool(optimal), _elapsed(t0), method, dict(info or {}))
 
 
 def _tour_matrix_cost(m, tour) -> float:
@@ -452,7 +455,7 @@ def _little_search(m: np.ndarray, to_the_right: bool, upper_tour=None, time_limi
     nodes = 0
     complete = True
     while stack:
-        if (time_limit is not None and time.perf_counter() - t0 > time_limit) or (
+        if (time_limit is not None and _elapsed(t0) > time_limit) or (
             node_limit is not None and nodes >= node_limit
         ):
             complete = False
@@ -523,7 +526,7 @@ def solve_branch_and_bound(costs, open_path: bool = False, start=None, to_the_ri
         upper = prob.tour_from_order(np.asarray(initial_order, dtype=np.int64))
         if sorted(upper.tolist()) != list(range(prob.size)):
             raise ValueError(f"initial_order: expected a permutation of 0..{prob.n - 1}")
-    remaining = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
+    remaining = None if time_limit is None else max(0.0, time_limit - (_elapsed(t0)))
     tour, cost, lower, complete, nodes = _little_search(m, to_the_right, upper, remaining, node_limit)
     name = "to-the-right" if to_the_right else "bnb"
     return prob.result(tour, lower, t0, name, {"nodes": nodes, "complete": complete})
@@ -592,7 +595,7 @@ def solve_exact(costs, open_path: bool = False, start=None, time_limit: float | 
         tour, cost = held_karp_tour(prob.tour_matrix)
         return prob.result(tour, cost, t0, "exact", {"solver": "held_karp"})
     init = None if initial_order is None else prob.tour_from_order(np.asarray(initial_order, dtype=np.int64))
-    remaining = None if time_limit is None else max(0.0, time_limit - (time.perf_counter() - t0))
+    remaining = None if time_limit is None else max(0.0, time_limit - (_elapsed(t0)))
     tour, lower, info = exact_tour(prob.tour_matrix, time_limit=remaining, initial_tour=init, device=device,
                                    verbose=verbose)
     return prob.result(tour, lower, t0, "exact", info)

@@ -1,3 +1,4 @@
+# robotic-cbct's 'robots' package (import cbct looks for this line to tell it from another distribution's 'robots')
 """Robot kinematics (UTR, PA-10-6CE), calibration and positioning-error models.
 
 Modules: :mod:`robots.chain` (DH chains: FK, Jacobian, condition number), :mod:`robots.utr`,

@@ -26,6 +26,8 @@ from cbct.config import load_config, parse_config
 from cbct.geometry import Geometry, VolumeGrid, circular_geometry
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# where the cbct under test comes from (the installed copy, or this tree): subprocesses use the same
+PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(io.__file__)))
 APPENDIX_CFG = os.path.join(REPO, "examples", "appendix.cfg")
 
 
@@ -610,7 +612,7 @@ def test_backproject_bad_input_fails_cleanly(tmp_path, capsys, breaker, existing
 def test_bad_config_in_a_subprocess_prints_one_line_and_no_traceback(tmp_path):
     cfg = _scan_files(tmp_path)
     _break_misspelled_key(tmp_path, cfg)
-    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=PACKAGE_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("CBCT_DEBUG", None)
     r = subprocess.run([sys.executable, "-m", "cbct", "backproject", str(cfg)], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2

@@ -34,6 +34,8 @@ from cbct.cli import main
 from cbct.config import ALL_KEYS, load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# where the cbct under test comes from (the installed copy, or this tree): subprocesses use the same
+PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(io.__file__)))
 
 FUZZ = settings(
     max_examples=int(os.environ.get("CBCT_FUZZ_EXAMPLES", "40")),
@@ -666,7 +668,7 @@ def test_forward_plan_budget_error_matches_where_the_projections_go():
 
 # -- interrupted runs -----------------------------------------------------------------------------
 def _env():
-    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=PACKAGE_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("CBCT_DEBUG", None)
     return env
 

@@ -104,6 +104,15 @@ def add_common(parser, *, device: bool = True) -> None:
     parser.add_argument("--compress", action="store_true", help="compress HDF5 (gzip) or TIFF (deflate) output, losslessly")
 
 
+def check_compress(args, output: str, where: str = "output") -> None:
+    """``--compress`` applies to HDF5 and TIFF outputs only: refused for a raw one."""
+    from cbct.io import file_format
+
+    if getattr(args, "compress", False) and file_format(output, where) == "raw":
+        raise ValueError(f"--compress: {output} is a raw file, which is never compressed (write .h5 or .tif, "
+                         "or leave --compress out)")
+
+
 def describe_output(path: str, shape) -> str:
     from cbct.io import file_format
 

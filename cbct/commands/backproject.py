@@ -18,7 +18,8 @@ from __future__ import annotations
 import json
 import os
 
-from ._common import add_common, add_memory, choose_device, describe_output, memory_budget, provenance, run_with_option_names, say
+from ._common import (add_common, add_memory, check_compress, choose_device, describe_output, memory_budget,
+                      provenance, run_with_option_names, say)
 
 HELP = ("FDK reconstruction from a back-projector config file (dissertation appendix format); "
         "'algorithm: sirt', 'cgls' or 'fista-tv' in the config reconstructs iteratively")
@@ -48,6 +49,7 @@ def _run(args) -> int:
     cfg = load_config(args.config)
     notes = check_backproject_files(cfg)
     device = choose_device(args, cfg)
+    check_compress(args, cfg.output_path, cfg.where("output file"))
     if cfg.algorithm != "fdk":
         return _run_iterative(args, cfg, notes, device, budget)
     check_fdk(cfg.geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output

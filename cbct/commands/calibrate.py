@@ -20,13 +20,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--measurements", metavar="FILE.csv",
                         help="fit this CSV instead of simulating: columns <joint>_<unit> per joint "
                              "(unit mm, deg or rad), then x_mm, y_mm, z_mm")
-    parser.add_argument("--load", default="all", metavar="{unloaded,5kg,28kg,all}",
+    parser.add_argument("--load", default=None, metavar="{unloaded,5kg,28kg,all}",
                         help="UTR simulation: true deviations of Table 2-4 (unloaded), 2-5 (5kg) or 2-6 (28kg); "
-                             "default all three")
+                             "default all three (the PA-10 has one unloaded model; a CSV fit has no --load)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (poses, deviations, noise, split)")
-    parser.add_argument("--poses", type=int, default=50, help="simulated poses (default 50)")
-    parser.add_argument("--fit-poses", type=int, default=40, help="poses used for the fit, the rest validate (default 40)")
-    parser.add_argument("--noise-mm", type=float, default=0.127, help="3-D RMS measurement noise in mm (FaroArm: 0.127)")
+    parser.add_argument("--poses", type=int, default=None, help="simulated poses (default 50)")
+    parser.add_argument("--fit-poses", type=int, default=None, help="poses used for the fit, the rest validate (default 40)")
+    parser.add_argument("--noise-mm", type=float, default=None,
+                        help="simulated 3-D RMS measurement noise in mm (default 0.127, the FaroArm's)")
     parser.add_argument("--regularisation", type=float, default=1.0,
                         help="weight of the sum of squared DH deviations (mm, deg) in the cost (default 1)")
     parser.add_argument("--write-measurements", metavar="FILE.csv",
@@ -34,12 +35,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the error table")
 
 
+# the simulation's options (an option that does not apply is refused, never ignored)
+SIMULATION_OPTIONS = (("poses", "--poses"), ("fit_poses", "--fit-poses"), ("noise_mm", "--noise-mm"),
+                      ("load", "--load"), ("write_measurements", "--write-measurements"))
+SIMULATION_DEFAULTS = {"poses": 50, "fit_poses": 40, "noise_mm": 0.127, "load": "all"}
+
+
 def run(args) -> int:
     robot = str(args.robot).lower().replace("-", "")
     if robot not in ("utr", "pa10"):
         raise ValueError(f"--robot: expected utr or pa10, got {args.robot!r}")
-    if args.load not in LOADS + ("all",):
+    if args.load is not None and args.load not in LOADS + ("all",):
         raise ValueError(f"--load: expected unloaded, 5kg, 28kg or all, got {args.load!r}")
+    if args.measurements:
+        for dest, option in SIMULATION_OPTIONS:
+            if getattr(args, dest) is not None:
+                raise ValueError(f"{option}: only used when simulating, not with --measurements (the CSV's poses "
+                                 "and measurements are fitted as they are)")
+    elif robot == "pa10" and args.load is not None:
+        raise ValueError(f"--load: only the UTR is simulated under loads (Tables 2-4 to 2-6); the PA-10 model "
+                         f"has no {args.load} case (leave --load out)")
+    for dest, value in SIMULATION_DEFAULTS.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, value)
     args.robot = robot
     if args.measurements and not os.path.isfile(args.measurements):
         raise ValueError(f"--measurements: {args.measurements}: "

@@ -26,7 +26,8 @@ import os
 
 import numpy as np
 
-from ._common import add_common, analytic_phantom, cli_device, describe_output, provenance, run_with_option_names, say
+from ._common import (add_common, analytic_phantom, check_compress, cli_device, describe_output, provenance,
+                      run_with_option_names, say)
 
 HELP = "write a Shepp-Logan, sine-wave or ball phantom volume"
 KINDS = ("shepp-logan", "sine", "ball")
@@ -43,10 +44,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fov", type=float, default=None, help="shepp-logan: span of the phantom's unit cube, mm")
     parser.add_argument("--original", action="store_true", help="shepp-logan: original (low-contrast) densities")
     parser.add_argument("--radius", type=float, default=None, help="ball: radius in mm")
-    parser.add_argument("--density", type=float, default=1.0, help="multiply every density by this (default 1)")
+    parser.add_argument("--density", type=float, default=None, help="multiply every density by this (default 1)")
     parser.add_argument("--frequencies", type=str, default=None,
                         help="sine: comma-separated frequencies in lp/mm (default 0.13,0.2,...,1.0)")
-    parser.add_argument("--supersample", type=int, default=3, help="samples per axis in edge voxels (default 3)")
+    parser.add_argument("--supersample", type=int, default=None,
+                        help="shepp-logan, ball: samples per axis in edge voxels (default 3)")
     add_common(parser)
 
 
@@ -89,6 +91,13 @@ def _run(args) -> int:
     output = os.path.abspath(args.output)
     grid, config_path = _grid(args)
     check_output_path(output, [config_path], "output")
+    check_compress(args, output)
+    if args.kind == "sine" and args.supersample is not None:
+        raise ValueError("--supersample: not used by the sine phantom (its bars are sampled at voxel centres)")
+    if args.kind != "sine" and args.frequencies is not None:
+        raise ValueError(f"--frequencies: only used by the sine phantom, not {args.kind}")
+    args.supersample = 3 if args.supersample is None else args.supersample
+    args.density = 1.0 if args.density is None else args.density
     if not 1 <= args.supersample <= 16:
         raise ValueError(f"--supersample: expected an integer from 1 to 16, got {args.supersample}")
     if not np.isfinite(args.density) or args.density == 0:

@@ -131,16 +131,35 @@ def run(args) -> int:
     return run_with_option_names(_run, args, _OPTION_OF)
 
 
+def _refuse_unused(args) -> None:
+    """Options that do not apply to the chosen input are refused, never ignored."""
+    if args.degrees and args.configs is None:
+        raise ValueError("--degrees: only used with --configs (joint values read from a CSV)")
+    if args.skip_unreachable and args.views is None:
+        raise ValueError("--skip-unreachable: only used with --views (poses planned through the robots' IK)")
+    if args.costs is not None and args.robot is not None:
+        raise ValueError("--robot: not used with --costs (the matrix already holds the move times)")
+    if args.time_limit is not None and args.method == "nearest":
+        raise ValueError("--time-limit: not used by --method nearest (it stops by itself at once)")
+
+
 def _run(args) -> int:
     from planning.tsp import solve, tour_cost
 
+    from ..device import preload_kernels, seconds_since
+
     _positive_time(args.time_limit)
+    _refuse_unused(args)
     if args.costs is not None:
         from planning.views import read_costs_csv
 
         costs = read_costs_csv(args.costs)
+        preload_kernels(["kernels.tsp_local"])
         res = solve(costs, args.method, open_path=args.open, start=args.start, time_limit=args.time_limit)
         out = res.to_dict()
+        n = costs.shape[0]  # the file order and a random order (--seed), for Table 4-4's comparison
+        out["given_order_cost"] = tour_cost(costs, np.arange(n), not args.open)
+        out["random_order_cost"] = tour_cost(costs, np.random.default_rng(args.seed).permutation(n), not args.open)
         _emit(args, out)
         return 0
 
@@ -180,6 +199,8 @@ def _run(args) -> int:
     random_order = rng.permutation(n)
     given_order = np.arange(n)
     closed = not args.open
+    # the solvers' local search is a Warp kernel: compile it (first run) before the clock starts
+    preload_kernels(["kernels.tsp_local"])
     t0 = time.perf_counter()
     if all(v.shape[0] == 1 for v in views):
         from planning.costs import move_time_matrix
@@ -200,12 +221,15 @@ def _run(args) -> int:
 
         if args.start is not None:
             raise ValueError("--start: not supported with several IK branches per view")
+        if args.method not in ("exact", "local"):
+            raise ValueError(f"--method {args.method}: not available with several IK branches per view "
+                             "(exact, or local for the heuristic search)")
         d = branch_cost_tensor(views, limits)
         method = "exact" if args.method == "exact" else "heuristic"
         res = solve_gtsp(d, method, open_path=args.open,
                          time_limit=args.time_limit if args.time_limit is not None else 10.0)
         out = res.to_dict()
-        out["seconds"] = time.perf_counter() - t0
+        out["seconds"] = seconds_since(t0)
         out["given_order_cost"] = choose_branches(d, given_order, closed)[1]
         out["given_order_nearest_branch_cost"] = nearest_branch_plan(d, given_order, closed).cost
         out["random_order_cost"] = choose_branches(d, random_order, closed)[1]

@@ -36,7 +36,8 @@ from __future__ import annotations
 import math
 import os
 
-from ._common import add_common, add_memory, analytic_phantom, choose_device, describe_output, memory_budget, provenance, run_with_option_names, say
+from ._common import (add_common, add_memory, analytic_phantom, check_compress, choose_device, describe_output,
+                      memory_budget, provenance, run_with_option_names, say)
 
 HELP = "forward-project a volume file with the geometry of a back-projector config file"
 
@@ -50,7 +51,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fov", type=float, default=None, help="--phantom shepp-logan: span of its unit cube, mm (default: grid width)")
     parser.add_argument("--original", action="store_true", help="--phantom shepp-logan: original low-contrast densities")
     parser.add_argument("--radius", type=float, default=None, help="--phantom ball: radius in mm (default: a third of the grid width)")
-    parser.add_argument("--density", type=float, default=1.0, help="--phantom: multiply every density by this (default 1)")
+    parser.add_argument("--density", type=float, default=None, help="--phantom: multiply every density by this (default 1)")
     parser.add_argument("-o", "--output", default=None,
                         help="projections file (.raw/.vol, .h5, .tif); default: the config's 'input file volume'")
     parser.add_argument("--method", choices=("siddon", "raymarch", "joseph"), default="siddon",
@@ -80,7 +81,7 @@ def _check_phantom_options(args) -> None:
     if args.phantom is None:
         used = [o for o, v in (("--fov", args.fov), ("--radius", args.radius)) if v is not None]
         used += ["--original"] if args.original else []
-        used += ["--density"] if args.density != 1.0 else []
+        used += ["--density"] if args.density is not None else []
         if used:
             raise ValueError(f"{used[0]}: only used with --phantom")
         if args.volume is None:
@@ -164,6 +165,7 @@ def _run(args) -> int:
     where = "--output" if args.output else cfg.where("input file volume")
     inputs = [p for p in cfg.input_paths if p != cfg.projections_path] + [volume_path]
     check_output_path(output, inputs, where)
+    check_compress(args, output, where)
     if args.steps is not None and args.steps <= 0:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
     if args.steps is not None and args.method not in ("raymarch", "joseph"):
@@ -201,7 +203,8 @@ def _run(args) -> int:
     project_budget = None if budget is None else budget - reserve
     if volume_path is None:
         phantom, what = analytic_phantom(args.phantom, cfg.grid, fov=args.fov, radius=args.radius,
-                                         density=args.density, original=args.original)
+                                         density=1.0 if args.density is None else args.density,
+                                         original=args.original)
         device = choose_device(args, cfg)
         # views in chunks: each ray's integral is independent of the others
         view_bytes = geometry.nv * geometry.nu * 4

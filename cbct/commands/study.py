@@ -21,6 +21,12 @@ def _cases(text: str) -> tuple[int, ...]:
     return values
 
 
+# Warp modules the study launches: exact line integrals, ray-marching, and on the CPU the FDK
+# backprojection (on CUDA FDK's quad kernels are built per detector width, at first use)
+STUDY_KERNELS = ("kernels.phantom_kernels", "kernels.projectors")
+STUDY_CPU_KERNELS = ("kernels.cpu_backprojection", "kernels.fast_backprojection")
+
+
 # StudyConfig field -> the option that sets it (errors about a value given on the command line name the option)
 OPTIONS = {
     "size": "--size", "voxel_size_mm": "--voxel-size", "views": "--views", "detector": "--detector",
@@ -118,6 +124,11 @@ def run(args) -> int:
         if not args.quiet:
             print(("\r\x1b[K" if sys.stderr.isatty() else "") + line, file=sys.stderr, flush=True)
 
+    # compile (first run) the kernels the study launches now, at one visible moment, not behind the bar
+    from ..device import preload_kernels, resolve_device
+
+    device = resolve_device(config.device)
+    preload_kernels(STUDY_KERNELS + (STUDY_CPU_KERNELS if device == "cpu" else ()), device)
     with ProgressBar("study", enabled=not args.quiet) as bar:
         results = run_study(config, out, resume=args.resume, progress=bar, log=log)
     print(summary_table(results))
