@@ -79,7 +79,7 @@ def test_version_is_defined_once():
 def test_license_file_matches_pyproject():
     with open(PYPROJECT, "rb") as fh:
         pyproject = tomllib.load(fh)
-    assert pyproject["project"]["license"] == {"file": "LICENSE"}
+    assert pyproject["project"]["license"] == "BSD-3-Clause" and pyproject["project"]["license-files"] == ["LICENSE"]
     text = open(os.path.join(REPO, "LICENSE"), encoding="utf-8").read()
     assert text.startswith("BSD 3-Clause License")
     assert "Neither the name of the copyright holder" in text  # the third clause
