@@ -4,8 +4,8 @@ Rows (the projections are simulated before the clock starts; kernel compilation 
 a small warm-up run of the same functions):
 
 * ``marker calibration``: :func:`cbct.calibrate_from_markers` on a case-6 scan (Table 5-1,
-  1.8 mm / 1.2 deg) of a 64-ball helix on the dissertation's 1014 x 374 detector, 1e6 photons
-  per pixel: ball detection, DLT, the 9-parameter fits and the bias correction (numpy/scipy on
+  1.8 mm / 1.2 deg) of a 64-ball helix on the dissertation's 1014 x 374 detector, 1e5 photons
+  per pixel: ball detection, DLT, the 9-parameter fits, the bias correction and the shadow fit (numpy/scipy on
   the host, whatever the device); the mean and largest pose errors after it.
 * ``refine_poses``: :func:`cbct.refine_poses` (default parameters, levels 4, 2, 1 with 4, 2, 1
   rounds) on a case-6 scan of the modified Shepp-Logan phantom: full size is the dissertation's
@@ -42,7 +42,7 @@ def _marker_row(quick: bool, device) -> dict:
     mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2)
     c6 = _case(6)
     actual = apply_uniform_errors(nominal, draw_unit_errors(n, 3), c6.position_mm, c6.orientation_rad)
-    projections = cbct.transmission_noise(mk.line_integrals(actual, device=device), 1e6, seed=1)
+    projections = cbct.transmission_noise(mk.line_integrals(actual, device=device), 1e5, seed=1)
     calibrate_from_markers(projections[:2], nominal[:2], mk)  # warm-up
     t0 = time.perf_counter()
     cal = calibrate_from_markers(projections, nominal, mk)

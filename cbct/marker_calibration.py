@@ -15,7 +15,10 @@ C-arm and CBCT systems do once per trajectory:
    is not one ball's, and windows cut by the detector edge are skipped.  Point-sampling a
    shadow a few pixels wide biases its centroid by a few hundredths of a pixel, depending on
    where the centre falls in its pixel; :func:`centroid_bias` simulates that bias exactly
-   with the current pose estimate and the fit is repeated without it.
+   with the current pose estimate and the fit is repeated without it.  Finally
+   :func:`fit_centres` fits each ball's exact shadow (chords at the pixel centres, with the
+   current pose estimate) to its window, which weights the informative edge pixels and
+   roughly halves the centroid's noise, and the poses are fitted once more.
 2. **Projection matrix by DLT** (:func:`dlt_matrices`): the normalised direct linear transform
    of the 3D-2D pairs, 11 degrees of freedom per view.
 3. **Pose by Levenberg-Marquardt** with the known detector intrinsics (pixel pitch, shape,
@@ -36,7 +39,7 @@ import numpy as np
 from .geometry import Geometry, _check_geometry
 
 __all__ = ["MarkerDetections", "MarkerCalibration", "project_points", "detect_markers", "dlt_matrices",
-           "calibrate_from_markers", "pose_errors", "centroid_bias"]
+           "calibrate_from_markers", "pose_errors", "centroid_bias", "fit_centres"]
 
 
 def project_points(geometry: Geometry, points_mm) -> np.ndarray:
@@ -304,6 +307,60 @@ def centroid_bias(geometry: Geometry, markers, detections: "MarkerDetections") -
     return bias
 
 
+def fit_centres(projections, geometry: Geometry, markers, detections: "MarkerDetections", *, iterations: int = 4) -> np.ndarray:
+    """Ball centres ``(n_views, n_balls, 2)`` by fitting each ball's exact shadow to its window.
+
+    The model of a window is ``mu * chord(ball moved by (a, b) pixels along u and v) + plane``:
+    the ball's chord lengths at the pixel centres as :func:`centroid_bias` computes them with
+    ``geometry`` (the current estimate), its attenuation ``mu`` and a background plane.  For
+    fixed ``(a, b)`` the model is linear in the other four; a Gauss-Newton step on ``(a, b)``
+    from forward differences of the chords makes the whole step one 6 x 6 linear least-squares
+    problem per ball, batched over the balls.  The centre is then the exact projection of the
+    moved ball.  Unlike a centroid, the fit weights the pixels by how much they tell about the
+    position (the shadow's edges), so it is less noisy; it has no sampling bias.
+    """
+    centres, radii, _ = _ball_table(markers)
+    proj = np.asarray(projections)
+    out = np.full(detections.centres_px.shape, np.nan)
+    uh = geometry.u / np.linalg.norm(geometry.u, axis=1)[:, None]
+    vh = geometry.v / np.linalg.norm(geometry.v, axis=1)[:, None]
+    depth = np.einsum("npk,nk->np", centres[None] - geometry.source[:, None], geometry.normal)
+    # world shift of a ball that moves its shadow by one pixel along u / v
+    per_px = depth / geometry.source_to_detector_mm[:, None]
+    pitch = geometry.pixel_pitch_mm
+    h = 0.05
+    for k in range(geometry.n_views):
+        b = np.flatnonzero(detections.valid[k])
+        if b.size == 0:
+            continue
+        ci, cj = detections.window_centre[k, b, 0], detections.window_centre[k, b, 1]
+        hi, hj = (int(x) for x in detections.half_size[k])
+        win, wr, wc = _windows(np.asarray(proj[k], dtype=np.float64), ci, cj, hi, hj)
+        ri = detections.radii_px[k, b, 0][:, None, None]
+        rj = detections.radii_px[k, b, 1][:, None, None]
+        step_u = (per_px[k, b] * pitch[k, 0])[:, None] * uh[k]
+        step_v = (per_px[k, b] * pitch[k, 1])[:, None] * vh[k]
+        ab = np.zeros((b.size, 2))
+        for _ in range(iterations):
+            moved = centres[b] + ab[:, 0:1] * step_u + ab[:, 1:2] * step_v
+            m0, _, _ = _model_windows(geometry, k, moved, radii[b], ci, cj, hi, hj)
+            ma, _, _ = _model_windows(geometry, k, moved + h * step_u, radii[b], ci, cj, hi, hj)
+            mb, _, _ = _model_windows(geometry, k, moved + h * step_v, radii[b], ci, cj, hi, hj)
+            centre = project_points(geometry[k], moved)[0]
+            rho = np.sqrt(((wc - centre[:, 0, None, None]) / ri) ** 2 + ((wr - centre[:, 1, None, None]) / rj) ** 2)
+            use = (rho < 1.6).astype(np.float64)
+            basis = np.stack([m0, (ma - m0) / h, (mb - m0) / h, np.ones_like(m0), wc - ci[:, None, None],
+                              wr - cj[:, None, None]], axis=-1)
+            normal_m = np.einsum("nabk,nabl,nab->nkl", basis, basis, use) + 1e-12 * np.eye(6)
+            rhs = np.einsum("nabk,nab,nab->nk", basis, win, use)
+            coef = np.linalg.solve(normal_m, rhs[..., None])[..., 0]
+            step = coef[:, 1:3] / coef[:, 0:1]
+            ab += np.clip(step, -0.5, 0.5)
+        moved = centres[b] + ab[:, 0:1] * step_u + ab[:, 1:2] * step_v
+        out[k, b] = project_points(geometry[k], moved)[0]
+    return out
+
+
 # -- projection matrices -----------------------------------------------------------------------
 
 def _normaliser(points):
@@ -388,7 +445,7 @@ def _pose_from_matrix(P, pitch, shape):
 
 
 def calibrate_from_markers(projections, nominal: Geometry, markers, *, detections: MarkerDetections | None = None,
-                           bias_rounds: int = 2, **detect_options) -> MarkerCalibration:
+                           bias_rounds: int = 2, fit_rounds: int = 1, **detect_options) -> MarkerCalibration:
     """The actual geometry of a marker-phantom scan, view by view.
 
     Parameters
@@ -400,6 +457,9 @@ def calibrate_from_markers(projections, nominal: Geometry, markers, *, detection
     detections : ball centres found earlier (skips :func:`detect_markers`).
     bias_rounds : rounds of sampling-bias correction (:func:`centroid_bias` with the current
         estimate, then a refit); 0 fits the raw centroids.
+    fit_rounds : then rounds of :func:`fit_centres` (each ball's exact shadow fitted to its
+        window with the current estimate, then a refit of the poses): less noisy than the
+        centroids.  Needs ``projections``; 0 skips it.
     detect_options : passed to :func:`detect_markers`.
 
     Returns
@@ -426,6 +486,12 @@ def calibrate_from_markers(projections, nominal: Geometry, markers, *, detection
         corrected = x - centroid_bias(geometry, markers, detections)
         start = [(geometry.source[k], geometry.detector[k], _frame(geometry, k)) for k in range(nominal.n_views)]
         geometry, err_fit = _fit_poses(centres, corrected, valid, nominal, start)
+    if fit_rounds and projections is None:
+        raise ValueError("fit_rounds: the shadow fit needs the projections; pass them or fit_rounds=0")
+    for _ in range(int(fit_rounds)):
+        fitted = fit_centres(projections, geometry, markers, detections)
+        start = [(geometry.source[k], geometry.detector[k], _frame(geometry, k)) for k in range(nominal.n_views)]
+        geometry, err_fit = _fit_poses(centres, fitted, valid, nominal, start)
     return MarkerCalibration(geometry, err_fit, err_dlt, detections)
 
 

@@ -47,21 +47,21 @@ def test_dlt_recovers_the_projection_matrix():
     assert np.allclose(P * np.sign(P[:, 2, 3])[:, None, None], ref, atol=1e-9 * np.abs(ref).max())
     # exact centres: the 9-parameter fit returns the true poses
     cal = calibrate_from_markers(None, g, mk, detections=MarkerDetections(x, np.ones(x.shape[:2], bool),
-                                                                          np.ones(x.shape[:2])), bias_rounds=0)
+                                                                          np.ones(x.shape[:2])), bias_rounds=0, fit_rounds=0)
     err = pose_errors(cal.geometry, g)
     assert err["source_mm"].max() < 1e-6 and err["detector_mm"].max() < 1e-6 and err["orientation_deg"].max() < 1e-7
 
 
 def test_case_6_errors_recovered_from_noisy_marker_scan():
     """Table 5-1 case 6 (1800 um, 1.2 deg per view) on the dissertation's detector, 64 steel balls
-    of 2 mm on a helix (radius 80 mm, 120 mm tall), Poisson noise at 1e6 photons per pixel."""
+    of 2 mm on a helix (radius 80 mm, 120 mm tall), Poisson noise at 1e5 photons per pixel."""
     n = 12
     nominal = _scan(n)
     mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2, ball_diameter_mm=2.0)
     actual = apply_uniform_errors(nominal, draw_unit_errors(n, 3), 1.8, np.deg2rad(1.2))
     before = pose_errors(nominal, actual)
     assert before["detector_mm"].max() > 1.5 and before["orientation_deg"].max() > 1.0
-    projections = cbct.transmission_noise(mk.line_integrals(actual, device="cpu"), 1e6, seed=1)
+    projections = cbct.transmission_noise(mk.line_integrals(actual, device="cpu"), 1e5, seed=1)
     cal = calibrate_from_markers(projections, nominal, mk)
     assert cal.detections.n_used.min() >= 30  # overlapping and edge balls skipped, most used
     err = pose_errors(cal.geometry, actual)
@@ -69,9 +69,11 @@ def test_case_6_errors_recovered_from_noisy_marker_scan():
     assert err["detector_mm"].max() < 0.05
     assert err["orientation_deg"].max() < 0.02
     assert cal.reprojection_error_px.max() < 0.01
-    # without the sampling-bias correction the raw centroids are off by a few hundredths of a pixel
-    raw = calibrate_from_markers(projections, nominal, mk, detections=cal.detections, bias_rounds=0)
-    assert pose_errors(raw.geometry, actual)["source_mm"].max() > 2 * err["source_mm"].max()
+    # the raw centroids are off by a few hundredths of a pixel (sampling bias) and noisier than the fit
+    raw = calibrate_from_markers(projections, nominal, mk, detections=cal.detections, bias_rounds=0, fit_rounds=0)
+    assert pose_errors(raw.geometry, actual)["source_mm"].max() > 4 * err["source_mm"].max()
+    centroids = calibrate_from_markers(projections, nominal, mk, detections=cal.detections, fit_rounds=0)
+    assert pose_errors(centroids.geometry, actual)["source_mm"].max() > 1.5 * err["source_mm"].max()
     assert np.allclose(cal.geometry.pixel_pitch_mm, PITCH)
 
 
