@@ -487,18 +487,26 @@ def _same_file(a: str, b: str) -> bool:
 
 def check_output_path(output: str, inputs, what: str) -> None:
     """Raise ``ValueError`` unless ``output`` can be written: its folder exists, it is not a
-    folder, its extension is a known format, and it is none of the ``inputs`` (paths)."""
-    from .io import file_format
+    folder, its extension is a known format, and it is none of the ``inputs`` (paths); for a
+    raw output the same holds for its sidecar ``<output>.json``, written with it."""
+    from .io import file_format, sidecar_path
 
     folder = os.path.dirname(os.path.abspath(output))
     if not os.path.isdir(folder):
         raise ValueError(f"{what}: output folder {folder} does not exist")
     if os.path.isdir(output):
         raise ValueError(f"{what}: {output} is a folder, expected a file name")
-    file_format(output, what)
+    written = [(output, "")]
+    if file_format(output, what) == "raw":
+        side = sidecar_path(output)
+        if os.path.isdir(side):
+            raise ValueError(f"{what}: the sidecar {side} of the raw output is a folder; remove it or choose "
+                             "a different output file")
+        written.append((side, f"the sidecar {side} of "))
     for p in inputs:
-        if p and _same_file(output, p):
-            raise ValueError(f"{what}: {output} is also an input file; choose a different output file")
+        for target, whose in written:
+            if p and _same_file(target, p):
+                raise ValueError(f"{what}: {whose}{output} is also an input file; choose a different output file")
 
 
 def check_backproject_files(config: BackprojectorConfig) -> list[str]:

@@ -71,12 +71,12 @@ import contextlib
 import datetime
 import json
 import os
-import tempfile
 
 import numpy as np
 
 # atomic writes live in the foundation (cbct.atomic); re-exported here, where callers found them first
-from .atomic import _check_target, atomic_path, atomic_write, remove_leftover_temporaries  # noqa: F401
+from .atomic import (_check_target, atomic_path, atomic_paths, atomic_write, remove_leftover_temporaries,  # noqa: F401
+                     temporary_path)
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
 
 __all__ = [
@@ -256,10 +256,16 @@ def write_sidecar(path, info: dict, attrs: dict | None = None) -> None:
     ``origin_mm``) or geometry (``detector_shape``, ASTRA ``cone_vec`` rows)},
     "provenance": {cbct_version, warp_version, created_utc, command, device, seed, ...}}``.
     """
-    payload = {"cbct_raw": {"dtype": "float32 little-endian", "order": "C", **info}, "provenance": _json_provenance(attrs)}
     with atomic_write(sidecar_path(path), "w") as f:
-        json.dump(payload, f, indent=1, default=str)
-        f.write("\n")
+        _dump_sidecar(f, info, attrs)
+
+
+def _dump_sidecar(f, info: dict, attrs: dict | None) -> None:
+    payload = {"cbct_raw": {"dtype": "float32 little-endian", "order": "C", **info}, "provenance": _json_provenance(attrs)}
+    json.dump(payload, f, indent=1, default=str)
+    f.write("\n")
+    f.flush()
+    os.fsync(f.fileno())
 
 
 def read_sidecar(path) -> dict | None:
@@ -367,6 +373,7 @@ def write_raw(path, array, dtype=_RAW_DTYPE) -> None:
         for start in range(0, array.shape[0], rows_per_block):
             block = np.ascontiguousarray(array[start : start + rows_per_block], dtype=dtype)
             f.write(memoryview(block).cast("B"))
+        _drop_stale_sidecar(path)  # before the rename: an old sidecar never describes the new data
 
 
 # -- text files ---------------------------------------------------------------------------------
@@ -940,11 +947,19 @@ def array_writer(target, shape, name: str = "out") -> BlockWriter:
 
 
 @contextlib.contextmanager
-def _raw_writer(path, shape):
+def _raw_writer(path, shape, sidecar: tuple[dict, dict] | None = None):
+    """A raw file written block by block; with ``sidecar = (info, attrs)`` also ``<path>.json``,
+    the two committed as one unit (:func:`cbct.atomic.atomic_paths`): the sidecar is written
+    completely before either file is renamed, and an old sidecar never sits beside new data."""
     row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * 4
-    with atomic_path(path) as tmp:
-        with open(tmp, "r+b") as f:
-            f.truncate(row_bytes * shape[0])
+    targets = (path,) if sidecar is None else (path, sidecar_path(path))
+    with atomic_paths(*targets) as temporaries:
+        with open(temporaries[0], "r+b") as f:
+            try:
+                f.truncate(row_bytes * shape[0])
+            except OSError as exc:  # EFBIG, ENOSPC: name the output, not the temporary
+                raise ValueError(f"{os.fspath(path)}: cannot make a file of {row_bytes * shape[0]} bytes "
+                                 f"({exc.strerror or exc})") from None
 
             def write(start, block):
                 f.seek(start * row_bytes)
@@ -955,6 +970,19 @@ def _raw_writer(path, shape):
             writer.check_complete()
             f.flush()
             os.fsync(f.fileno())
+        if sidecar is not None:
+            with open(temporaries[1], "w", encoding="utf-8", newline="\n") as side:
+                _dump_sidecar(side, *sidecar)
+        else:
+            _drop_stale_sidecar(path)
+
+
+def _drop_stale_sidecar(path) -> None:
+    """Remove a sidecar of this package beside a raw file about to be replaced without one: it
+    would describe the old data."""
+    if read_sidecar(path) is not None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(sidecar_path(path))
 
 
 @contextlib.contextmanager
@@ -979,9 +1007,7 @@ def _tiff_writer(path, shape, metadata, compression):
     """Blocks go to a hidden raw file beside ``path`` (so memory stays bounded), which becomes
     the TIFF stack when complete and is then removed."""
     path = _check_target(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp.raw", dir=folder)
-    os.close(fd)
+    tmp = temporary_path(path, ".stage.raw")
     stack = None
     try:
         stack = np.memmap(tmp, dtype=_RAW_DTYPE, mode="w+", shape=tuple(shape))
@@ -1023,11 +1049,10 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
     fmt = file_format(path)
     _check_space(path, grid.shape, compression)
     if fmt == "raw":
-        with _raw_writer(path, grid.shape) as out:
+        sidecar = None if attrs is None else (
+            {"kind": "volume", "shape": list(grid.shape), "axes": "z, y, x", **_grid_metadata(grid)}, attrs)
+        with _raw_writer(path, grid.shape, sidecar) as out:
             yield out
-        if attrs is not None:
-            write_sidecar(path, {"kind": "volume", "shape": list(grid.shape), "axes": "z, y, x", **_grid_metadata(grid)},
-                          attrs)
     elif fmt == "hdf5":
         with _h5_writer(path, grid.shape, lambda f, kw: _h5_volume_dataset(f, grid, kw),
                         "gzip" if compression else None, None, attrs) as out:
@@ -1048,11 +1073,10 @@ def projections_writer(path, geometry: Geometry, *, compression=None, attrs=None
     shape = (geometry.n_views, *geometry.shape)
     _check_space(path, shape, compression)
     if fmt == "raw":
-        with _raw_writer(path, shape) as out:
+        sidecar = None if attrs is None else (
+            {"shape": list(shape), "axes": "view, row (v), column (u)", **_geometry_metadata(geometry)}, attrs)
+        with _raw_writer(path, shape, sidecar) as out:
             yield out
-        if attrs is not None:
-            write_sidecar(path, {"shape": list(shape), "axes": "view, row (v), column (u)", **_geometry_metadata(geometry)},
-                          attrs)
     elif fmt == "hdf5":
         with _h5_writer(path, shape, lambda f, kw: _h5_projections_dataset(f, geometry, kw),
                         "gzip" if compression else None, None, attrs) as out:

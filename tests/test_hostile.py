@@ -259,3 +259,238 @@ def test_text_inputs_with_a_byte_order_mark_or_bad_bytes(tmp_path):
     csv_path.write_bytes(csv_path.read_bytes() + b"\xff\xfe,1\n")
     with pytest.raises(ValueError, match=rf"^{csv_path}: not a UTF-8 text CSV file"):
         read_measurements_csv(csv_path, chain)
+
+
+# -- item 2: a raw output and its sidecar are one unit, checked against the inputs first -----------
+def _scan(tmp_path, *, angles="angles.txt", output="out.raw"):
+    (tmp_path / angles).write_text("0\n90\n180\n270\n")
+    np.zeros((4, 6, 5), "<f4").tofile(tmp_path / "proj.raw")
+    cfg = tmp_path / "scan.cfg"
+    cfg.write_text(_config_text(volume="proj.raw", output=output, n_views=4, size=6, angles=angles))
+    return cfg
+
+
+def test_raw_output_and_sidecar_are_checked_before_the_run_and_committed_together(tmp_path, monkeypatch):
+    from cbct import VolumeGrid, io
+
+    previous = b"the previous reconstruction"
+    # the sidecar path is a folder: refused before the run, the old raw file untouched
+    cfg = _scan(tmp_path)
+    (tmp_path / "out.raw").write_bytes(previous)
+    (tmp_path / "out.raw.json").mkdir()
+    message = one_error_line(run_cli(["backproject", str(cfg), "-q"]), "backproject")
+    assert "out.raw.json" in message and "folder" in message, message
+    assert (tmp_path / "out.raw").read_bytes() == previous
+    (tmp_path / "out.raw.json").rmdir()
+    # the sidecar path is one of the inputs (the angles file): refused, the input untouched
+    cfg = _scan(tmp_path, angles="out.raw.json")
+    message = one_error_line(run_cli(["backproject", str(cfg), "-q"]), "backproject")
+    assert "sidecar" in message and "also an input file" in message, message
+    assert (tmp_path / "out.raw.json").read_text() == "0\n90\n180\n270\n"
+    assert (tmp_path / "out.raw").read_bytes() == previous
+    # a run that succeeds writes both, and the sidecar describes the raw file (a round trip)
+    cfg = _scan(tmp_path)
+    assert run_cli(["backproject", str(cfg), "-q"])[0] == 0
+    volume, grid = io.read_volume(tmp_path / "out.raw")
+    assert grid == VolumeGrid((6, 6, 6), 1.0) and volume.shape == (6, 6, 6)
+    # the old sidecar cannot be replaced (an immutable file: unlink refused): nothing changes
+    before = (tmp_path / "out.raw").read_bytes(), (tmp_path / "out.raw.json").read_bytes()
+    import cbct.atomic
+
+    real_unlink = os.unlink
+
+    def immutable(path, *a, **k):
+        if os.fspath(path).endswith("out.raw.json"):
+            raise PermissionError(1, "Operation not permitted", os.fspath(path))
+        return real_unlink(path, *a, **k)
+
+    monkeypatch.setattr(cbct.atomic.os, "unlink", immutable)
+    other = io.read_volume(tmp_path / "out.raw")[0] + 1
+    with pytest.raises(PermissionError):
+        io.write_volume(tmp_path / "out.raw", other, VolumeGrid((6, 6, 6), 2.0), attrs={"note": "other settings"})
+    monkeypatch.undo()
+    assert ((tmp_path / "out.raw").read_bytes(), (tmp_path / "out.raw.json").read_bytes()) == before
+    assert not [f for f in os.listdir(tmp_path) if "cbct-tmp" in f]
+    # a raw file rewritten without a sidecar drops the old one, which would describe other data
+    io.write_raw(tmp_path / "out.raw", other)
+    assert not (tmp_path / "out.raw.json").exists()
+    with pytest.raises(ValueError, match="needs its grid"):
+        io.read_volume(tmp_path / "out.raw")
+
+
+# -- item 5: temporaries of killed runs carry a recognisable name and go with the next write -------
+_KILLED_WRITER = """
+import sys, time, numpy as np
+from cbct import VolumeGrid, io
+with io.volume_writer(sys.argv[1], VolumeGrid((8, 16, 16), 1.0), attrs={"a": 1}) as out:
+    out.write(0, np.ones((4, 16, 16), np.float32))
+    print("writing", flush=True)
+    time.sleep(60)
+"""
+
+
+@pytest.mark.parametrize("name", ["v.raw", "v.tif", "v.h5"])
+def test_temporaries_of_a_killed_writer_are_removed_by_the_next_run(tmp_path, name):
+    import signal
+    import subprocess
+    import sys
+
+    from cbct import VolumeGrid, io
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    target = tmp_path / name
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(target)], stdout=subprocess.PIPE, text=True,
+                            cwd=repo, env=dict(os.environ, PYTHONPATH=repo))
+    try:
+        assert proc.stdout.readline().strip() == "writing"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    left = sorted(os.listdir(tmp_path))
+    assert left and all(f.startswith(f".{name}") and f".cbct-tmp-{proc.pid}-" in f for f in left), left
+    assert not target.exists()
+    # a temporary of a live writer of the same output (this process) is not touched
+    live = tmp_path / f".{name}.cbct-tmp-{os.getpid()}-live{os.path.splitext(name)[1]}"
+    live.write_bytes(b"x")
+    volume = np.arange(8 * 16 * 16, dtype=np.float32).reshape(8, 16, 16)
+    io.write_volume(target, volume, VolumeGrid((8, 16, 16), 1.0), attrs={"a": 2})
+    assert np.array_equal(io.read_volume(target)[0], volume)
+    assert sorted(os.listdir(tmp_path)) == sorted([name, live.name] + ([name + ".json"] if name.endswith(".raw") else []))
+
+
+# -- the property: generated damage gives a ValueError naming the file, or a read of the right kind -
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+DAMAGE_SETTINGS = settings(
+    max_examples=int(os.environ.get("CBCT_FUZZ_EXAMPLES", "60")), deadline=None,
+    derandomize=os.environ.get("CBCT_FUZZ_RANDOM", "") in ("", "0"),
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture], database=None)
+
+_VOLUME = np.linspace(-1, 2, 3 * 4 * 5, dtype=np.float32).reshape(3, 4, 5)
+
+
+def _good_files(folder) -> dict:
+    """One valid file of each kind the package reads, written by the package itself:
+    name -> (bytes, kind)."""
+    from cbct import VolumeGrid, circular_geometry, io
+    from robots.calibration import robot_chain, write_measurements_csv
+
+    grid = VolumeGrid(_VOLUME.shape, 1.0)
+    geometry = circular_geometry(np.deg2rad([0.0, 90.0, 180.0]), 100.0, 150.0, 1.0, (4, 5))
+    io.write_volume(folder / "v.raw", _VOLUME, grid, attrs={"a": 1})
+    io.write_volume(folder / "v.h5", _VOLUME, grid, attrs={"a": 1})
+    io.write_volume(folder / "v.tif", _VOLUME, grid)
+    io.write_volume(folder / "vz.tif", _VOLUME, grid, compression=True)
+    io.write_projections(folder / "p.h5", _VOLUME, geometry, attrs={"a": 1})
+    io.write_projections(folder / "p.tif", _VOLUME, geometry)
+    io.write_angles(folder / "a.txt", [0.0, 90.0, 180.0])
+    io.write_poses(folder / "poses.txt", geometry)
+    (folder / "scan.cfg").write_text(_config_text(volume="p.h5", output="out.h5", n_views=3, size=5, nu=5, nv=4,
+                                                  angles="a.txt"))
+    (folder / "s.toml").write_text('[study]\nsize = 16\nviews = 30\n\n[[case]]\nnumber = 9\nname = "x"\n'
+                                   "position_um = 100\norientation_deg = 0.1\n")
+    chain = robot_chain("utr")
+    write_measurements_csv(folder / "m.csv", chain, np.zeros((3, chain.n_joints)), np.ones((3, 3)))
+    names = ["v.raw", "v.raw.json", "v.h5", "v.tif", "vz.tif", "p.h5", "p.tif", "a.txt", "poses.txt", "scan.cfg",
+             "s.toml", "m.csv"]
+    return {n: (folder / n).read_bytes() for n in names}
+
+
+def _read(folder, name):
+    """Every reader of the file ``name``; returns what they read (for the caller's checks)."""
+    from cbct import io
+    from cbct.config import load_config
+    from cbct.study import load_config as load_study
+    from robots.calibration import read_measurements_csv, robot_chain
+
+    path = str(folder / name)
+    if name in ("v.raw", "v.raw.json"):
+        with io.open_volume_reader(str(folder / "v.raw")) as reader:
+            return [io.read_volume(str(folder / "v.raw"))[0], reader.read(0, reader.shape[0])]
+    if name.startswith("v"):
+        with io.open_volume_reader(path) as reader:
+            block = reader.read(0, reader.shape[0])
+        return [io.read_volume(path)[0], block, io.volume_file_shape(path)]
+    if name.startswith("p."):
+        with io.open_projections_reader(path) as reader:
+            block = reader.read(0, reader.shape[0])
+        return [io.read_projections(path)[0], block, io.projections_file_shape(path), io.projections_file_geometry(path)]
+    if name == "a.txt":
+        return [io.read_angles(path)]
+    if name == "poses.txt":
+        return [io.read_poses(path, (4, 5))]
+    if name == "scan.cfg":
+        return [load_config(path)]
+    if name == "s.toml":
+        return [load_study(path)]
+    return [read_measurements_csv(path, robot_chain("utr"))]
+
+
+def _damage(data: bytes, how: str, where: float, bits: int, extra: bytes) -> bytes:
+    k = int(where * len(data)) % max(1, len(data))
+    if how == "truncate":
+        return data[:k]
+    if how == "flip":
+        b = bytearray(data)
+        for j in range(3):  # up to three bits near each other
+            if bits >> j & 1:
+                b[(k + 7 * j) % len(b)] ^= 1 << ((bits >> 3) + j) % 8
+        return bytes(b)
+    if how == "grow":  # wrong size: bytes added in the middle
+        return data[:k] + extra + data[k:]
+    if how == "utf16":  # wrong encoding of a text file (binary files: garbage)
+        return data.decode("latin-1").encode("utf-16")
+    if how == "latin1":  # non-UTF-8 bytes in a text file
+        return data[:k] + b"\xe9\xff" + data[k:]
+    raise AssertionError(how)
+
+
+NAMES = ["v.raw", "v.raw.json", "v.h5", "v.tif", "vz.tif", "p.h5", "p.tif", "a.txt", "poses.txt", "scan.cfg", "s.toml",
+         "m.csv"]
+
+
+@pytest.fixture(scope="module")
+def good_files(tmp_path_factory):
+    return _good_files(tmp_path_factory.mktemp("good"))
+
+
+@DAMAGE_SETTINGS
+@given(name=st.sampled_from(NAMES), how=st.sampled_from(["truncate", "flip", "flip", "grow", "utf16", "latin1"]),
+       where=st.floats(0, 1), bits=st.integers(0, 63), extra=st.binary(min_size=1, max_size=16))
+def test_damaged_files_give_a_value_error_naming_the_file_or_a_read_of_the_right_kind(
+        tmp_path_factory, good_files, name, how, where, bits, extra):
+    from cbct import Geometry
+    from cbct.config import BackprojectorConfig
+    from cbct.study import StudyConfig
+
+    folder = tmp_path_factory.mktemp("damaged")
+    for n, (data) in good_files.items():
+        (folder / n).write_bytes(data)
+    (folder / name).write_bytes(_damage(good_files[name], how, where, bits, extra))
+    damaged = str(folder / ("v.raw" if name == "v.raw.json" else name))
+    try:
+        results = _read(folder, name)
+    except ValueError as exc:
+        text = str(exc)
+        assert "\n" not in text and text, repr(text)
+        assert damaged in text or (name == "v.raw.json" and str(folder / name) in text), text
+        return
+    # read without complaint: what came back is of the right kind and consistent with itself
+    # (a flipped bit among the samples is a different valid file: these formats carry no checksum)
+    for r in results:
+        if isinstance(r, np.ndarray) and r.ndim == 3:
+            assert r.dtype == np.float32 and r.size > 0
+        elif isinstance(r, tuple) and all(isinstance(x, int) for x in r):
+            assert len(r) == 3 and min(r) > 0
+        elif isinstance(r, np.ndarray):  # angles
+            assert r.ndim == 1 and r.size > 0 and np.all(np.isfinite(r))
+        else:
+            assert r is None or isinstance(r, (Geometry, BackprojectorConfig, StudyConfig, tuple)), type(r)
+    arrays = [r for r in results if isinstance(r, np.ndarray) and r.ndim == 3]
+    assert all(a.shape == arrays[0].shape for a in arrays)  # every reader of the file saw the same stack
+    if how == "grow" and name == "v.raw":
+        raise AssertionError("a raw file of the wrong size was read")

@@ -77,7 +77,7 @@ def _random_geometry(rng, n=5, shape=(6, 8)):
 
 
 def _no_temp_files(folder):
-    left = [f for f in os.listdir(folder) if ".tmp" in f]
+    left = [f for f in os.listdir(folder) if "cbct-tmp" in f or ".tmp" in f]
     assert not left, f"temporary files left behind: {left}"
 
 

@@ -725,7 +725,7 @@ def test_killed_backproject_leaves_the_previous_output(tmp_path, sig):
     expected_status = {signal.SIGKILL: -signal.SIGKILL, signal.SIGTERM: 143, signal.SIGINT: 130}[sig]
     assert proc.returncode == expected_status, (proc.returncode, err)
     assert (tmp_path / "recon.h5").read_bytes() == previous
-    leftovers = [f for f in os.listdir(tmp_path) if ".tmp" in f]
+    leftovers = [f for f in os.listdir(tmp_path) if "cbct-tmp" in f or ".tmp" in f]
     if sig != signal.SIGKILL:  # unwound: temporary files removed, one line saying why
         assert not leftovers, leftovers
         assert err.rstrip("\n").split("\n")[-1] == f"cbct backproject: {'terminated' if sig == signal.SIGTERM else 'interrupted'}"
@@ -743,7 +743,7 @@ def _partials(out):
     folder = out / "partial"
     if not folder.is_dir():
         return {}
-    # finished results only: a kill mid-write leaves atomic_write's hidden ".NAME.*.tmp.npz"
+    # finished results only: a kill mid-write leaves atomic_write's hidden ".NAME.cbct-tmp-PID-*.npz"
     return {f: (folder / f).stat().st_mtime_ns for f in os.listdir(folder)
             if f.endswith(".npz") and not f.startswith(".")}
 
