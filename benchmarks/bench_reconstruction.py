@@ -317,11 +317,11 @@ def run(quick: bool = False, device=None) -> list[dict]:
                    for projector in ("siddon", "joseph")]
         for method, fn, projector in solvers:
             steps = {"n_steps": max(grid.shape)} if projector == "joseph" else {}
+            A = cbct.Projector(geometry, grid, method=projector, device=device, **steps)  # the solvers take the operator
             times = {}
             for k in (1, 3):
-                times[k] = time_call(lambda fn=fn, k=k, projector=projector, steps=steps: fn(
-                    b_dev, geometry, grid, iterations=k, projector=projector, device=device, return_device=True,
-                    **steps), device=device, repeat=max(1, repeat // 2))["seconds"]
+                times[k] = time_call(lambda fn=fn, k=k, A=A: fn(A, b_dev, iterations=k, return_device=True),
+                                     device=device, repeat=max(1, repeat // 2))["seconds"]
             per = max(times[3] - times[1], 0.0) / 2
             name = f"iterative/{method} per iteration" + ("" if projector == "siddon" else f" ({projector})")
             rows.append({"name": name, "size": label, "seconds": per,

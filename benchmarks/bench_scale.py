@@ -4,7 +4,7 @@ Problem (full size, one GPU): a 2048^3 grid of 0.1 mm voxels (204.8 mm), 400 vie
 SID 1000 mm, SDD 1500 mm, a flat detector of 0.3 mm pixels cropped to cover the volume
 (1472 x 1206 pixels; 7.1 MB per view, 2.8 GB in all), the exact analytic line integrals of the
 modified Shepp-Logan phantom (unit cube = the grid's width) written to a raw file on disk,
-then reconstructed by :func:`cbct.streaming.fdk_streaming` from that file with a 16 GB budget
+then reconstructed by :func:`cbct.fdk` (``memory=``, ``out=``) from that file with a 16 GB budget
 (``CBCT_BENCH_MEMORY`` overrides it) into a slab sink that keeps the centre slice: the 32 GiB
 volume never exists in host memory.  On the CPU or with ``quick=True`` the same pipeline runs
 at 72^3 with the largest budget that cuts it into 3 slabs (about 2 MB).
@@ -78,7 +78,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
     import cbct
     from cbct import io
     from cbct.device import init_warp, resolve_device
-    from cbct.streaming import fdk_streaming, parse_memory
+    from cbct.streaming import parse_memory
 
     dev = resolve_device(device)
     wp = init_warp()
@@ -105,7 +105,6 @@ def run(quick: bool = False, device=None) -> list[dict]:
                      "bytes": os.path.getsize(path), "rate": os.path.getsize(path) / seconds / 1e9, "rate_unit": "GB/s"})
 
         sink = _CentreSlice(grid)
-        stats = {}
         min_free = [None]
         cuda = dev != "cpu"
 
@@ -116,8 +115,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
 
         synchronize(dev)
         t0 = time.perf_counter()
-        fdk_streaming(path, geometry, grid, memory_bytes=budget, out=sink, device=dev, stats=stats, progress=progress,
-                      spill_dir=folder)
+        stats = cbct.fdk(path, geometry, grid, memory=budget, out=sink, device=dev, progress=progress,
+                         spill_dir=folder).as_dict()
         synchronize(dev)
         seconds = time.perf_counter() - t0
         plan = stats["plan"]
@@ -144,12 +143,11 @@ def run(quick: bool = False, device=None) -> list[dict]:
         # exactness of the streaming path at a size that also fits in memory
         m = p["check_size"]
         small = cbct.VolumeGrid(m, width / m)
-        whole = fdk_streaming(path, geometry, small, device=dev)
+        whole = cbct.fdk(path, geometry, small, device=dev)
         sliced = np.zeros(small.shape, np.float32)
-        st = {}
         try:
             tight = _tight_budget(geometry, small, dev)
-            fdk_streaming(path, geometry, small, memory_bytes=tight, out=sliced, device=dev, stats=st, spill_dir=folder)
+            st = cbct.fdk(path, geometry, small, memory=tight, out=sliced, device=dev, spill_dir=folder).as_dict()
             diff = float(np.abs(sliced - whole).max() / max(np.abs(whole).max(), 1e-30))
             rows.append({"name": f"streaming vs in-memory {m}^3", "size": f"{m}^3", "seconds": None,
                          "slabs": len(st["plan"]["slabs"]), "max_abs_diff": diff,

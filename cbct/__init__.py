@@ -90,9 +90,9 @@ _LAZY = {
     "concatenate": "cbct.geometry",
     "rotation_matrix": "cbct.geometry",
     "resolve_device": "cbct.device",
-    "forward_project": "cbct.projectors",
+    "forward_project": "cbct.reconstruct",
     "backproject": "cbct.projectors",
-    "fdk": "cbct.fdk",
+    "fdk": "cbct.reconstruct",
     "filter_projections": "cbct.fdk",
     "fdk_backproject": "cbct.fdk",
     "view_weights": "cbct.fdk",
@@ -100,8 +100,9 @@ _LAZY = {
     "trajectory_angles": "cbct.fdk",
     "load_config": "cbct.config",
     "ProgressBar": "cbct.progress",
-    "fdk_streaming": "cbct.streaming",
-    "forward_project_streaming": "cbct.streaming",
+    "StreamResult": "cbct.streaming",
+    "fdk_streaming": "cbct.streaming",  # deprecated: cbct.fdk(..., memory=, out=)
+    "forward_project_streaming": "cbct.streaming",  # deprecated: cbct.forward_project(..., memory=, out=)
     "Projector": "cbct.operator",
     "sirt": "cbct.iterative",
     "cgls": "cbct.iterative",

@@ -163,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if isinstance(exc, OSError) and getattr(exc, "filename", None):
+        if isinstance(exc, RuntimeError) and hasattr(exc, "detail"):
+            # cbct.streaming.DeviceMemoryError: what failed, then the fix in this command's words
+            message = f"{exc.detail}{_memory_hint(args)}"
+        elif isinstance(exc, OSError) and getattr(exc, "filename", None):
             # "FILE: No such file or directory", not "[Errno 2] No such file or directory: 'FILE'"
             message = f"{exc.filename}: {exc.strerror}" if exc.strerror else (
                 message if str(exc.filename) in message else f"{exc.filename}: {message}")

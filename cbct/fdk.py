@@ -1095,7 +1095,8 @@ def fdk(
     return_device: bool = False,
     backprojector: str = "columns",
 ):
-    """FDK reconstruction for arbitrary per-view poses.
+    """FDK reconstruction for arbitrary per-view poses, in memory: the in-memory path of
+    :func:`cbct.fdk` (which takes ``memory=`` and ``out=`` too, :mod:`cbct.reconstruct`).
 
     Steps: fit the trajectory (:func:`trajectory_angles`); per-view angular weights from the
     actual gaps; Parker weights for short scans; cosine pre-weighting and ramp filtering along

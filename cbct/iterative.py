@@ -1,9 +1,15 @@
-"""Iterative reconstruction with the matched projector pair: SIRT and CGLS.
+"""Iterative reconstruction with a matched projector pair: SIRT, CGLS and FISTA-TV.
 
-Both solve ``A x ~ b`` with ``A = forward_project(., method="siddon")`` (exact intersection
-lengths, mm) and its exact transpose :func:`cbct.backproject`, for any per-view poses, or with
-``projector="joseph"`` the trilinear pair (``method="joseph"`` both ways).  They are
-what FDK cannot be: usable on few, unevenly spread or truncated-arc views, as a robotic C-arm
+They solve ``A x ~ b`` with ``A`` a :class:`cbct.Projector` -- ``sirt(A, projections, ...)``;
+``A = cbct.Projector(geometry, grid)`` is ``forward_project(., method="siddon")`` (exact
+intersection lengths, mm) and its exact transpose :func:`cbct.backproject`, for any per-view
+poses, ``method="joseph"`` the trilinear pair.  ``sirt(projections, geometry, grid,
+projector=...)`` builds that operator for you.
+
+Return convention (as every reconstruction call of the package): the result in memory, here
+``IterativeResult(volume, residual_norms)``, which unpacks as ``volume, residuals = sirt(...)``.
+
+They are what FDK cannot be: usable on few, unevenly spread or truncated-arc views, as a robotic C-arm
 that dodges the table often gets them.
 
 * :func:`sirt` -- Simultaneous Iterative Reconstruction Technique in the form ASTRA, TIGRE and
@@ -37,7 +43,7 @@ from typing import Callable, NamedTuple, Optional
 import numpy as np
 
 from .device import init_warp, resolve_device
-from .geometry import Geometry, VolumeGrid
+from .geometry import VolumeGrid
 from .operator import MATCHED_METHODS, Projector
 from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling
 
@@ -157,7 +163,23 @@ def _check_projector(projector, n_steps, grid: VolumeGrid) -> tuple[str, int | N
     return projector, _ray_sampling("joseph", n_steps, None, grid)[0]
 
 
-def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_steps=None):
+def _operands(A, projections, grid, projector, n_steps, device):
+    """The two call forms as one: ``(A, projections)`` with ``A`` a :class:`cbct.Projector` (which
+    fixes geometry, grid, method, ``n_steps`` and device), or ``(projections, geometry, grid)``.
+    Returns ``(projections, geometry, grid, projector, n_steps, device, operator or None)``."""
+    if isinstance(A, Projector):
+        for name, value in (("grid", grid), ("projector", projector), ("n_steps", n_steps), ("device", device)):
+            if value is not None:
+                raise ValueError(f"{name}: not with a cbct.Projector, which fixes the geometry, grid, method, "
+                                 "n_steps and device")
+        return projections, A.geometry, A.grid, A.method, A.n_steps, A.device, A
+    if grid is None:
+        raise ValueError("grid: expected a cbct.VolumeGrid with (projections, geometry, grid), or call with a "
+                         "cbct.Projector: (A, projections)")
+    return A, projections, grid, "siddon" if projector is None else projector, n_steps, device, None
+
+
+def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_steps=None, operator=None):
     """The vector algebra, the start ``x`` (checked finite, like ``b``), the operators ``A``
     (forward projection by ``projector``) and ``A^T`` (its matched backprojection) on
     ``device``, both taking and returning ``wp.array`` objects, and the :class:`Projector`."""
@@ -165,7 +187,8 @@ def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_ste
     x = _start(x0, grid, device)
     _check_finite(alg, "projections", projections, b.flatten())
     _check_finite(alg, "x0", x0, x.flatten())
-    pair = Projector(geometry, grid, method=projector, n_steps=n_steps, device=device)
+    pair = operator if operator is not None else Projector(geometry, grid, method=projector, n_steps=n_steps,
+                                                           device=device)
 
     def A(vol):
         return pair(vol, return_device=True)
@@ -181,9 +204,9 @@ def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
 
 
 def sirt(
+    A,
     projections,
-    geometry: Geometry,
-    grid: VolumeGrid,
+    grid: VolumeGrid | None = None,
     *,
     iterations: int = 100,
     relaxation: float = 1.0,
@@ -191,7 +214,7 @@ def sirt(
     x0=None,
     lower: float | None = None,
     upper: float | None = None,
-    projector: str = "siddon",
+    projector: str | None = None,
     n_steps: int | None = None,
     device=None,
     callback: Callback = None,
@@ -200,14 +223,22 @@ def sirt(
 ) -> IterativeResult:
     """SIRT reconstruction: ``x <- clip(x + relaxation * C A^T R (b - A x), lower, upper)``.
 
+    Two call forms: ``sirt(A, projections, ...)`` with ``A`` a :class:`cbct.Projector` (its
+    geometry, grid, method, ``n_steps`` and device; ``projector``, ``n_steps`` and ``device`` are
+    then refused), or the convenience ``sirt(projections, geometry, grid, ...)``, which builds
+    ``Projector(geometry, grid, method=projector, n_steps=n_steps, device=device)``.
+
     Parameters
     ----------
-    projections : array (n_views, nv, nu)
+    A : cbct.Projector (or, in the convenience form, the projections)
+        The matched pair ``A``, ``A^T``.
+    projections : array (n_views, nv, nu) (or, in the convenience form, the geometry)
         Line integrals ``b`` (e.g. of attenuation in 1/mm, so unitless), numpy (integers or
         floats within float32's range) or float32 ``wp.array``; NaN or Inf is a ``ValueError``
         (for a ``wp.array`` too).
-    geometry, grid : Geometry, VolumeGrid
-        Per-view poses (mm) and the volume's voxels, as for :func:`cbct.forward_project`.
+    grid : VolumeGrid, only in the convenience form
+        The volume's voxels; the geometry holds the per-view poses (mm), as for
+        :func:`cbct.forward_project`.
     iterations : int
         Number of updates (0 returns ``x0``).
     relaxation : float
@@ -253,6 +284,8 @@ def sirt(
     IterativeResult ``(volume, residual_norms)``: the volume (nz, ny, nx) in the projections'
     units per mm, and ``||b - A x_k||_2`` for ``k = 0 .. iterations``.
     """
+    projections, geometry, grid, projector, n_steps, device, operator = _operands(A, projections, grid, projector,
+                                                                                  n_steps, device)
     geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
     relaxation = _number("relaxation", relaxation, "a number in (0, 2)")
     if not 0 < relaxation < 2:
@@ -271,7 +304,9 @@ def sirt(
         order = np.concatenate([np.arange(s, geometry.n_views, subsets) for s in range(subsets)])
         geometry = geometry[order]
         b = wp.array(b.numpy()[order], dtype=wp.float32, device=device)
-    alg, x, A, At, pair = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    if operator is not None and subsets > 1:
+        operator = operator[order]
+    alg, x, A, At, pair = _setup(projections, b, x0, geometry, grid, device, projector, n_steps, operator)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     if lower is not None or upper is not None:
@@ -329,14 +364,14 @@ def sirt(
 
 
 def cgls(
+    A,
     projections,
-    geometry: Geometry,
-    grid: VolumeGrid,
+    grid: VolumeGrid | None = None,
     *,
     iterations: int = 20,
     x0=None,
     tolerance: float = 0.0,
-    projector: str = "siddon",
+    projector: str | None = None,
     n_steps: int | None = None,
     device=None,
     callback: Callback = None,
@@ -347,10 +382,9 @@ def cgls(
 
     Parameters
     ----------
-    projections : array (n_views, nv, nu)
-        Line integrals ``b``, numpy or float32 ``wp.array``.
-    geometry, grid : Geometry, VolumeGrid
-        Per-view poses (mm) and the volume's voxels.
+    A, projections, grid
+        ``(A, projections)`` with ``A`` a :class:`cbct.Projector`, or ``(projections, geometry,
+        grid)``, as for :func:`sirt`.
     iterations : int
         Maximum number of iterations (early stopping is CGLS's regulariser: on noisy data the
         error falls, then rises again).
@@ -369,13 +403,15 @@ def cgls(
     IterativeResult ``(volume, residual_norms)``; ``residual_norms`` has one entry per iteration
     run plus the start's.
     """
+    projections, geometry, grid, projector, n_steps, device, operator = _operands(A, projections, grid, projector,
+                                                                                  n_steps, device)
     geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
     tolerance = _number("tolerance", tolerance, "a non-negative number")
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance: expected a non-negative number, got {tolerance!r}")
     projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps, operator)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
 
@@ -527,9 +563,9 @@ def _norm_bound(alg: _Algebra, A, At, grid: VolumeGrid, rounds: int = 3) -> floa
 
 
 def fista_tv(
+    A,
     projections,
-    geometry: Geometry,
-    grid: VolumeGrid,
+    grid: VolumeGrid | None = None,
     *,
     tv_weight: float,
     iterations: int = 50,
@@ -537,7 +573,7 @@ def fista_tv(
     x0=None,
     lower: float | None = None,
     upper: float | None = None,
-    projector: str = "siddon",
+    projector: str | None = None,
     n_steps: int | None = None,
     device=None,
     callback: Callback = None,
@@ -555,8 +591,9 @@ def fista_tv(
 
     Parameters
     ----------
-    projections, geometry, grid
-        As for :func:`sirt`.
+    A, projections, grid
+        ``(A, projections)`` with ``A`` a :class:`cbct.Projector`, or ``(projections, geometry,
+        grid)``, as for :func:`sirt`.
     tv_weight : float
         ``w >= 0``: the data term is in squared projection units, ``TV`` (see
         :func:`tv_denoise`) in volume units per mm, so ``w`` is in (projection units)^2 x mm per
@@ -574,13 +611,15 @@ def fista_tv(
     -------
     IterativeResult ``(volume, residual_norms)`` with ``||b - A x_k||``.
     """
+    projections, geometry, grid, projector, n_steps, device, operator = _operands(A, projections, grid, projector,
+                                                                                  n_steps, device)
     geometry, grid, iterations, device, b = _check_inputs(projections, geometry, grid, iterations, device, callback)
     weight = _weight(tv_weight)
     tv_iterations = _count("tv_iterations", tv_iterations, 1)
     lo, hi = _box(lower, upper)
     projector, n_steps = _check_projector(projector, n_steps, grid)
     wp = init_warp()
-    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps)
+    alg, x, A, At, _ = _setup(projections, b, x0, geometry, grid, device, projector, n_steps, operator)
     xf, bf = x.flatten(), b.flatten()
     n_vox, n_pix = xf.shape[0], bf.shape[0]
     if lower is not None or upper is not None:

@@ -364,7 +364,9 @@ def forward_project(
     return_device: bool = False,
     sampler: str = "exact",
 ):
-    """Cone-beam line integrals of a voxel volume for every pixel of every view.
+    """Cone-beam line integrals of a voxel volume for every pixel of every view, in memory: the
+    in-memory path of :func:`cbct.forward_project` (which takes ``memory=`` and ``out=`` too,
+    :mod:`cbct.reconstruct`).
 
     Parameters
     ----------

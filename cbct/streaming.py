@@ -1,8 +1,8 @@
-"""Out-of-core FDK and forward projection under a memory budget.
+"""Out-of-core FDK and forward projection under a memory budget: the path :func:`cbct.fdk` and
+:func:`cbct.forward_project` take when given ``memory=`` (bytes or ``"8GB"``) or ``out=``.
 
 Volumes of 1024^3 - 2048^3 voxels and stacks of thousands of views do not fit a GPU (and the
-projections may not fit the host).  :func:`fdk_streaming` and :func:`forward_project_streaming`
-read their input block by block (raw files without memory-mapping the whole file, HDF5
+projections may not fit the host).  That path reads its input block by block (raw files without memory-mapping the whole file, HDF5
 datasets, TIFF pages, arrays), stream z-slabs of the volume and chunks of views through the
 device, and write the output block by block (:func:`cbct.io.volume_writer` /
 :func:`cbct.io.projections_writer`, atomically), so that the memory they allocate stays within
@@ -23,7 +23,7 @@ CPU (and on CUDA up to the GPU filter's pairing of rows, i.e. float rounding):
   slab left it, in the ray's order of travel (see :func:`kernels.projectors.siddon_forward`).
 
 Memory accounting: every buffer these functions allocate is booked in a ledger against the
-budget (peaks are reported in ``stats``); the host-side filtering temporaries are booked with
+budget (peaks are reported on the :class:`StreamResult`); the host-side filtering temporaries are booked with
 an upper-bound model of numpy/scipy's allocations.  Buffers the caller passes in (input
 arrays, ``out`` arrays) are the caller's and are not counted.
 
@@ -62,6 +62,9 @@ __all__ = [
     "DeviceMemoryError",
     "memory_errors",
     "NAN_POLICIES",
+    "MEMORY_HINT",
+    "StreamResult",
+    "streamed_input",
 ]
 
 Progress = Optional[Callable[[int, int], None]]
@@ -84,29 +87,43 @@ class NonFiniteProjectionsError(ValueError):
 
 
 class DeviceMemoryError(RuntimeError):
-    """An allocation failed (GPU or host); the message suggests a smaller memory budget."""
+    """An allocation failed (GPU or host); the message suggests a smaller memory budget.
+
+    ``detail`` is what failed (``"cuda:0: out of memory allocating 2.0 GiB"``), ``hint`` what to
+    do; a caller with its own wording (the CLI names its option) re-raises with another hint
+    through :func:`memory_errors`."""
+
+    def __init__(self, detail: str, hint: str):
+        self.detail, self.hint = detail, hint
+        super().__init__(f"{detail}; {hint}")
 
 
 _ALLOC_FAILURE = re.compile(r"Failed to allocate (\d+) bytes(?: on device '([^']*)')?")
 
+#: what the library's messages suggest (the CLI passes its own, naming --memory)
+MEMORY_HINT = "give a smaller memory budget (memory=) so the work streams in smaller pieces"
+
 
 @contextlib.contextmanager
-def memory_errors(device: str | None, hint: str = "give a smaller memory budget (--memory SIZE, or memory_bytes=) "
-                                                 "so the work streams in smaller pieces"):
+def memory_errors(device: str | None, hint: str = MEMORY_HINT):
     """Turn Warp's allocation failures and numpy's ``MemoryError`` into one-line
-    :class:`DeviceMemoryError` messages that say how much was asked for, where, and ``hint``."""
+    :class:`DeviceMemoryError` messages that say how much was asked for, where, and ``hint``
+    (an inner :class:`DeviceMemoryError` gets this ``hint`` instead of its own)."""
     try:
         yield
+    except DeviceMemoryError as exc:
+        if exc.hint == hint:
+            raise
+        raise DeviceMemoryError(exc.detail, hint) from None
     except MemoryError as exc:
         text = str(exc).splitlines()[0] if str(exc) else "allocation failed"
-        raise DeviceMemoryError(f"host: out of memory ({text}); {hint}") from None
+        raise DeviceMemoryError(f"host: out of memory ({text})", hint) from None
     except RuntimeError as exc:
         match = _ALLOC_FAILURE.search(str(exc))
-        if match is None or isinstance(exc, DeviceMemoryError):
+        if match is None:
             raise
         where = match.group(2) or device or "device"
-        raise DeviceMemoryError(
-            f"{where}: out of memory allocating {format_bytes(int(match.group(1)))}; {hint}") from None
+        raise DeviceMemoryError(f"{where}: out of memory allocating {format_bytes(int(match.group(1)))}", hint) from None
 
 
 # -- sizes ----------------------------------------------------------------------------------------
@@ -208,7 +225,7 @@ _TO_FILE = "write the result to a file or give a larger budget"
 # -- FDK plan -------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class FdkPlan:
-    """How :func:`fdk_streaming` splits the work (sizes in bytes, counts in views and planes).
+    """How :func:`cbct.fdk` (streaming) splits the work (sizes in bytes, counts in views and planes).
 
     ``store``: where the filtered views are kept between the two phases: ``"device"``,
     ``"host"`` or ``"disk"`` (an anonymous temporary file).  ``slabs``: the z ranges
@@ -290,7 +307,7 @@ def _kernel_copy_bytes(backprojector: str, device: str, nv: int, nu: int) -> int
 
 def plan_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None, backprojector: str = "columns",
              short_scan: bool = False, result_in_memory: bool = True, separate_pools: bool | None = None) -> FdkPlan:
-    """The work split :func:`fdk_streaming` uses for a budget (see :class:`FdkPlan`).
+    """The work split :func:`cbct.fdk` (streaming) uses for a budget (see :class:`FdkPlan`).
 
     ``memory_bytes``: None (no limit: one slab, views in the in-memory chunks) or a size
     (:func:`parse_memory`); ``short_scan``: whether Parker weights are computed (more host
@@ -511,7 +528,7 @@ def _check_nan_policy(nan_policy) -> str:
     return nan_policy
 
 
-def _apply_nan_policy(block: np.ndarray, start: int, policy: str, name: str, hint: str | None) -> int:
+def _apply_nan_policy(block: np.ndarray, start: int, policy: str, name: str, hint: str | None = None) -> int:
     """Check a block of views for NaN/Inf: raise naming the first bad view (``"error"``) or set
     those values to 0 in place (``"zero"``); returns how many values were replaced."""
     finite = np.isfinite(block)
@@ -573,8 +590,86 @@ def _wrap_host(wp, array: np.ndarray):
     return wp.array(array, dtype=wp.float32, device="cpu", copy=False)
 
 
+# -- what a streamed call returns -----------------------------------------------------------------
+@dataclass(frozen=True)
+class StreamResult:
+    """What :func:`cbct.fdk` and :func:`cbct.forward_project` return when given ``out=``.
+
+    Attributes
+    ----------
+    out : the target the result was written to (the ``out`` argument).
+    plan : :class:`FdkPlan` or :class:`ForwardPlan` -- the budget, slabs, view chunks, store.
+    peak_host_bytes, peak_device_bytes : int -- the most this call held at once in each pool,
+        as booked in its ledger (one pool on the CPU: both are that pool's peak).
+    cuda_mempool_high_bytes : int or None -- Warp's CUDA memory pool high-water mark, where available.
+    non_finite_replaced : int -- NaN/Inf projection values set to 0 (``nan_policy="zero"``; FDK only).
+    """
+
+    out: object
+    plan: object
+    peak_host_bytes: int
+    peak_device_bytes: int
+    cuda_mempool_high_bytes: Optional[int] = None
+    non_finite_replaced: int = 0
+
+    def as_dict(self) -> dict:
+        """The statistics as the deprecated ``stats=`` dict held them."""
+        d = {"plan": self.plan.to_dict(), "peak_host_bytes": self.peak_host_bytes,
+             "peak_device_bytes": self.peak_device_bytes, "non_finite_replaced": self.non_finite_replaced}
+        if self.cuda_mempool_high_bytes is not None:
+            d["cuda_mempool_high_bytes"] = self.cuda_mempool_high_bytes
+        return d
+
+
+def _result(out, plan, ledger: "_Ledger", replaced: int) -> StreamResult:
+    high = None
+    if plan.device != "cpu":
+        wp = init_warp()
+        with contextlib.suppress(Exception):
+            high = int(wp.get_mempool_used_mem_high(plan.device))
+    return StreamResult(out, plan, ledger.peak["host"], ledger.peak["host"] if ledger.one_pool else ledger.peak["device"],
+                        high, replaced)
+
+
+def streamed_input(source) -> bool:
+    """Whether ``source`` must be read block by block: a file name, a :class:`cbct.io.BlockReader`
+    or an h5py dataset (arrays, ``np.memmap`` and ``wp.array`` can be used in memory)."""
+    if isinstance(source, (str, os.PathLike)):
+        return True
+    from . import io
+
+    return isinstance(source, io.BlockReader) or type(source).__module__.startswith("h5py")
+
+
+def _deprecated(old: str, new: str) -> None:
+    import warnings
+
+    warnings.warn(f"{old} is deprecated and goes in the next release: use {new}", DeprecationWarning, stacklevel=3)
+
+
 # -- FDK ------------------------------------------------------------------------------------------
-def fdk_streaming(
+def fdk_streaming(projections, geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, out=None,
+                  stats: dict | None = None, nan_hint: str | None = None, **options):
+    """Deprecated: ``cbct.fdk(projections, geometry, grid, memory=..., out=...)`` does this.
+
+    Kept for one release: runs :func:`cbct.fdk`'s streaming path, fills ``stats`` (the dict of
+    :meth:`StreamResult.as_dict`) and returns the volume when ``out`` is None, else None;
+    ``nan_hint`` replaces the fix a :class:`NonFiniteProjectionsError` suggests.
+    """
+    _deprecated("cbct.streaming.fdk_streaming", "cbct.fdk(..., memory=, out=)")
+    try:
+        array, res = _fdk_stream(projections, geometry, grid, memory_bytes=memory_bytes, out=out, **options)
+    except NonFiniteProjectionsError as exc:
+        if nan_hint is None:
+            raise
+        raise NonFiniteProjectionsError(exc.source, exc.view, nan_hint) from None
+    if stats is not None:
+        stats.update(res.as_dict())
+    return array
+
+
+def _fdk_stream(
+
     projections,
     geometry: Geometry,
     grid: VolumeGrid,
@@ -591,12 +686,11 @@ def fdk_streaming(
     nan_policy: str = "error",
     spill_dir: str | None = None,
     progress: Progress = None,
-    stats: dict | None = None,
     attrs: dict | None = None,
-    nan_hint: str | None = None,
     _separate_pools: bool | None = None,
 ):
-    """FDK reconstruction (as :func:`cbct.fdk`) within a memory budget, streaming views and slabs.
+    """FDK reconstruction within a memory budget, streaming views and slabs: the path
+    :func:`cbct.fdk` takes with ``memory=`` or ``out=``.  Returns ``(volume or None, StreamResult)``.
 
     Parameters
     ----------
@@ -623,17 +717,14 @@ def fdk_streaming(
         backprojected into each slab); a callable with a true ``takes_stage`` attribute (as
         :class:`cbct.progress.ProgressBar`) also gets ``stage=`` text such as ``"filtered
         164/364 views"`` or ``"backprojected 73/364 views"``.
-    stats : a dict to fill with the plan (:class:`FdkPlan` as a dict), the ledger's peak bytes
-        per pool (``peak_host_bytes``, ``peak_device_bytes``), Warp's CUDA pool high-water mark
-        where available (``cuda_mempool_high_bytes``) and ``non_finite_replaced``.
     attrs : provenance for a file ``out`` (default: :func:`cbct.provenance.provenance_record`
         of the device and the reconstruction options).
-    nan_hint : how to fix non-finite inputs, for the error message (the CLI names its option).
 
     Returns
     -------
-    ndarray ``(nz, ny, nx)`` float32 when ``out`` is None, else None.  Bit-identical to
-    :func:`cbct.fdk` on the CPU (float rounding on CUDA) for every budget.
+    ``(volume, StreamResult)``: the volume ``(nz, ny, nx)`` float32 when ``out`` is None, else
+    None.  Bit-identical to the in-memory :func:`cbct.fdk` on the CPU (float rounding on CUDA)
+    for every budget.
     """
     import importlib
 
@@ -656,7 +747,7 @@ def fdk_streaming(
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.streaming.fdk_streaming", "filter": name, "cutoff": c, "short_scan": short,
+            "function": "cbct.fdk", "filter": name, "cutoff": c, "short_scan": short,
             "backprojector": backprojector, "memory_bytes": plan.budget_bytes, "nan_policy": policy})
     if spill_dir is None:
         spill_dir = os.path.dirname(os.path.abspath(os.fspath(out))) if isinstance(out, (str, os.PathLike)) else tempfile.gettempdir()
@@ -679,7 +770,7 @@ def fdk_streaming(
                 _report(progress, done[0], total, stage)
 
             store, spill = _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger, policy,
-                                             spill_dir, step, nan_hint)
+                                             spill_dir, step)
             replaced = store.pop("replaced")
             try:
                 _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, spill, writer, result, step)
@@ -689,9 +780,7 @@ def fdk_streaming(
     finally:
         if owned:
             reader.close()
-    if stats is not None:
-        stats.update(_stats(plan, ledger, replaced))
-    return result
+    return result, _result(out, plan, ledger, replaced)
 
 
 def _preflight_fdk(geometry, grid, memory_bytes, device, backprojector, rotation_axis, short_scan, result_in_memory,
@@ -709,7 +798,7 @@ def _preflight_fdk(geometry, grid, memory_bytes, device, backprojector, rotation
 
 def check_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None, backprojector: str = "columns",
               rotation_axis=None, short_scan=None, result_in_memory: bool = False) -> FdkPlan:
-    """Everything :func:`fdk_streaming` checks before it reads a projection -- the trajectory,
+    """Everything :func:`cbct.fdk` (streaming) checks before it reads a projection -- the trajectory,
     voxels behind the source, the budget -- without reading or allocating anything big;
     returns the :class:`FdkPlan` (raises the same one-line ``ValueError``s)."""
     from .projectors import _check_geometry, _check_grid
@@ -718,19 +807,7 @@ def check_fdk(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device
                           backprojector, rotation_axis, short_scan, result_in_memory, None)[0]
 
 
-def _stats(plan, ledger: _Ledger, replaced: int) -> dict:
-    device = plan.device
-    out = {"plan": plan.to_dict(), "peak_host_bytes": ledger.peak["host"],
-           "peak_device_bytes": ledger.peak["host"] if ledger.one_pool else ledger.peak["device"],
-           "non_finite_replaced": replaced}
-    if device != "cpu":
-        wp = init_warp()
-        with contextlib.suppress(Exception):
-            out["cuda_mempool_high_bytes"] = int(wp.get_mempool_used_mem_high(device))
-    return out
-
-
-def _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, spill_dir, step, nan_hint):
+def _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, spill_dir, step):
     """Filter every view once into the store; returns ``(store dict, spill file or None)``."""
     device = plan.device
     n, (nv, nu) = geometry.n_views, geometry.shape
@@ -748,7 +825,7 @@ def _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger
         spill = _SpillFile(spill_dir, view_shape)
     store["view_shape"] = view_shape
     try:
-        _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, step, nan_hint, store, spill)
+        _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, step, store, spill)
     except BaseException:
         if spill is not None:
             spill.close()
@@ -756,7 +833,7 @@ def _fdk_filter_phase(wp, reader, geometry, angles, name, c, short, plan, ledger
     return store, spill
 
 
-def _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, step, nan_hint, store, spill):
+def _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, policy, step, store, spill):
     from .fdk import _DeviceFilter, _parker_chunk
 
     device = plan.device
@@ -774,7 +851,7 @@ def _filter_views(wp, reader, geometry, angles, name, c, short, plan, ledger, po
             b = min(a + chunk, n)
             with ledger.hold("projections chunk", (b - a) * nv * nu * 4, "host"):
                 block = reader.read(a, b)
-                store["replaced"] += _apply_nan_policy(block, a, policy, reader.name, nan_hint)
+                store["replaced"] += _apply_nan_policy(block, a, policy, reader.name)
                 pre = None
                 if device_filter is not None:
                     with ledger.hold("device filter", (b - a) * _device_filter_bytes(nv, nu, short), "device"), \
@@ -915,7 +992,7 @@ def _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda):
 # -- forward projection ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ForwardPlan:
-    """How :func:`forward_project_streaming` splits the work.
+    """How :func:`cbct.forward_project` (streaming) splits the work.
 
     ``resident``: the whole volume is on the device (one pass over chunks of ``view_chunk``
     views; on CUDA it is uploaded ``upload_planes`` planes at a time); otherwise z-slabs of
@@ -952,12 +1029,12 @@ def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, dev
                  result_in_memory: bool = True, volume_in_place: bool = False,
                  separate_pools: bool | None = None, method: str = "siddon",
                  sampler: str = "exact") -> ForwardPlan:
-    """The work split :func:`forward_project_streaming` uses (see :class:`ForwardPlan`).
+    """The work split :func:`cbct.forward_project` (streaming) uses (see :class:`ForwardPlan`).
 
     ``result_in_memory``: the projections are returned as an array (counted against the host
     budget); ``volume_in_place``: the volume is a float32 C-contiguous host array the CPU
     kernels read in place (not counted); ``separate_pools`` as for :func:`plan_fdk`;
-    ``method``, ``sampler`` as for :func:`forward_project_streaming`.  Raises ``ValueError`` when the budget
+    ``method``, ``sampler`` as for :func:`cbct.forward_project` (streaming).  Raises ``ValueError`` when the budget
     cannot hold one view and a slab of two planes (``"joseph"``: one view, one plane and the
     plane copies).
     """
@@ -1086,7 +1163,7 @@ def _plan_forward_joseph(geometry, grid, budget, device, result_in_memory, volum
                 fixed + result_bytes + copies + max(build + upload * slab_cost, chunk * per_view_dev), 0)
 
 
-# the samplers forward_project_streaming takes: Joseph's plane-copy ones (the texture samplers
+# the samplers the streaming forward projection takes: Joseph's plane-copy ones (the texture samplers
 # need the whole volume as a texture)
 _STREAMING_SAMPLERS = {"siddon": ("exact",), "raymarch": ("exact",), "joseph": ("exact", "half", "quads", "half-quads")}
 
@@ -1099,7 +1176,23 @@ def _streaming_sampler(method: str, sampler: str) -> str:
     return sampler
 
 
-def forward_project_streaming(
+def forward_project_streaming(volume, geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, out=None,
+                              stats: dict | None = None, **options):
+    """Deprecated: ``cbct.forward_project(volume, geometry, grid, memory=..., out=...)`` does this.
+
+    Kept for one release: runs :func:`cbct.forward_project`'s streaming path, fills ``stats``
+    (:meth:`StreamResult.as_dict` without ``non_finite_replaced``) and returns the projections
+    when ``out`` is None, else None.
+    """
+    _deprecated("cbct.streaming.forward_project_streaming", "cbct.forward_project(..., memory=, out=)")
+    array, res = _forward_stream(volume, geometry, grid, memory_bytes=memory_bytes, out=out, **options)
+    if stats is not None:
+        stats.update(res.as_dict())
+        stats.pop("non_finite_replaced", None)
+    return array
+
+
+def _forward_stream(
     volume,
     geometry: Geometry,
     grid: VolumeGrid,
@@ -1111,12 +1204,12 @@ def forward_project_streaming(
     step_mm: float | None = None,
     device=None,
     progress: Progress = None,
-    stats: dict | None = None,
     attrs: dict | None = None,
     sampler: str = "exact",
     _separate_pools: bool | None = None,
 ):
-    """Line integrals (as :func:`cbct.forward_project`) within a memory budget.
+    """Line integrals within a memory budget: the path :func:`cbct.forward_project` takes with
+    ``memory=`` or ``out=``.  Returns ``(projections or None, StreamResult)``.
 
     Parameters
     ----------
@@ -1138,16 +1231,16 @@ def forward_project_streaming(
         (``.raw``/``.vol``, ``.h5``, ``.tif``: written chunk by chunk, atomically), a
         :class:`cbct.io.BlockWriter`, a float32 array / writable ``np.memmap`` / h5py dataset of
         shape ``(n_views, nv, nu)``, or a callable ``out(view_start, chunk)``.
-    device, stats, attrs : as for :func:`fdk_streaming`.
+    device, attrs : as for :func:`_fdk_stream`.
     progress : callable ``progress(done, total)`` over passes of views through the volume:
         ``total`` is ``n_views`` when the volume fits, else ``n_views * 2 * number of z-slabs``
         (each chunk of views sweeps the slabs up and down); ``stage=`` text such as
-        ``"projected 120/364 views"`` as for :func:`fdk_streaming`.
+        ``"projected 120/364 views"`` as for :func:`_fdk_stream`.
 
     Returns
     -------
-    ndarray ``(n_views, nv, nu)`` float32 when ``out`` is None, else None.  Bit-identical to
-    :func:`cbct.forward_project` for every budget.
+    ``(projections, StreamResult)``: the projections ``(n_views, nv, nu)`` float32 when ``out``
+    is None, else None.  Bit-identical to the in-memory :func:`cbct.forward_project` for every budget.
     """
     from . import io
     from .projectors import _check_geometry, _check_grid, _edge_index_geometry, _load_kernels, _report
@@ -1174,7 +1267,7 @@ def forward_project_streaming(
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.streaming.forward_project_streaming", "method": method, "sampler": sampler, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
+            "function": "cbct.forward_project", "method": method, "sampler": sampler, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
             "memory_bytes": plan.budget_bytes})
     ledger = _Ledger(plan.budget_bytes, plan.separate_pools)
     K = _load_kernels(device)
@@ -1204,10 +1297,7 @@ def forward_project_streaming(
     finally:
         if owned:
             reader.close()
-    if stats is not None:
-        stats.update(_stats(plan, ledger, 0))
-        stats.pop("non_finite_replaced", None)
-    return result
+    return result, _result(out, plan, ledger, 0)
 
 
 def _check_finite_planes(block: np.ndarray, z_start: int, name: str) -> None:
@@ -1221,7 +1311,7 @@ def _check_finite_planes(block: np.ndarray, z_start: int, name: str) -> None:
 
 
 class _ForwardRun:
-    """The launches of :func:`forward_project_streaming`."""
+    """The launches of :func:`cbct.forward_project` (streaming)."""
 
     def __init__(self, wp, K, plan, ledger, grid, geom, method, sampling, det_shape):
         self.wp, self.K, self.plan, self.ledger, self.grid = wp, K, plan, ledger, grid

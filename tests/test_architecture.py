@@ -202,7 +202,8 @@ def test_the_reader_finds_imports_of_every_kind():
     assert "cbct.atomic" in GRAPH["robots.calibration"]  # function-level `from cbct.atomic import ...`
     assert "kernels.projectors" in GRAPH["kernels.joseph_projection"]  # `from .projectors import ...`
     assert "cbct.lazy" in GRAPH["robots"]  # package __init__
-    assert {"cbct.fdk", "cbct.projectors"} <= GRAPH["cbct.study"]  # `from . import fdk, forward_project` (lazy)
+    assert "cbct.reconstruct" in GRAPH["cbct.study"]  # `from . import fdk, forward_project` (lazy names)
+    assert "cbct.fdk" in GRAPH["cbct.reconstruct"]  # import_module("cbct.fdk")
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _cycles({"a": {"b"}, "b": set()}) == []
 

@@ -295,6 +295,29 @@ def test_joseph_backprojection_is_the_transpose_of_the_joseph_projector(device, 
                 projector="joseph", n_steps=14, device=device)
     ref = _reference_sirt(A, b, 6, 1.5, 0.0)
     np.testing.assert_allclose(x.ravel(), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    # the operator form: the solvers take a cbct.Projector (the same textbook references)
+    from cbct.iterative import fista_tv
+
+    op = cbct.Projector(g, grid, method="joseph", n_steps=14, device=device)
+    b32 = b.reshape(y.shape).astype(np.float32)
+    x_op, _ = sirt(op, b32, iterations=6, relaxation=1.5, lower=0.0)
+    np.testing.assert_allclose(x_op.ravel(), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    x_op, _ = cgls(op, b32, iterations=4)
+    ref = _reference_cgls(A, b, 4)
+    np.testing.assert_allclose(x_op.ravel(), ref, rtol=0, atol=2e-4 * np.abs(ref).max())
+    os_op, os_norms = sirt(op, b32, iterations=2, subsets=3)
+    os_conv, os_conv_norms = sirt(b32, g, grid, iterations=2, subsets=3, projector="joseph", n_steps=14, device=device)
+    np.testing.assert_allclose(os_op, os_conv, rtol=0, atol=1e-6 * np.abs(os_conv).max())
+    np.testing.assert_allclose(os_norms, os_conv_norms, rtol=1e-6)
+    tv_op, _ = fista_tv(op, b32, tv_weight=0.01, iterations=3)
+    tv_conv, _ = fista_tv(b32, g, grid, tv_weight=0.01, iterations=3, projector="joseph", n_steps=14, device=device)
+    np.testing.assert_allclose(tv_op, tv_conv, rtol=0, atol=1e-6 * max(np.abs(tv_conv).max(), 1e-30))
+    for call, message in ((lambda: sirt(op, b32, projector="joseph"), "^projector: not with a cbct.Projector"),
+                          (lambda: cgls(op, b32, device=device), "^device: not with a cbct.Projector"),
+                          (lambda: fista_tv(op, b32, grid, tv_weight=1.0), "^grid: not with a cbct.Projector"),
+                          (lambda: cgls(b32, g), "^grid: expected a cbct.VolumeGrid with \\(projections, geometry, grid\\)")):
+        with pytest.raises(ValueError, match=message):
+            call()
     for call, message in ((lambda: backproject(y, g, grid, method="raymarch"), "method: expected 'siddon' or 'joseph'"),
                           (lambda: backproject(y, g, grid, n_steps=5), "n_steps: only meaningful"),
                           (lambda: cgls(y, g, grid, projector="distance"), "projector: expected one of 'siddon', 'joseph'"),

@@ -608,7 +608,7 @@ def test_out_of_memory_on_the_command_line_is_one_line(tmp_path, monkeypatch):
         with streaming.memory_errors("cuda:0"):
             raise RuntimeError(f"Failed to allocate {8 * 2**30} bytes on device 'cuda:0'")
 
-    monkeypatch.setattr(streaming, "fdk_streaming", exhausted)
+    monkeypatch.setattr(streaming, "_fdk_stream", exhausted)  # what cbct.fdk(memory=, out=) runs
     cfg = _write_cfg(tmp_path, _scan_folder(tmp_path))
     (tmp_path / "recon.raw").write_bytes(b"old")
     status, _, err = run_cli(["backproject", str(cfg), "-q"])
@@ -618,7 +618,7 @@ def test_out_of_memory_on_the_command_line_is_one_line(tmp_path, monkeypatch):
     def host_exhausted(*args, **kwargs):  # numpy's own message
         raise MemoryError("Unable to allocate 4.00 TiB for an array with shape (1099511627776,) and data type float32")
 
-    monkeypatch.setattr(streaming, "fdk_streaming", host_exhausted)
+    monkeypatch.setattr(streaming, "_fdk_stream", host_exhausted)
     status, _, err = run_cli(["backproject", str(cfg), "-q"])
     assert_clean(status, err, "backproject")
     assert "out of memory" in err and (tmp_path / "recon.raw").read_bytes() == b"old"
@@ -631,7 +631,7 @@ def test_out_of_memory_hint_names_memory_only_for_commands_that_have_it(tmp_path
     def host_exhausted(*args, **kwargs):
         raise MemoryError("Unable to allocate 4.00 TiB")
 
-    monkeypatch.setattr(streaming, "fdk_streaming", host_exhausted)
+    monkeypatch.setattr(streaming, "_fdk_stream", host_exhausted)
     cfg = _write_cfg(tmp_path, _scan_folder(tmp_path))
     status, _, err = run_cli(["backproject", str(cfg), "-q"])
     assert status == 2

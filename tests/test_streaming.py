@@ -465,3 +465,61 @@ def test_a_refused_budget_names_a_budget_that_is_accepted():
                                     result_in_memory=in_memory, separate_pools=pools)
                     assert max(plan.estimated_peak.values()) <= float(number) * units[unit]
     assert refused > 40
+
+
+# -- one call per job: cbct.fdk / cbct.forward_project with memory= and out= -----------------------
+def test_fdk_with_a_memory_budget_is_the_in_memory_fdk_and_reports_on_a_result(tmp_path, reference):
+    from cbct.streaming import StreamResult
+
+    raw = tmp_path / "proj.raw"
+    PROJECTIONS.astype("<f4").tofile(raw)
+    # the array back: same bits as without a budget, however the work was split
+    assert np.array_equal(bits(cbct.fdk(str(raw), GEOMETRY, GRID, memory="800KB", device="cpu")), bits(reference["columns"]))
+    got = np.full(GRID.shape, np.nan, np.float32)
+    result = cbct.fdk(PROJECTIONS, GEOMETRY, GRID, memory=400_000, out=got, device="cpu", spill_dir=str(tmp_path))
+    assert isinstance(result, StreamResult) and result.out is got
+    assert np.array_equal(bits(got), bits(reference["columns"]))
+    assert result.plan.store == "disk" and len(result.plan.slabs) >= 3 and 0 < result.peak_host_bytes <= 400_000
+    assert result.non_finite_replaced == 0 and result.as_dict()["plan"]["slabs"] == [list(s) for s in result.plan.slabs]
+    # a file, with provenance
+    written = cbct.fdk(PROJECTIONS, GEOMETRY, GRID, out=str(tmp_path / "v.h5"), device="cpu", attrs={"note": "x"})
+    volume, _ = io.read_volume(tmp_path / "v.h5")
+    assert np.array_equal(bits(volume), bits(reference["columns"])) and written.plan.budget_bytes is None
+    bad = PROJECTIONS.copy()
+    bad[3, 2, 1] = np.nan
+    zeroed = PROJECTIONS.copy()
+    zeroed[3, 2, 1] = 0.0
+    assert cbct.fdk(bad, GEOMETRY, GRID, nan_policy="zero", out=got, device="cpu").non_finite_replaced == 1
+    assert np.array_equal(bits(got), bits(cbct.fdk(zeroed, GEOMETRY, GRID, device="cpu")))
+
+
+def test_forward_project_with_a_memory_budget_is_the_in_memory_projection(tmp_path):
+    ref = cbct.forward_project(VOLUME, GEOMETRY, GRID, device="cpu")
+    io.write_volume(tmp_path / "vol.h5", VOLUME, GRID)
+    assert np.array_equal(bits(cbct.forward_project(str(tmp_path / "vol.h5"), GEOMETRY, GRID, memory="800KB", device="cpu")),
+                          bits(ref))
+    got = np.empty(ref.shape, np.float32)
+    result = cbct.forward_project(str(tmp_path / "vol.h5"), GEOMETRY, GRID, memory="400KB", out=got, device="cpu")
+    assert np.array_equal(bits(got), bits(ref))
+    assert not result.plan.resident and len(result.plan.slabs) >= 3 and result.peak_host_bytes <= 400_000
+
+
+def test_streaming_options_that_do_not_apply_are_refused():
+    with pytest.raises(ValueError, match="^attrs: provenance is written with a file output only"):
+        cbct.fdk(PROJECTIONS, GEOMETRY, GRID, attrs={"a": 1}, device="cpu")
+    with pytest.raises(ValueError, match="^spill_dir: only with a memory budget"):
+        cbct.fdk(PROJECTIONS, GEOMETRY, GRID, spill_dir=".", device="cpu")
+    with pytest.raises(ValueError, match="^return_device: not with memory="):
+        cbct.fdk(PROJECTIONS, GEOMETRY, GRID, memory="8GB", return_device=True, device="cpu")
+    with pytest.raises(ValueError, match="^return_device: not with memory="):
+        cbct.forward_project(VOLUME, GEOMETRY, GRID, out=np.empty((36, 20, 28), np.float32), return_device=True, device="cpu")
+    with pytest.raises(ValueError, match="^memory: expected a size such as 8GB"):
+        cbct.forward_project(VOLUME, GEOMETRY, GRID, memory="lots", device="cpu")
+
+
+def test_the_streaming_functions_are_deprecated_shims_of_the_one_call():
+    with pytest.warns(DeprecationWarning, match=r"fdk_streaming is deprecated .* cbct.fdk\(\.\.\., memory=, out=\)"):
+        got = fdk_streaming(PROJECTIONS, GEOMETRY, VolumeGrid(8, 1.0), memory_bytes="4MB", device="cpu")
+    assert np.array_equal(bits(got), bits(cbct.fdk(PROJECTIONS, GEOMETRY, VolumeGrid(8, 1.0), device="cpu")))
+    with pytest.warns(DeprecationWarning, match="forward_project_streaming is deprecated"):
+        forward_project_streaming(VOLUME, GEOMETRY, GRID, out=lambda a, c: None, device="cpu")

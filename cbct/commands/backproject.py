@@ -6,7 +6,7 @@ config keys and values, the angles or pose file, the projections file size (from
 the output folder and that the output is not one of the inputs.
 
 The projections are read a chunk of views at a time and the volume is written slab by slab
-(:func:`cbct.streaming.fdk_streaming`); ``--memory SIZE`` bounds the memory used on the device
+(:func:`cbct.fdk` with ``memory=`` and ``out=``); ``--memory SIZE`` bounds the memory used on the device
 and on the host, streaming as many z-slabs and view chunks as needed (the result is the same).
 The volume is written atomically (temporary file, then rename): an error, Ctrl-C or a kill
 leaves any previous output in place.  Projections holding NaN or Inf stop the run with the
@@ -43,7 +43,8 @@ def _run(args) -> int:
     from cbct import io
     from cbct.config import check_backproject_files, load_config
     from cbct.progress import ProgressBar
-    from cbct.streaming import check_fdk, fdk_streaming, format_bytes
+    from cbct import fdk
+    from cbct.streaming import NonFiniteProjectionsError, check_fdk, format_bytes
 
     budget = memory_budget(args)
     cfg = load_config(args.config)
@@ -60,23 +61,24 @@ def _run(args) -> int:
 
     shape = (cfg.n_projections, *cfg.detector_shape)
     attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
-    stats: dict = {}
-    with io.open_projections_reader(cfg.projections_path, shape) as reader, \
-            io.volume_writer(cfg.output_path, cfg.grid, compression=args.compress, attrs=attrs) as writer, \
-            ProgressBar("cbct backproject", enabled=not args.quiet) as bar:
-        fdk_streaming(reader, cfg.geometry, cfg.grid, memory_bytes=budget, out=writer, filter=cfg.filter,
-                      device=device, progress=bar, nan_policy=args.nan_policy, stats=stats,
-                      spill_dir=os.path.dirname(cfg.output_path),
-                      nan_hint="use --nan-policy zero to replace them with 0")
-    if stats.get("non_finite_replaced"):
-        say(args, f"cbct backproject: note: replaced {stats['non_finite_replaced']} NaN/Inf projection values with 0")
+    try:
+        with io.open_projections_reader(cfg.projections_path, shape) as reader, \
+                io.volume_writer(cfg.output_path, cfg.grid, compression=args.compress, attrs=attrs) as writer, \
+                ProgressBar("cbct backproject", enabled=not args.quiet) as bar:
+            result = fdk(reader, cfg.geometry, cfg.grid, memory=budget, out=writer, filter=cfg.filter, device=device,
+                         progress=bar, nan_policy=args.nan_policy,
+                         spill_dir=os.path.dirname(cfg.output_path) if budget is not None else None)
+    except NonFiniteProjectionsError as exc:  # the fix, in the CLI's words
+        raise NonFiniteProjectionsError(exc.source, exc.view, "use --nan-policy zero to replace them with 0") from None
+    if result.non_finite_replaced:
+        say(args, f"cbct backproject: note: replaced {result.non_finite_replaced} NaN/Inf projection values with 0")
     if budget is not None:
-        plan = stats["plan"]
-        say(args, f"cbct backproject: streamed {len(plan['slabs'])} slab(s) of up to {plan['slab_planes']} planes, "
-                  f"views in chunks of {plan['backprojection_chunk']}, filtered views "
-                  f"{'spilled to disk' if plan['store'] == 'disk' else 'kept in memory'}; peak "
-                  f"{format_bytes(stats['peak_host_bytes'])} host"
-                  + ("" if device == "cpu" else f", {format_bytes(stats['peak_device_bytes'])} device"))
+        plan = result.plan
+        say(args, f"cbct backproject: streamed {len(plan.slabs)} slab(s) of up to {plan.slab_planes} planes, "
+                  f"views in chunks of {plan.backprojection_chunk}, filtered views "
+                  f"{'spilled to disk' if plan.store == 'disk' else 'kept in memory'}; peak "
+                  f"{format_bytes(result.peak_host_bytes)} host"
+                  + ("" if device == "cpu" else f", {format_bytes(result.peak_device_bytes)} device"))
     say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape))
     return 0
 
@@ -104,6 +106,7 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
 
     from cbct import io
     from cbct.iterative import cgls, fista_tv, sirt
+    from cbct.operator import Projector
     from cbct.progress import ProgressBar
     from cbct.streaming import _apply_nan_policy, format_bytes
 
@@ -128,19 +131,16 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
     if replaced:
         say(args, f"cbct backproject: note: replaced {replaced} NaN/Inf projection values with 0")
     attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    A = Projector(cfg.geometry, cfg.grid, method=cfg.projector, device=device)
     with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
         if cfg.algorithm == "sirt":
-            volume, residuals = sirt(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
-                                     lower=0.0 if cfg.nonnegative else None, subsets=cfg.subsets,
-                                     projector=cfg.projector, device=device,
-                                     progress=bar)
+            volume, residuals = sirt(A, projections, iterations=cfg.iterations, lower=0.0 if cfg.nonnegative else None,
+                                     subsets=cfg.subsets, progress=bar)
         elif cfg.algorithm == "fista-tv":
-            volume, residuals = fista_tv(projections, cfg.geometry, cfg.grid, tv_weight=cfg.tv_weight,
-                                         iterations=cfg.iterations, lower=0.0 if cfg.nonnegative else None,
-                                         projector=cfg.projector, device=device, progress=bar)
+            volume, residuals = fista_tv(A, projections, tv_weight=cfg.tv_weight, iterations=cfg.iterations,
+                                         lower=0.0 if cfg.nonnegative else None, progress=bar)
         else:
-            volume, residuals = cgls(projections, cfg.geometry, cfg.grid, iterations=cfg.iterations,
-                                     projector=cfg.projector, device=device, progress=bar)
+            volume, residuals = cgls(A, projections, iterations=cfg.iterations, progress=bar)
     attrs["residual_norms"] = json.dumps([float(r) for r in residuals])  # ||b - A x_k||, k = 0 .. iterations
     io.write_volume(cfg.output_path, volume, cfg.grid, compression=args.compress, attrs=attrs)
     say(args, f"cbct backproject: {cfg.algorithm.upper()} residual ||b - Ax|| {residuals[0]:.4g} -> {residuals[-1]:.4g} "

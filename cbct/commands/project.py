@@ -17,7 +17,7 @@ integrals (analytic chord lengths, no voxel model), centred on the config's grid
 to compare a reconstruction with.
 
 The volume is read slab by slab and the projections are written a chunk of views at a time
-(:func:`cbct.streaming.forward_project_streaming`), atomically; ``--memory SIZE`` bounds the
+(:func:`cbct.forward_project` with ``memory=`` and ``out=``), atomically; ``--memory SIZE`` bounds the
 memory used on the device and on the host (a volume that does not fit is swept in z-slabs;
 the projections are the same).  ``--method joseph`` (:func:`cbct.forward_project`'s plane-sampled
 trilinear sum) builds its plane copies of the whole volume (one per dominant axis in use, float32)
@@ -147,7 +147,8 @@ def _run(args) -> int:
     from cbct import io
     from cbct.config import check_output_path, load_config
     from cbct.progress import ProgressBar
-    from cbct.streaming import format_bytes, forward_project_streaming, memory_errors, plan_forward
+    from cbct import forward_project
+    from cbct.streaming import format_bytes, memory_errors, plan_forward
 
     _check_phantom_options(args)
     noise = _noise_options(args)
@@ -255,7 +256,7 @@ def _run(args) -> int:
             if budget is not None and not plan.resident:
                 say(args, f"cbct project: the volume does not fit: {len(plan.slabs)} slab(s) of up to "
                           f"{plan.slab_planes} planes, views in chunks of {plan.view_chunk}")
-            kwargs = {"method": args.method, "device": device, "memory_bytes": project_budget}
+            kwargs = {"method": args.method, "device": device, "memory": project_budget}
             if args.steps is not None:
                 kwargs["n_steps"] = args.steps
             if args.step_mm is not None:
@@ -268,6 +269,6 @@ def _run(args) -> int:
             with io.projections_writer(output, geometry, compression=args.compress, attrs=attrs) as writer, \
                     ProgressBar("cbct project", enabled=not args.quiet) as bar:
                 out = writer if noise is None else _noisy(writer, noise)
-                forward_project_streaming(reader, geometry, grid, out=out, progress=bar, **kwargs)
+                forward_project(reader, geometry, grid, out=out, progress=bar, **kwargs)
     say(args, "cbct project: " + describe_output(output, (geometry.n_views, *geometry.shape)))
     return 0
