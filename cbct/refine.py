@@ -43,12 +43,25 @@ from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
 __all__ = ["PARAMETERS", "DEFAULT_PARAMETERS", "RefinementResult", "refine_poses", "apply_pose_corrections",
            "bin_projections", "bin_geometry"]
 
-#: every pose parameter refine_poses can fit, with its finite-difference step at 1 mm pixels
+#: every pose parameter refine_poses can fit, with what a unit of it moves the image of a point
+#: at the rim of the object: the finite-difference steps and the step limits are set so that
+#: each parameter moves the rim by a fixed fraction of a pixel.  Arguments: the binned pixel
+#: pitch ``p``, the rim's radius on the detector ``R`` (mm), the source-detector distance ``D``
+#: and the magnification ``M`` (all per view, mm).
 PARAMETERS = {
-    "detector_u": 0.05, "detector_v": 0.05, "detector_n": 0.5,
-    "detector_roll": 1e-4, "detector_tilt_u": 2e-3, "detector_tilt_v": 2e-3,
-    "source_u": 0.2, "source_v": 0.2, "source_n": 1.0,
+    "detector_u": lambda p, R, D, M: 1.0,
+    "detector_v": lambda p, R, D, M: 1.0,
+    "detector_n": lambda p, R, D, M: R / D,
+    "detector_roll": lambda p, R, D, M: R,
+    "detector_tilt_u": lambda p, R, D, M: R * R / D,
+    "detector_tilt_v": lambda p, R, D, M: R * R / D,
+    "source_u": lambda p, R, D, M: M - 1.0,
+    "source_v": lambda p, R, D, M: M - 1.0,
+    "source_n": lambda p, R, D, M: R * M / D,
 }
+#: finite-difference step and largest step per iteration, as rim displacements in pixels
+_FD_PIXELS = 0.25
+_MAX_STEP_PIXELS = 2.0
 DEFAULT_PARAMETERS = ("detector_u", "detector_v", "detector_roll", "detector_n")
 _ROTATIONS = {"detector_roll": 2, "detector_tilt_u": 0, "detector_tilt_v": 1}
 
@@ -153,9 +166,18 @@ def _bin_grid(grid: VolumeGrid, factor: int) -> VolumeGrid:
     return VolumeGrid(shape, size, origin)
 
 
+def _bin_volume(volume, factor: int, shape) -> np.ndarray:
+    """Block means of ``volume`` matching :func:`_bin_grid` (trailing voxels dropped)."""
+    if factor == 1:
+        return volume
+    nz, ny, nx = shape
+    v = volume[: nz * factor, : ny * factor, : nx * factor]
+    return v.reshape(nz, factor, ny, factor, nx, factor).mean(axis=(1, 3, 5)).astype(np.float32)
+
+
 def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameters=DEFAULT_PARAMETERS,
                  levels=(4, 2, 1), iterations=(6, 4, 3), method: str = "joseph", filter: str = "hann",
-                 device=None, callback=None) -> RefinementResult:
+                 reference_volume=None, smooth_px: float = 1.0, device=None, callback=None) -> RefinementResult:
     """Correct each view's pose so that the projections agree with a reconstruction from them.
 
     Parameters
@@ -169,6 +191,15 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     iterations : reconstruction + registration rounds at each level (one number or one per level).
     method : the matched projector for the reprojections (``"joseph"`` or ``"siddon"``).
     filter : FDK's ramp window for the intermediate reconstructions (see :func:`cbct.fdk`).
+    reference_volume : optional ``grid.shape`` volume (e.g. a prior scan of the object, already
+        in the world frame) to register every view against instead of reconstructing: plain
+        2D/3D registration, no alternation, and no gauge (the volume fixes the frame).  Binned
+        by block means at coarse levels.
+    smooth_px : standard deviation (binned pixels) of a Gaussian low-pass applied to the residual
+        images before the misfit is taken (0: none).  The reprojection of a voxel volume and the
+        measured projections differ most at high frequencies (voxel aliasing of sharp edges);
+        that mismatch pulls the fit, so comparing low-passed images helps (measured on the
+        study's case 6 at 48^3: 54.4% relative error after refinement without, 51.7% with 1 pixel).
     device : None (CUDA if present, else CPU), ``"cpu"``, ``"cuda"``...
     callback : optional ``callback(level, iteration, cost)`` after each iteration.
 
@@ -176,6 +207,8 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     -------
     :class:`RefinementResult` with the refined geometry and the cost per iteration.
     """
+    from scipy.ndimage import gaussian_filter
+
     from .device import resolve_device
     from .fdk import fdk
     from .operator import Projector
@@ -197,12 +230,18 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     if len(iterations) != len(levels) or any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0
                                              for i in iterations):
         raise ValueError(f"iterations: expected one non-negative integer per level ({len(levels)}), got {iterations!r}")
+    if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, float)) or not (np.isfinite(smooth_px) and smooth_px >= 0):
+        raise ValueError(f"smooth_px: expected a non-negative number of pixels, got {smooth_px!r}")
     if method not in ("joseph", "siddon"):
         raise ValueError(f"method: expected 'joseph' or 'siddon', got {method!r}")
     if geometry.n_views < 2:
         raise ValueError("geometry: refinement needs at least 2 views (the mean correction is fixed at zero)")
+    if reference_volume is not None:
+        reference_volume = np.asarray(reference_volume, dtype=np.float32)
+        grid.check_volume(reference_volume, "reference_volume")
     device = resolve_device(device)
     n_views, n_par = geometry.n_views, len(parameters)
+    gauge = reference_volume is None  # a fixed volume fixes the frame itself
     total = np.zeros((n_views, n_par))
     current = geometry
     cost_log, level_log = [], []
@@ -210,16 +249,27 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         measured = bin_projections(proj, factor)
         sub_grid = _bin_grid(grid, factor)
         norm = float(np.sum(measured.astype(np.float64) ** 2)) or 1.0
-        pitch = float(np.mean(bin_geometry(current, factor).pixel_pitch_mm))
-        steps = np.array([PARAMETERS[p] * (pitch if p not in _ROTATIONS else 1.0) for p in parameters])
+        binned = bin_geometry(current, factor)
+        pitch = float(np.mean(binned.pixel_pitch_mm))
+        sdd = float(np.mean(binned.source_to_detector_mm))
+        mag = sdd / float(np.mean(binned.source_to_isocentre_mm))
+        rim = 0.5 * float(np.min(np.array(sub_grid.voxel_size_mm) * np.array(sub_grid.shape[::-1]))) * mag
+        per_unit = np.array([PARAMETERS[p](pitch, rim, sdd, mag) for p in parameters]) / pitch  # pixels per unit
+        steps = _FD_PIXELS / per_unit
+        max_step = _MAX_STEP_PIXELS / per_unit
         damping = np.full(n_views, 1e-3)
 
         def misfit(g, volume):
             r = Projector(bin_geometry(g, factor), sub_grid, method, device=device)(volume) - measured
+            if smooth_px > 0:  # compare low-passed images: voxel aliasing is mostly high-frequency
+                r = gaussian_filter(r, (0.0, smooth_px, smooth_px), mode="constant").astype(np.float32)
             return r, np.einsum("vab,vab->v", r, r, dtype=np.float64)
 
         for it in range(n_iter):
-            volume = fdk(measured, bin_geometry(current, factor), sub_grid, filter=filter, device=device)
+            if reference_volume is None:
+                volume = fdk(measured, bin_geometry(current, factor), sub_grid, filter=filter, device=device)
+            else:
+                volume = _bin_volume(reference_volume, factor, sub_grid.shape)
             r0, c0 = misfit(current, volume)
             n_pix = r0[0].size
             J = np.empty((n_views, n_par, n_pix), dtype=np.float32)
@@ -236,7 +286,9 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
             for _ in range(4):
                 A = H + damping[:, None, None] * np.einsum("vk,kl->vkl", diag, np.eye(n_par))
                 delta = -np.linalg.solve(A, g[..., None])[..., 0]
-                delta -= delta.mean(axis=0)  # the gauge: no correction common to all views
+                delta = np.clip(delta, -max_step, max_step)  # a trust region per parameter
+                if gauge:
+                    delta -= delta.mean(axis=0)  # the gauge: no correction common to all views
                 trial = apply_pose_corrections(current, delta, parameters)
                 _, c1 = misfit(trial, volume)
                 better = c1 < c0
@@ -244,7 +296,8 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
                     break
                 damping *= 10.0
             delta[~better] = 0.0
-            delta -= delta.mean(axis=0)
+            if gauge:
+                delta -= delta.mean(axis=0)
             damping = np.where(better, np.maximum(damping / 3.0, 1e-6), damping * 10.0)
             current = apply_pose_corrections(current, delta, parameters)
             total += delta

@@ -48,6 +48,26 @@ def test_binned_geometry_matches_binned_projections():
     assert np.allclose((binned * jj).sum(axis=(1, 2)), (coarse * jj).sum(axis=(1, 2)), atol=0.02)
 
 
+def test_registration_against_a_known_volume_recovers_detector_shifts():
+    """Plain 2D/3D registration (reference_volume): detector shifts of up to 1.5 mm along u and v
+    per view, recovered from the exact projections against the voxelised phantom."""
+    from cbct.study import StudyConfig, nominal_scan
+
+    nominal, grid = nominal_scan(StudyConfig(size=32, views=12, seeds=1, mtf=False))
+    phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
+    params = ("detector_u", "detector_v")
+    truth = np.random.default_rng(0).uniform(-1.5, 1.5, (12, 2))
+    projections = phantom.line_integrals(apply_pose_corrections(nominal, truth, params), device="cpu")
+    result = refine_poses(projections, nominal, grid, parameters=params, levels=(2, 1), iterations=(3, 3),
+                          reference_volume=phantom.voxelize(grid, device="cpu"), device="cpu")
+    error = np.abs(result.corrections - truth)
+    assert error.max() < 0.05 and error.mean() < 0.02  # mm; the pixels are 0.388 x 0.776 mm
+    with pytest.raises(ValueError, match="reference_volume"):
+        refine_poses(projections, nominal, grid, parameters=params, reference_volume=np.zeros((3, 3, 3)))
+    with pytest.raises(ValueError, match="smooth_px"):
+        refine_poses(projections, nominal, grid, smooth_px=-1)
+
+
 @pytest.fixture(scope="module")
 def case_6():
     """The study's scan at a CI size (48^3 voxels of 0.5 mm, 60 views, the reference detector
@@ -85,8 +105,10 @@ def test_refinement_brings_case_6_to_case_2_quality(case_6):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 26's target of recovered source/detector positions within 200 um on "
-                   "average is not met: the images hardly separate source from detector shifts (measured: detector "
-                   "2.2 mm and source 1.7 mm mean error after refinement, 1.75 and 1.72 mm before)")
+                   "average is not met: the images of a 24 mm object hardly separate a source shift from a detector "
+                   "shift (measured: mean detector error 1.79 mm after refinement, 1.75 mm before; source 1.72 mm, "
+                   "not fitted; fitting source_u/v too gives 2.66 mm source and 2.37 mm detector error, and even "
+                   "registering against the exact volume sends them to several mm)")
 def test_refinement_recovers_positions_within_200_um(case_6):
     nominal, actual, grid, result, error = case_6
     err = pose_errors(result.geometry, actual)
