@@ -107,3 +107,24 @@ def test_bad_input():
         detect_markers(np.zeros((2, 50, 60)), g, object())
     with pytest.raises(ValueError, match="view 0 has 0 usable balls"):
         calibrate_from_markers(np.zeros((2, 50, 60), np.float32), g, mk)
+
+
+def test_marker_calibration_of_a_study_scan():
+    """The study's '6 + marker calibration': the calibration scan on the whole panel, its poses
+    carried over to the study's cropped detector."""
+    from cbct.pose_correction import marker_calibrated_geometry, transfer_poses
+    from cbct.study import StudyConfig, nominal_scan
+
+    nominal, grid = nominal_scan(StudyConfig(size=32, views=8, seeds=1, mtf=False))
+    assert nominal.shape != (374, 1014)
+    actual = apply_uniform_errors(nominal, draw_unit_errors(8, 0), 1.8, np.deg2rad(1.2))
+    corrected, info = marker_calibrated_geometry(nominal, actual, seed=0, device="cpu")
+    assert corrected.shape == nominal.shape
+    err = pose_errors(corrected, actual)
+    assert err["source_mm"].max() < 0.05 and err["detector_mm"].max() < 0.05 and err["orientation_deg"].max() < 0.02
+    assert info["residual_source_mm_max"] == pytest.approx(err["source_mm"].max())
+    # carrying the true poses over reproduces them exactly
+    full = lambda g: cbct.Geometry(g.source, g.detector, g.u, g.v, (374, 1014))  # noqa: E731
+    assert np.allclose(transfer_poses(full(actual), nominal, full(nominal)).to_cone_vec(), actual.to_cone_vec())
+    with pytest.raises(ValueError, match="target_nominal"):
+        transfer_poses(full(actual), nominal[:4], full(nominal))
