@@ -41,6 +41,15 @@ Extensions, all optional:
   ``subsets:`` (ordered subsets of the views, default 1; at most the number of projections),
   and for FISTA-TV ``tv weight:`` (required, > 0; :func:`cbct.iterative.fista_tv`).  ``filter:``
   is FDK's only.
+* scanner data (:mod:`cbct.preprocess`, :mod:`cbct.scanner_files`): ``input file volume`` may be
+  a folder of per-view TIFF/PNG images or a glob (``views/proj_*.tif``, natural order), a BigTIFF
+  stack or a DXchange HDF5 file (``/exchange/data``, with its ``data_white``/``data_dark``);
+  ``input file flat:`` and ``input file dark:`` (images or stacks of frames) or ``air region:
+  r0 r1 c0 c1`` make the projections detector counts, converted to ``-log((I - dark) /
+  (flat - dark))``; ``flat and dark fields:`` ``mean`` (default: average the frames) or ``per
+  view``; ``bad pixel mask: FILE`` (non-zero = bad, interpolated); ``detector crop: r0 r1 c0 c1``
+  and ``detector binning: b`` (or ``bv bu``) update the geometry.  The detector keys describe
+  the raw images.
 * the output format follows the output file's extension: ``.raw``/``.vol`` (raw float32 LE),
   ``.h5``/``.hdf5`` (HDF5 with grid metadata), ``.tif``/``.tiff`` (multi-page float32).
 
@@ -100,6 +109,14 @@ OPTIONAL_KEYS = {
     "projector": ("projector", "projector"),
     "subsets": ("subsets", "count"),
     "tv weight": ("tv_weight", "positive"),
+    # detector counts in, line integrals out (cbct.preprocess)
+    "input file flat": ("flat_path", "path"),
+    "input file dark": ("dark_path", "path"),
+    "flat and dark fields": ("field_mode", "field-mode"),
+    "air region": ("air_region", "window"),
+    "bad pixel mask": ("bad_pixel_path", "path"),
+    "detector crop": ("crop", "window"),
+    "detector binning": ("binning", "binning"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -151,12 +168,26 @@ class BackprojectorConfig:
     projector: str = "siddon"  # SIRT / CGLS only
     subsets: int = 1  # SIRT only
     tv_weight: float | None = None  # FISTA-TV only
+    # preprocessing of detector counts (cbct.preprocess); the geometry above is the raw detector's
+    flat_path: str | None = None
+    dark_path: str | None = None
+    field_mode: str = "mean"
+    air_region: tuple | None = None
+    bad_pixel_path: str | None = None
+    crop: tuple | None = None
+    binning: tuple | None = None
     lines: dict = field(default_factory=dict)  # appendix/optional key -> line number
 
     @property
     def input_paths(self) -> list[str]:
         """Every file the back projector reads (config, projections, angles or poses)."""
-        return [p for p in (self.path, self.projections_path, self.angles_path, self.geometry_path) if p]
+        return [p for p in (self.path, self.projections_path, self.angles_path, self.geometry_path, self.flat_path,
+                            self.dark_path, self.bad_pixel_path) if p]
+
+    @property
+    def counts_input(self) -> bool:
+        """True when the projections are detector counts (a flat field or an air region is given)."""
+        return self.flat_path is not None or self.air_region is not None
 
     def where(self, key: str) -> str:
         """``'FILE line N: 'key''`` for messages about one key."""
@@ -294,6 +325,24 @@ def _convert(kind: str, value: str, where: str):
         if name in ("no", "false", "off", "0"):
             return False
         raise ValueError(f"{where}: expected yes or no, got {value!r}")
+    if kind == "field-mode":
+        name = " ".join(value.lower().replace("-", " ").split())
+        if name not in ("mean", "per view"):
+            raise ValueError(f"{where}: expected 'mean' (average the frames) or 'per view' (one frame per view), got {value!r}")
+        return name
+    if kind in ("window", "binning"):
+        parts = value.replace(",", " ").split()
+        want = (4,) if kind == "window" else (1, 2)
+        try:
+            numbers = [float(x) for x in parts]
+        except ValueError:
+            numbers = []
+        if len(numbers) not in want or not all(math.isfinite(x) and x == int(x) and x >= (0 if kind == "window" else 1)
+                                               for x in numbers):
+            expected = ("4 integers 'row_start row_stop col_start col_stop' (pixels, half-open)" if kind == "window"
+                        else "a positive integer, or 'rows columns'")
+            raise ValueError(f"{where}: expected {expected}, got {value!r}")
+        return tuple(int(x) for x in numbers)
     if kind == "device":
         name = value.lower()
         if name in ("auto", "cpu", "cuda") or (name.startswith("cuda:") and name[5:].isdigit()):
@@ -386,6 +435,14 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
             raise ValueError(f"{where('algorithm')}: 'algorithm: fista-tv' needs a 'tv weight:' line (the TV term's "
                              "weight, > 0; see cbct.fista_tv)")
     iterations = values.get("iterations", DEFAULT_ITERATIONS.get(algorithm))
+    if "input file flat" in raw and "air region" in raw:
+        raise ValueError(f"{where('air region')}: give either 'input file flat' (line {lines['input file flat']}) or "
+                         "'air region' for the open-beam intensity, not both")
+    for key in ("input file dark", "flat and dark fields", "bad pixel mask"):
+        if key in raw and "input file flat" not in raw and "air region" not in raw:
+            raise ValueError(f"{where(key)}: only for detector counts: give 'input file flat' or 'air region' too")
+    if "flat and dark fields" in raw and "input file flat" not in raw and "input file dark" not in raw:
+        raise ValueError(f"{where('flat and dark fields')}: no flat or dark file to average")
 
     n_views = values["n_projections"]
     if values.get("subsets", 1) > n_views:
@@ -451,6 +508,13 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         projector=values.get("projector", "siddon"),
         subsets=values.get("subsets", 1),
         tv_weight=values.get("tv_weight"),
+        flat_path=values.get("flat_path"),
+        dark_path=values.get("dark_path"),
+        field_mode=values.get("field_mode", "mean"),
+        air_region=values.get("air_region"),
+        bad_pixel_path=values.get("bad_pixel_path"),
+        crop=values.get("crop"),
+        binning=values.get("binning"),
         lines=dict(lines),
     )
 
@@ -518,16 +582,28 @@ def check_backproject_files(config: BackprojectorConfig) -> list[str]:
     for the user (e.g. an HDF5/TIFF projections file that stores a different geometry).
     """
     from . import io
+    from .scanner_files import is_bigtiff, is_dxchange, is_image_series, scan_shape
 
     notes: list[str] = []
     key = "input file volume"
     p = config.projections_path
+    nv, nu = config.detector_shape
+    shape = (config.n_projections, nv, nu)
+    if is_image_series(p) or is_dxchange(p) or (p.lower().endswith((".tif", ".tiff")) and is_bigtiff(p)):
+        try:
+            stored = scan_shape(p)
+        except ValueError as exc:
+            raise ValueError(f"{config.where(key)}: {exc}") from None
+        if stored != shape:
+            raise ValueError(f"{config.where(key)}: {os.path.basename(p.rstrip(os.sep)) or p} holds {stored[0]} images of "
+                             f"{stored[1]} x {stored[2]} (rows x columns), expected {shape[0]} of {nv} x {nu} "
+                             "(number of projections, detectors y, detectors x)")
+        check_output_path(config.output_path, config.input_paths, config.where("output file"))
+        return notes
     if not os.path.exists(p):
         raise ValueError(f"{config.where(key)}: projections file {p} does not exist")
     if not os.path.isfile(p):
         raise ValueError(f"{config.where(key)}: {p} is not a file")
-    nv, nu = config.detector_shape
-    shape = (config.n_projections, nv, nu)
     fmt = io.file_format(p, config.where(key))
     if fmt == "raw":
         expected = config.n_projections * nv * nu * 4

@@ -44,16 +44,19 @@ def _run(args) -> int:
     from cbct.config import check_backproject_files, load_config
     from cbct.progress import ProgressBar
     from cbct import fdk
+    from cbct.preprocess import config_preprocessor
     from cbct.streaming import NonFiniteProjectionsError, check_fdk, format_bytes
 
     budget = memory_budget(args)
     cfg = load_config(args.config)
     notes = check_backproject_files(cfg)
+    pre = config_preprocessor(cfg)  # counts -> line integrals, bad pixels, crop, binning (or None)
+    geometry = cfg.geometry if pre is None else pre.geometry(cfg.geometry)
     device = choose_device(args, cfg)
     check_compress(args, cfg.output_path, cfg.where("output file"))
     if cfg.algorithm != "fdk":
-        return _run_iterative(args, cfg, notes, device, budget)
-    check_fdk(cfg.geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
+        return _run_iterative(args, cfg, notes, device, budget, pre, geometry)
+    check_fdk(geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
     say(args, f"cbct backproject: {cfg.summary()}; device {device}"
               + (f"; memory budget {format_bytes(budget)}" if budget is not None else ""))
     for note in cfg.notes + notes:
@@ -62,16 +65,17 @@ def _run(args) -> int:
     shape = (cfg.n_projections, *cfg.detector_shape)
     attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
     try:
-        with io.open_projections_reader(cfg.projections_path, shape) as reader, \
+        with _open_reader(cfg, shape, pre) as reader, \
                 io.volume_writer(cfg.output_path, cfg.grid, compression=args.compress, attrs=attrs) as writer, \
                 ProgressBar("cbct backproject", enabled=not args.quiet) as bar:
-            result = fdk(reader, cfg.geometry, cfg.grid, memory=budget, out=writer, filter=cfg.filter, device=device,
+            result = fdk(reader, geometry, cfg.grid, memory=budget, out=writer, filter=cfg.filter, device=device,
                          progress=bar, nan_policy=args.nan_policy,
                          spill_dir=os.path.dirname(cfg.output_path) if budget is not None else None)
     except NonFiniteProjectionsError as exc:  # the fix, in the CLI's words
         raise NonFiniteProjectionsError(exc.source, exc.view, "use --nan-policy zero to replace them with 0") from None
     if result.non_finite_replaced:
         say(args, f"cbct backproject: note: replaced {result.non_finite_replaced} NaN/Inf projection values with 0")
+    _say_preprocessing(args, pre)
     if budget is not None:
         plan = result.plan
         say(args, f"cbct backproject: streamed {len(plan.slabs)} slab(s) of up to {plan.slab_planes} planes, "
@@ -81,6 +85,32 @@ def _run(args) -> int:
                   + ("" if device == "cpu" else f", {format_bytes(result.peak_device_bytes)} device"))
     say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape))
     return 0
+
+
+def _open_reader(cfg, shape, pre):
+    """The projections as line integrals: any scanner source (image folder or glob, DXchange,
+    BigTIFF, the package's formats), converted from counts block by block when ``pre`` is set."""
+    from cbct.preprocess import preprocessed_reader
+    from cbct.scanner_files import open_scan_reader
+
+    reader = open_scan_reader(cfg.projections_path, shape)
+    return reader if pre is None else preprocessed_reader(reader, pre)
+
+
+def _say_preprocessing(args, pre) -> None:
+    if pre is None:
+        return
+    parts = []
+    if pre.counts:
+        parts.append("counts converted to line integrals -log((I - dark) / "
+                     + ("(flat - dark))" if pre.flat is not None else "I0 of the air region)"))
+        parts.append(f"{pre.n_clipped} non-positive I - dark value(s) clipped to {pre.clip_counts:g}")
+    if pre.bad is not None:
+        parts.append(f"{int(pre.bad.sum())} bad pixel(s) interpolated")
+    if pre.crop is not None or pre.binning is not None:
+        parts.append(f"detector {pre.detector_shape[1]} x {pre.detector_shape[0]} -> {pre.output_shape[1]} x "
+                     f"{pre.output_shape[0]} (x by y)")
+    say(args, "cbct backproject: preprocessing: " + "; ".join(parts))
 
 
 def _iterative_bytes(cfg) -> int:
@@ -99,7 +129,7 @@ def _iterative_bytes(cfg) -> int:
     return stacks * stack + volumes * 4 * cfg.grid.n_voxels + copies
 
 
-def _run_iterative(args, cfg, notes, device, budget) -> int:
+def _run_iterative(args, cfg, notes, device, budget, pre, geometry) -> int:
     """``algorithm: sirt`` / ``cgls`` / ``fista-tv``: the whole stack in memory, the volume
     written at the end."""
     import numpy as np
@@ -124,14 +154,15 @@ def _run_iterative(args, cfg, notes, device, budget) -> int:
     for note in cfg.notes + notes:
         say(args, f"cbct backproject: note: {note}")
     shape = (cfg.n_projections, *cfg.detector_shape)
-    with io.open_projections_reader(cfg.projections_path, shape) as reader:
+    with _open_reader(cfg, shape, pre) as reader:
         projections = np.ascontiguousarray(reader.read(0, shape[0]), dtype=np.float32)
+    _say_preprocessing(args, pre)
     replaced = _apply_nan_policy(projections, 0, args.nan_policy, cfg.projections_path,
                                  "use --nan-policy zero to replace them with 0")
     if replaced:
         say(args, f"cbct backproject: note: replaced {replaced} NaN/Inf projection values with 0")
     attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
-    A = Projector(cfg.geometry, cfg.grid, method=cfg.projector, device=device)
+    A = Projector(geometry, cfg.grid, method=cfg.projector, device=device)
     with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
         if cfg.algorithm == "sirt":
             volume, residuals = sirt(A, projections, iterations=cfg.iterations, lower=0.0 if cfg.nonnegative else None,

@@ -1,0 +1,174 @@
+"""Scanner input (cbct.scanner_files, the preprocessing config keys): TIFF/PNG folders and globs
+in natural order, BigTIFF stacks, DXchange HDF5, counts with flat/dark fields through
+`cbct backproject`, and the one-line refusals of bad input."""
+
+from __future__ import annotations
+
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+import phantoms
+from cbct import circular_geometry
+from cbct.cli import main
+from cbct.preprocess import to_counts
+from cbct.scanner_files import open_scan_reader, series_files
+
+tifffile = pytest.importorskip("tifffile")
+
+N_VIEWS, NV, NU = 12, 10, 14
+ANGLES = np.linspace(0, 360, N_VIEWS, endpoint=False)
+
+
+@pytest.fixture(scope="module")
+def acquisition():
+    geometry = circular_geometry(np.deg2rad(ANGLES), 100.0, 160.0, (1.0, 1.0), (NV, NU))
+    p = np.asarray(phantoms.ball(3.0, 0.1).line_integrals(geometry, device="cpu"), dtype=np.float64)
+    rng = np.random.default_rng(0)
+    dark = 200.0 + 10 * rng.random((NV, NU))
+    flat = dark + 3e4 * (0.9 + 0.2 * rng.random((NV, NU)))
+    counts = np.round(to_counts(p, flat, dark)).astype(np.uint16)
+    return geometry, p, flat, dark, counts
+
+
+def _tiff_folder(folder, counts, name="proj_{}.tif"):
+    os.makedirs(folder, exist_ok=True)
+    for k, image in enumerate(counts):
+        tifffile.imwrite(os.path.join(folder, name.format(k)), image)
+
+
+def test_folder_and_glob_in_natural_order(tmp_path, acquisition):
+    counts = acquisition[4]
+    _tiff_folder(tmp_path / "views", counts)
+    files = series_files(str(tmp_path / "views"))
+    assert [os.path.basename(f) for f in files[:3] + files[-1:]] == ["proj_0.tif", "proj_1.tif", "proj_2.tif", "proj_11.tif"]
+    with open_scan_reader(str(tmp_path / "views" / "proj_*.tif"), (N_VIEWS, NV, NU)) as reader:
+        np.testing.assert_array_equal(reader.read(9, 12), counts[9:12])
+    # PNG (16-bit) reads the same numbers
+    import imageio.v3 as iio
+
+    os.makedirs(tmp_path / "png")
+    for k, image in enumerate(counts[:3]):
+        iio.imwrite(tmp_path / "png" / f"v{k:03d}.png", image)
+    with open_scan_reader(str(tmp_path / "png")) as reader:
+        np.testing.assert_array_equal(reader.read(0, 3), counts[:3])
+
+
+def test_bigtiff_and_dxchange(tmp_path, acquisition):
+    counts = acquisition[4]
+    path = tmp_path / "stack.tif"
+    tifffile.imwrite(path, counts.astype(np.float32), bigtiff=True)
+    with open(path, "rb") as f:
+        assert f.read(4) == b"II\x2b\x00"  # a BigTIFF header
+    with open_scan_reader(str(path)) as reader:
+        assert reader.shape == counts.shape
+        np.testing.assert_array_equal(reader.read(3, 5), counts[3:5])
+    dx = tmp_path / "scan.h5"
+    with h5py.File(dx, "w") as f:
+        f["exchange/data"] = counts
+    with open_scan_reader(str(dx)) as reader:
+        np.testing.assert_array_equal(reader.read(0, 2), counts[:2])
+
+
+def _config(folder, projections, extra=""):
+    text = f"""input file volume: {projections}
+input file angles: angles.txt
+output file: out.h5
+number of projections: {N_VIEWS}
+voxel size (isotropic): 1
+isocenter: -7.5
+detector element size x (mm): 1
+detector element size y (mm): 1
+number of detectors x: {NU}
+number of detectors y: {NV}
+source to isocenter: 100
+isocenter to detector: 60
+volume size: 16
+device: cpu
+{extra}"""
+    np.savetxt(folder / "angles.txt", ANGLES)
+    (folder / "scan.cfg").write_text(text)
+    return str(folder / "scan.cfg")
+
+
+def _reference(tmp_path, p):
+    """The same config on the exact line integrals (raw)."""
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    p.astype("<f4").tofile(ref / "p.raw")
+    assert main(["backproject", _config(ref, "p.raw"), "--quiet"]) == 0
+    with h5py.File(ref / "out.h5") as f:
+        return f["volume"][()]
+
+
+def test_backproject_counts_from_a_tiff_folder(tmp_path, acquisition, capsys):
+    geometry, p, flat, dark, counts = acquisition
+    expected = _reference(tmp_path, p)
+    _tiff_folder(tmp_path / "views", counts)
+    tifffile.imwrite(tmp_path / "flat.tif", np.stack([flat, flat]).astype(np.float32))  # two frames, averaged
+    tifffile.imwrite(tmp_path / "dark.tif", dark.astype(np.float32))
+    cfg = _config(tmp_path, "views/proj_*.tif", "input file flat: flat.tif\ninput file dark: dark.tif\n")
+    assert main(["backproject", cfg]) == 0
+    err = capsys.readouterr().err
+    assert "0 non-positive I - dark value(s) clipped" in err
+    with h5py.File(tmp_path / "out.h5") as f:
+        got = f["volume"][()]
+    # counts rounded to integers: line integrals within ~1/(2 * 3e4 e^-p) of the truth
+    assert np.abs(got - expected).max() < 2e-3 * np.abs(expected).max()
+    # DXchange: data, data_white, data_dark from one file
+    with h5py.File(tmp_path / "scan.h5", "w") as f:
+        f["exchange/data"] = counts
+        f["exchange/data_white"] = np.stack([flat] * 3)
+        f["exchange/data_dark"] = dark[None]
+        f["exchange/theta"] = ANGLES
+    os.remove(tmp_path / "out.h5")
+    assert main(["backproject", _config(tmp_path, "scan.h5"), "--quiet"]) == 0
+    with h5py.File(tmp_path / "out.h5") as f:
+        np.testing.assert_allclose(f["volume"][()], got, atol=1e-5)
+
+
+def test_backproject_with_crop_and_binning(tmp_path, acquisition):
+    geometry, p, flat, dark, counts = acquisition
+    from cbct import fdk
+    from cbct.geometry import VolumeGrid
+    from cbct.preprocess import bin_detector, crop_detector
+
+    tifffile.imwrite(tmp_path / "counts.tif", counts.astype(np.float32))
+    tifffile.imwrite(tmp_path / "flat.tif", flat.astype(np.float32))
+    tifffile.imwrite(tmp_path / "dark.tif", dark.astype(np.float32))
+    cfg = _config(tmp_path, "counts.tif", "input file flat: flat.tif\ninput file dark: dark.tif\n"
+                                          "detector crop: 1 9 0 14\ndetector binning: 2\n")
+    assert main(["backproject", cfg, "--quiet"]) == 0
+    q, g = bin_detector(*crop_detector(p, geometry, (1, 9, 0, 14)), 2)
+    want = fdk(q, g, VolumeGrid((16, 16, 16), 1.0, (-7.5,) * 3), device="cpu")
+    with h5py.File(tmp_path / "out.h5") as f:
+        got = f["volume"][()]
+    assert np.abs(got - want).max() < 2e-3 * np.abs(want).max()
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "number 5 is missing between proj_4.tif and proj_6.tif"),
+    ("size", "proj_3.tif: image of 10 x 13 (rows x columns), expected 10 x 14 like proj_0.tif"),
+    ("count", "holds 11 images of 10 x 14 (rows x columns), expected 12"),
+    ("flat", "flat.tif: flat field not brighter than the dark field"),
+    ("flat shape", "flat.tif: shape (1, 10, 13), expected the detector's (10, 14)"),
+])
+def test_bad_scanner_input_one_line_nothing_written(tmp_path, acquisition, capsys, case, message):
+    geometry, p, flat, dark, counts = acquisition
+    _tiff_folder(tmp_path / "views", counts)
+    if case == "missing":
+        os.remove(tmp_path / "views" / "proj_5.tif")
+    elif case == "size":
+        tifffile.imwrite(tmp_path / "views" / "proj_3.tif", counts[3][:, :13])
+    elif case == "count":
+        os.remove(tmp_path / "views" / "proj_11.tif")
+    tifffile.imwrite(tmp_path / "flat.tif", (dark - 1 if case == "flat" else flat[:, :13] if case == "flat shape"
+                                             else flat).astype(np.float32))
+    tifffile.imwrite(tmp_path / "dark.tif", dark.astype(np.float32))
+    cfg = _config(tmp_path, "views", "input file flat: flat.tif\ninput file dark: dark.tif\n")
+    assert main(["backproject", cfg, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not (tmp_path / "out.h5").exists()
