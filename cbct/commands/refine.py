@@ -5,7 +5,7 @@ its volume grid), runs :func:`cbct.refine_poses` (FDK reconstruction alternated 
 registration of every view, coarse to fine, with the matched projector on the device) and
 writes the refined poses as a pose file (``input file geometry:`` in a config reconstructs
 with them) and, with ``--record``, the convergence record as JSON.  Outputs are written
-atomically.
+atomically.  The config's ``output file`` is not used (nothing is reconstructed here).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def run(args) -> int:
     import numpy as np
 
     from cbct import io
-    from cbct.config import check_backproject_files, load_config
+    from cbct.config import load_config
     from cbct.refine import DEFAULT_PARAMETERS, refine_poses
 
     if args.compress:
@@ -66,8 +66,7 @@ def run(args) -> int:
             raise ValueError(f"{option}: output folder {folder} does not exist")
         if os.path.isdir(path):
             raise ValueError(f"{option}: {path} is a folder, expected a file name")
-    cfg = load_config(args.config)
-    check_backproject_files(cfg)  # the projections file's size; also the config's output folder, unused here
+    cfg = load_config(args.config)  # its 'output file' is not used: refine writes --output
     inputs = {os.path.abspath(p) for p in cfg.input_paths}
     if os.path.abspath(args.output) in inputs:
         raise ValueError(f"--output: {args.output} is one of the config's input files")
