@@ -1,6 +1,6 @@
 """ASTRA Toolbox (``astra-toolbox``) on the same card, same process, same data, same geometry.
 
-The problem: the dissertation's (SPEC §8): a 512^3 volume of 0.5 mm voxels, 360 views on a
+The problem: the dissertation's reference scan (chapter 5 Methods): a 512^3 volume of 0.5 mm voxels, 360 views on a
 circle, detector 1014 x 374 of 0.388 x 0.776 mm, SID 647.7 mm, isocentre to detector 520.7 mm;
 ASTRA gets the geometry as ``cone_vec`` rows from :meth:`cbct.Geometry.to_cone_vec`.  The
 volume is the voxelised 3D modified Shepp-Logan phantom (200 mm field), the projections for FDK

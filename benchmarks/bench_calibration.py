@@ -1,4 +1,4 @@
-"""Geometry-correction benchmarks (issue 26): marker calibration and marker-free refinement.
+"""Geometry-correction benchmarks: marker calibration and marker-free refinement.
 
 Rows (the projections are simulated before the clock starts; kernel compilation is kept out by
 a small warm-up run of the same functions):

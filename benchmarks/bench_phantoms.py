@@ -1,6 +1,6 @@
 """Phantom benchmarks: exact line integrals and voxelisation at the dissertation's sizes.
 
-Full sizes: 360 views of 1014 x 374 rays (SPEC §8) through the 3D Shepp-Logan phantom and the
+Full sizes: 360 views of 1014 x 374 rays (the dissertation's reference scan, chapter 5 Methods) through the 3D Shepp-Logan phantom and the
 sine-wave MTF phantom, and the Shepp-Logan phantom voxelised on 512^3 with 3^3 supersampling.
 ``quick`` uses 4 views and 128^3.
 """

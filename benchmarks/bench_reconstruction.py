@@ -1,6 +1,6 @@
 """Projector and FDK timings: the dissertation's problem and a ladder of sizes.
 
-The dissertation's problem (SPEC §8): a 512^3 volume of 0.5 mm voxels, 360 views on a circle,
+The dissertation's problem (its reference scan, chapter 5 Methods): a 512^3 volume of 0.5 mm voxels, 360 views on a circle,
 a 1014 x 374 detector of 0.388 x 0.776 mm, SID 647.7 mm, isocentre to detector 520.7 mm, 2048
 ray-marching steps.  Rows (``python -m benchmarks --only reconstruction``):
 

@@ -1,6 +1,6 @@
 """CPU FDK side by side with RTK's CPU FDK (``itk-rtk``), same process, same data, same geometry.
 
-The problem (issue 8's CPU target): FDK of a 128^3 volume of 0.5 mm voxels from 180 views over
+The problem (the CPU comparison target): FDK of a 128^3 volume of 0.5 mm voxels from 180 views over
 360 degrees on a circle, detector 128 x 128 of 0.8 mm, source to isocentre 600 mm, source to
 detector 1000 mm (field of view radius 30.7 mm at the isocentre).  Projections are the exact
 analytic line integrals of the 3D modified Shepp-Logan phantom scaled to a 60 mm cube
@@ -17,7 +17,7 @@ How RTK is set up to compute the same function (checked by the relative-differen
 * Volume: an ITK image with direction ``R``, spacing = voxel size and origin ``R @`` our
   grid's voxel-[0,0,0] centre, so RTK's array ``[k, j, i]`` is our ``volume[z, y, x]``.
 * Projections: the same ``(n_views, nv, nu)`` array as an ITK image of spacing (du, dv, 1) and
-  origin ``(-(nu-1)/2 du, -(nv-1)/2 dv, 0)`` (pixel centres as in the SPEC).
+  origin ``(-(nu-1)/2 du, -(nv-1)/2 dv, 0)`` (pixel centres as in :mod:`cbct.geometry`).
 * Filter: ``FDKConeBeamReconstructionFilter`` with truncation correction 0 (plain zero padding,
   as ours) and Hann cut 0 (no window); RTK's ramp is the same band-limited spatial kernel as
   ours, zero padded to the same power of two, its angular weights come from the angular gaps

@@ -6,7 +6,7 @@
 #   bash benchmarks/gpu-check.sh scale              # out-of-core 2048^3 FDK under a 16 GB budget
 #   bash benchmarks/gpu-check.sh probe              # which tile-FFT lengths / block sizes compile
 #   bash benchmarks/gpu-check.sh texture            # the texture unit's 3-D / 2-D filtering rates
-#   bash benchmarks/gpu-check.sh study              # the sensitivity study at the dissertation's sizes (issue 7)
+#   bash benchmarks/gpu-check.sh study              # the sensitivity study at the dissertation's sizes
 #   bash benchmarks/gpu-check.sh astra              # ASTRA's FP3D/BP3D/FDK_CUDA beside ours (benchmarks/NOTES-astra.md)
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
 #   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md

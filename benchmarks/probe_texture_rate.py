@@ -1,6 +1,6 @@
 """Probe: how fast the texture unit filters 3-D and 2-D fetches on this card.
 
-The forward projector's 2048-step target (issue 8) hinges on whether a trilinear fetch costs
+The forward projector's 2048-step target (the dissertation's step count) hinges on whether a trilinear fetch costs
 the texture unit two bilinear passes: if a 3-D fetch whose z lies on a texel centre (z weight
 0), or a 2-D bilinear fetch, runs at twice the trilinear rate, a Joseph-type projector on a
 volume upsampled along the dominant axis (every sample on a plane) would beat the ray-marcher.

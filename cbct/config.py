@@ -16,7 +16,7 @@ One ``key: value`` per line, with the appendix's keys::
     isocenter to detector: 520.7            # mm
     volume size: 512                        # voxels per axis
 
-Interpretation (SPEC §7): ``isocenter`` is the world coordinate of the centre of voxel
+Interpretation (this module's reading of the dissertation's appendix): ``isocenter`` is the world coordinate of the centre of voxel
 ``[0, 0, 0]`` on every axis (``-(512-1)/2 * 0.5 = -127.75`` is a grid centred on the isocentre);
 the angles put the source at ``SID (cos b, sin b, 0)`` (:func:`cbct.circular_geometry` with
 ``SDD = source to isocenter + isocenter to detector``); projections are raw float32
@@ -135,7 +135,8 @@ DEFAULT_ITERATIONS = {"sirt": 100, "cgls": 20, "fista-tv": 50}
 
 
 def _norm_key(key: str) -> str:
-    return " ".join(key.strip().lower().split())
+    # the keys keep the dissertation's spelling "isocenter"; "isocentre", the package's, is accepted too
+    return " ".join(key.strip().lower().split()).replace("isocentre", "isocenter")
 
 
 @dataclass(frozen=True)

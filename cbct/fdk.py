@@ -10,7 +10,7 @@ attenuation units.  The steps are public too:
 2. :func:`filter_projections` applies the cosine pre-weighting and the ramp filter along the
    detector rows (:func:`ramp_filter_rows`).
 3. :func:`fdk_backproject` is the voxel-driven backprojection with the ``1/w^2`` weight (``w``
-   as in the SPEC's 3x4 matrices) and the per-view weights.
+   as in :meth:`cbct.Geometry.to_matrices`) and the per-view weights.
 
 Scaling convention
 ------------------
@@ -23,7 +23,7 @@ divided by the local virtual pitch ``dt/di`` (mm per column, the ramp being cova
 projective map between real and virtual columns) and multiplied by ``(D/iso)^2 ((r.n)/(r.e_c))^2``,
 which converts Feldkamp's ``(D/U)^2`` (``U`` = depth along ``e_c``) into the backprojector's
 ``1/w^2`` (``w`` = depth along the detector normal ``n`` over the isocentre's depth ``iso``,
-SPEC §1).  The backprojection then sums ``weight_k q_k(i, j) / w^2`` with ``weight_k`` half the
+:meth:`cbct.Geometry.to_matrices`).  The backprojection then sums ``weight_k q_k(i, j) / w^2`` with ``weight_k`` half the
 view's angular share (``Δβ_k / 2``, full scan) or its whole share with Parker-weighted
 projections (short scan).  For a detector facing the axis this is textbook FDK
 (pitch ``|u| D / SDD``); tilted or rolled detectors need no rebinning.  A uniform region
@@ -171,7 +171,7 @@ def _fit_axis_and_centre(geometry: Geometry, axis) -> tuple[np.ndarray, np.ndarr
             if np.std(radius) <= 0.1 * np.mean(radius):
                 centre = mean + sol[0] * e1 + sol[1] * e2
     if centre is None:
-        # fall back on the SPEC's isocentre (the origin), moved into the source plane
+        # fall back on the isocentre (the world origin, :mod:`cbct.geometry`), moved into the source plane
         centre = np.dot(mean, axis) * axis
     return axis, centre
 
@@ -1020,7 +1020,7 @@ def fdk_backproject(
     """Voxel-driven FDK backprojection of filtered projections.
 
     Each voxel centre ``x`` is projected with the view's 3x4 matrix ``P``
-    (``(i w, j w, w) = P (x, 1)``, SPEC §1), the filtered view is sampled bilinearly at
+    (``(i w, j w, w) = P (x, 1)``, :meth:`cbct.Geometry.to_matrices`), the filtered view is sampled bilinearly at
     ``(j, i)`` (zero outside the detector) and added with weight ``view_weight / w^2``.
 
     Parameters
@@ -1039,7 +1039,7 @@ def fdk_backproject(
     backprojector : ``"columns"`` (default, exact bilinear in float32; on CUDA the float32
         quad-stack kernel), ``"half"`` (the quad-stack kernel on float16 copies of the filtered
         views, blended in half2 arithmetic: fastest on CUDA, about 5e-4 relative error, within
-        the 1e-3 of issue 8), ``"texture"`` (CUDA texture-unit
+        a relative error of 1e-3), ``"texture"`` (CUDA texture-unit
         bilinear filtering: its interpolation weights have 8 fractional bits) or ``"voxel"``
         (the plain one-voxel-per-thread reference kernel).  All compute the same sum.
 

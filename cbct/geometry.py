@@ -1,6 +1,6 @@
 """Cone-beam geometry: per-view source/detector poses and the volume grid.
 
-Conventions (../SPEC.md §1), shared by every part of the package:
+Conventions, shared by every part of the package (ARCHITECTURE.md repeats them):
 
 * millimetres and radians; right-handed world frame with the isocentre at the origin;
 * a *view* is the source position ``s``, the detector centre ``d`` and two detector axes ``u``

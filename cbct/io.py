@@ -59,8 +59,8 @@ Text files
     * angles file: one view angle per line in DEGREES (the appendix's ``raw_AngleN.txt``);
     * pose file / ASTRA ``cone_vec`` file: one view per line, 12 numbers
       ``sx sy sz dx dy dz ux uy uz vx vy vz`` in mm -- source, detector centre and the
-      pixel-pitch-scaled column (``u``) and row (``v``) axes (SPEC §1, the ASTRA ``cone_vec``
-      convention).  Whitespace or commas separate the numbers.
+      pixel-pitch-scaled column (``u``) and row (``v``) axes (:mod:`cbct.geometry`, the ASTRA
+      ``cone_vec`` convention).  Whitespace or commas separate the numbers.
 
     Blank lines and ``#`` comments are ignored in both.
 """

@@ -1,4 +1,4 @@
-"""Image-quality metrics of the dissertation's chapter 5 (SPEC §4).
+"""Image-quality metrics of the dissertation's chapter 5.
 
 ``f`` is the image under test and ``f0`` the reference ("gold standard": the error-free
 reconstruction, or the phantom itself).  Volumes are ``(nz, ny, nx)``; every metric takes an

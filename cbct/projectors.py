@@ -8,7 +8,7 @@
   ``method="joseph"`` (the "matched" backprojector of iterative methods):
   ``<A x, y> == <x, A^T y>`` to rounding.
 
-Rays are half-lines from the source through each pixel centre (SPEC §1 pixel positions), so a
+Rays are half-lines from the source through each pixel centre (pixel positions of :mod:`cbct.geometry`), so a
 virtual detector placed inside the object (as :meth:`Geometry.from_matrices` does by default)
 still integrates the whole line.  Values are in mm x the volume's attenuation units.
 

@@ -52,7 +52,7 @@ from .device import seconds_since
 __all__ = ["StudyCase", "StudyConfig", "default_cases", "load_config", "run_study", "study_noise", "noise_seed",
            "METRIC_NAMES"]
 
-# The reference scan of the dissertation (§5 Methods; SPEC §8).
+# The reference scan of the dissertation (chapter 5 Methods).
 REFERENCE_SOURCE_TO_ISOCENTRE_MM = 647.7
 REFERENCE_ISOCENTRE_TO_DETECTOR_MM = 520.7
 REFERENCE_PIXEL_PITCH_MM = (0.388, 0.776)

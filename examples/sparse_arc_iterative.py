@@ -34,7 +34,7 @@ def main(n_views: int = 40, size: int = 64) -> None:
     grid = cbct.VolumeGrid(size, voxel_mm)
     shepp_logan = phantoms.shepp_logan_3d(fov_mm=180.0)
     truth = shepp_logan.voxelize(grid)
-    # SPEC's distances; a detector that sees the whole grid (2x magnification at the isocentre)
+    # the dissertation's distances; a detector that sees the whole grid (2x magnification at the isocentre)
     sid, sdd = 647.7, 647.7 + 520.7
     pitch = 2.0 * voxel_mm
     angles = np.radians(np.linspace(-110.0, 110.0, n_views))

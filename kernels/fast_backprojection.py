@@ -20,7 +20,7 @@ Two samplers:
   exact path.
 
 ``matrices[v]`` (12 floats, row-major 3x4) maps voxel indices ``(ix, iy, iz, 1)`` to
-``(i w, j w, w)`` in pixel indices (the SPEC's matrix composed with the grid's index-to-world
+``(i w, j w, w)`` in pixel indices (:meth:`cbct.Geometry.to_matrices` composed with the grid's index-to-world
 map), ``weights[v]`` is the per-view weight, and the kernels add ``weights[v] / w**2 * p(i, j)``
 into voxel ``(z, y, x)`` for ``z`` in ``[z_start, z_stop)`` (absolute indices in the whole grid).
 ``volume`` holds the planes ``volume_z0, volume_z0 + 1, ...`` of the grid (``volume_z0 = 0``

@@ -471,7 +471,7 @@ def fdk_backproject(
     """Voxel-driven FDK backprojection of a chunk of views, added into ``volume``.
 
     ``matrices[k]`` (12 values, row-major 3x4) maps voxel indices ``(ix, iy, iz, 1)`` to
-    ``(i w, j w, w)`` with ``w`` the SPEC's normalised depth.  Each voxel adds
+    ``(i w, j w, w)`` with ``w`` the normalised depth of :meth:`cbct.Geometry.to_matrices`.  Each voxel adds
     ``view_weights[k] / w^2`` times the bilinearly interpolated ``filtered[k]`` at ``(j, i)``
     (pixel centres at integer indices, zero outside the detector).  Launch dim
     ``(nz_slab, ny, nx)``; voxel ``(z_offset + z, y, x)`` of the grid is updated (one thread

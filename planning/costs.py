@@ -1,4 +1,4 @@
-"""Move-time cost model for view ordering (dissertation §4, SPEC §6).
+"""Move-time cost model for view ordering (dissertation chapter 4).
 
 The cost of moving between two views is the time of a *synchronised rest-to-rest* move between
 their joint configurations: every joint runs a trapezoidal velocity profile (triangular when it
@@ -97,7 +97,7 @@ def _imaging_ranges():
 UTR_JOINT_RANGES = _imaging_ranges()
 
 #: PA-10-6CE joint ranges ``(low, high)`` in rad: the robot's limits
-#: :data:`robots.pa10.PA10_DEFAULT_LIMITS` (±177°, ±91°, ±137°, ±255°, ±165°, ±360°, SPEC §5).
+#: :data:`robots.pa10.PA10_DEFAULT_LIMITS` (±177°, ±91°, ±137°, ±255°, ±165°, ±360°, the PA-10-6CE's limits).
 PA10_JOINT_RANGES = np.array(PA10_DEFAULT_LIMITS, dtype=float)
 
 #: The dissertation's diagonal marker for a prohibited move (a view to itself), in seconds.

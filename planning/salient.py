@@ -475,14 +475,14 @@ def salient_views(prior_volume, grid, n_views: int, *, method: str = "hough", ca
 
 
 def view_poses(directions, source_distance_mm: float, detector_distance_mm: float, up=(0.0, 0.0, 1.0)):
-    """Source positions and detector frames for views along ``directions`` (SPEC section 1).
+    """Source positions and detector frames for views along ``directions`` (the view convention of :mod:`cbct.geometry`).
 
     The source sits at ``R d`` (``R = source_distance_mm``), the detector centre at
     ``-(detector_distance_mm) d`` on the far side of the isocentre (isocentre to detector), the
     detector's row axis ``v`` is ``up`` projected onto the detector plane (the world x axis
     where ``d`` is parallel to ``up``), its column axis ``u = v x d``, its normal ``u x v = d``
-    (facing the source).  For ``d = (cos b, sin b, 0)`` and ``up = z`` this is the SPEC's
-    circular view at angle ``b``.
+    (facing the source).  For ``d = (cos b, sin b, 0)`` and ``up = z`` this is
+    :func:`cbct.circular_geometry`'s view at angle ``b``.
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""Travelling-salesman solvers for view ordering (dissertation §4, SPEC §6).
+"""Travelling-salesman solvers for view ordering (dissertation chapter 4).
 
 Every solver takes a square cost matrix ``costs`` (seconds between views, from
 :func:`planning.costs.move_time_matrix`, or any other non-negative costs) and returns a

@@ -18,7 +18,7 @@ arm", IEEE/ASME AIM 2007 (standard DH table), and the open-source LAAS-CNRS ``li
 model (``pa10Const.h``: A2 = 0.450, R4 = 0.480, base height 0.317, flange 0.070 m).  The sign of
 alpha and the theta offsets are our choice of frames, fixed so that q = 0 is the PA-10's upright
 home pose (the flange 1317 mm straight above the base) -- different papers choose differently.
-Joint limits are the PA-10-6CE's (SPEC section 5): +-177, +-91, +-137, +-255, +-165, +-360 deg.
+Joint limits are the PA-10-6CE's (the manufacturer's specification): +-177, +-91, +-137, +-255, +-165, +-360 deg.
 
 The wrist is spherical (joints 4-6 meet at the wrist centre, 70 mm behind the flange) and the
 arm has no shoulder or elbow offset, so the inverse kinematics is analytic (Pieper; the

@@ -1,6 +1,6 @@
 """The 5-DOF under-table robot (UTR) that carries the X-ray source (dissertation chapter 2).
 
-Nominal model: Table 2-3 read as a standard DH table (SPEC section 5), prismatic variables added
+Nominal model: Table 2-3 read as a standard DH table (as the dissertation's chapter 2 gives it), prismatic variables added
 to ``d`` and revolute ones to ``theta``, the 500 mm home-switch offset of joint 4 added to ``d``.
 Table 2-3 writes its angles as ``-pi/2`` in a "deg" column: they are radians.  Worked out
 (see the tests), in the chain's base frame:

@@ -1,6 +1,6 @@
 """Two-robot view solver: a cone-beam view -> (UTR, PA-10) joint configurations that realise it.
 
-A view (SPEC section 1) is the source ``s``, the detector centre ``d`` and the detector axes
+A view (the convention of :mod:`cbct.geometry`) is the source ``s``, the detector centre ``d`` and the detector axes
 ``u`` (columns) and ``v`` (rows), as in :class:`cbct.Geometry`.
 
 * The **UTR** puts its focal spot at ``s`` and points the central ray at the detector centre
@@ -12,7 +12,7 @@ A view (SPEC section 1) is the source ``s``, the detector centre ``d`` and the d
   back).  ``u`` and ``v`` must be perpendicular -- a rigid panel cannot realise a skewed view.
 
 Room (world) frame: isocentre at the origin, **+y up** (vertical), the patient lying along z on a
-table below the isocentre, so a circular scan about +z (SPEC) is a gantry rotation about the
+table below the isocentre, so a circular scan about +z (:func:`cbct.circular_geometry`) is a gantry rotation about the
 patient's long axis; view angle beta = -90 deg puts the source straight below the isocentre (the
 UTR's home ground) and the detector above.  :func:`default_placement` is a sensible room for a
 patient on a table at the isocentre:
@@ -25,7 +25,7 @@ patient on a table at the isocentre:
   base x axis pointing along -z towards the isocentre, reaching over the patient;
 * detector centre 100 mm in front of the flange.
 
-With these defaults every view of the SPEC's reference circle (SID 647.7 mm, isocentre to
+With these defaults every view of the dissertation's reference circle (SID 647.7 mm, isocentre to
 detector 520.7 mm) from beta = -190 deg to +10 deg (a 200 deg arc, enough for a short scan with
 the reference detector's 19 deg fan) is reachable; views with the source more than about 150 mm
 above the isocentre are not (the UTR's vertical stage tops out), nor, far round, the PA-10's.

@@ -1,4 +1,4 @@
-"""Geometry conventions: round trips and the projection-matrix definition (SPEC §1)."""
+"""Geometry conventions: round trips and the projection-matrix definition (cbct.geometry)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Hostile input and crashes (issue 29): each defect found by a hostile sweep is refused or
+"""Hostile input and crashes: each defect found by a hostile sweep is refused or
 handled, and the general rules behind them hold -- integers reaching a kernel are range-checked,
 requests that cannot fit are refused up front, outputs and sidecars are one atomic unit, stale
 temporaries of killed runs are removed, damaged files give a ValueError naming the file.

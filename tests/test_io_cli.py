@@ -392,7 +392,7 @@ def test_example_config_is_the_appendix_example_verbatim():
 
 
 def test_appendix_config_interpretation(tmp_path):
-    """The SPEC §7 reading of the appendix keys, checked against the numbers themselves."""
+    """cbct.config's reading of the appendix keys, checked against the numbers themselves."""
     cfg_path = tmp_path / "appendix.cfg"
     cfg_path.write_text(APPENDIX_TEXT)
     angles = np.arange(364) * (360.0 / 364)
@@ -414,6 +414,23 @@ def test_appendix_config_interpretation(tmp_path):
     assert cfg.filter == "ram-lak" and cfg.device is None
     line = cfg.summary()
     assert "364 views" in line and "1014 x 374" in line and "512^3 of 0.5 mm" in line and "\n" not in line
+
+
+def test_config_accepts_the_package_spelling_isocentre_beside_the_appendix_isocenter(tmp_path):
+    angles = np.arange(364) * (360.0 / 364)
+    (tmp_path / "raw_AngleN.txt").write_text("".join(f"{a!r}\n" for a in angles.tolist()))
+    (tmp_path / "a.cfg").write_text(APPENDIX_TEXT)
+    (tmp_path / "b.cfg").write_text(APPENDIX_TEXT.replace("isocenter", "isocentre"))
+    a, b = load_config(tmp_path / "a.cfg"), load_config(tmp_path / "b.cfg")
+    assert b.grid == a.grid and np.array_equal(b.geometry.source, a.geometry.source)
+    assert np.array_equal(b.geometry.detector, a.geometry.detector)
+    (tmp_path / "c.cfg").write_text(APPENDIX_TEXT + "isocentre: -127.75\n")  # the same key twice
+    with pytest.raises(ValueError, match="isocenter"):
+        load_config(tmp_path / "c.cfg")
+    from cbct.cli import build_parser
+
+    for spelling in ("--isocentre", "--isocenter"):  # the CLI's spelling, and the config's accepted too
+        assert build_parser().parse_args(["phantom", "ball", "b.raw", spelling, "-3.5"]).isocentre == -3.5
 
 
 def test_config_keys_are_checked_with_suggestions():

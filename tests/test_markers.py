@@ -1,4 +1,4 @@
-"""Marker phantom and marker calibration (issue 26 parts 1 and 2)."""
+"""Marker phantom and marker calibration."""
 
 import numpy as np
 import pytest

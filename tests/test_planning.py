@@ -1,4 +1,4 @@
-"""View-ordering planner (SPEC §6): move-time model, TSP solvers, branch choice, `cbct plan`.
+"""View-ordering planner (dissertation chapter 4): move-time model, TSP solvers, branch choice, `cbct plan`.
 
 Truths used: closed forms and numerical integration of the velocity profiles; brute force and
 Held–Karp dynamic programming as independent exact solvers; instances with known optima

@@ -505,7 +505,7 @@ def test_fdk_steps_compose_and_report_progress():
 
 # -- optimised backprojection kernels ---------------------------------------------------------------
 def _bilinear_backprojection_numpy(filtered, geometry, grid, weights):
-    """Independent reference: project every voxel centre with the SPEC matrices and sample with
+    """Independent reference: project every voxel centre with Geometry.to_matrices and sample with
     scipy's bilinear interpolation (zero outside), weight / w^2, summed over views (float64)."""
     from scipy.ndimage import map_coordinates
 

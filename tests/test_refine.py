@@ -1,4 +1,4 @@
-"""Marker-free pose refinement (issue 26 part 3): cbct.refine_poses and `cbct refine`."""
+"""Marker-free pose refinement: cbct.refine_poses and `cbct refine`."""
 
 import json
 

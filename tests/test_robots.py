@@ -15,7 +15,7 @@ from robots.pa10 import PA10
 from robots.utr import UTR, UTR_ENCODER_STEP
 from robots.views import default_placement, realised_geometry, solve_views
 
-SID, IDD = 647.7, 520.7  # SPEC reference circle: source-isocentre, isocentre-detector (mm)
+SID, IDD = 647.7, 520.7  # the dissertation's reference circle: source-isocentre, isocentre-detector (mm)
 PITCH, SHAPE = (0.388, 0.776), (374, 1014)
 
 
@@ -119,7 +119,7 @@ def test_fk_matches_roboticstoolbox(which):
 def test_utr_closed_forms():
     utr = UTR()
     T0 = utr.fk(np.zeros(5))
-    np.testing.assert_allclose(T0[:3, 3], [75.0, 500.0, 200.0], atol=1e-12)  # SPEC section 5
+    np.testing.assert_allclose(T0[:3, 3], [75.0, 500.0, 200.0], atol=1e-12)  # the UTR base of robots.utr
     q = utr.chain.random_configurations(25, np.random.default_rng(5))
     S1, S2, t3, S4, t5 = q.T
     # hand-derived from Table 2-3: S1 along base z, S2 along x, S4 along y (up), theta3 about y

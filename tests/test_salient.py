@@ -2,7 +2,7 @@
 
 Truths used: the cube's geometry (its face normals and face distances, the dissertation's own
 example), a rotated cube (normals = the rotation's columns), the closed form of Tuy coverage for
-a point above a circular trajectory, a direct per-plane loop, and the SPEC's circular view.
+a point above a circular trajectory, a direct per-plane loop, and cbct.circular_geometry's view.
 """
 
 import numpy as np

@@ -2,7 +2,7 @@
 
 The grid comes from a back-projector config file (``--config``: its ``volume size``,
 ``voxel size (isotropic)`` and ``isocenter``) or from ``--size``/``--voxel-size``
-(centred on the isocentre unless ``--isocenter`` is given).  The format follows the output's
+(centred on the isocentre unless ``--isocentre`` is given).  The format follows the output's
 extension: raw float32 LE ``(nz, ny, nx)`` (the grid is not stored: keep the config), HDF5
 with grid metadata and provenance, or a multi-page float32 TIFF with the grid in its
 description.
@@ -39,8 +39,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", default=None, help="take the grid from this back-projector config file")
     parser.add_argument("--size", type=int, default=None, help="voxels per axis (cubic grid; default 128, sine: fitted)")
     parser.add_argument("--voxel-size", type=float, default=None, help="voxel edge in mm (default 1; sine: 0.25)")
-    parser.add_argument("--isocenter", type=float, default=None,
-                        help="world coordinate of the centre of voxel [0,0,0] on every axis, mm (default: centred grid)")
+    parser.add_argument("--isocentre", "--isocenter", dest="isocentre", type=float, default=None,
+                        help="world coordinate of the centre of voxel [0,0,0] on every axis, mm (default: centred "
+                             "grid; --isocenter, the config's spelling, is accepted too)")
     parser.add_argument("--fov", type=float, default=None, help="shepp-logan: span of the phantom's unit cube, mm")
     parser.add_argument("--original", action="store_true", help="shepp-logan: original (low-contrast) densities")
     parser.add_argument("--radius", type=float, default=None, help="ball: radius in mm")
@@ -57,28 +58,28 @@ def _grid(args):
     from cbct.geometry import VolumeGrid
 
     if args.config is not None:
-        if args.size is not None or args.voxel_size is not None or args.isocenter is not None:
-            raise ValueError("--config: give either --config or --size/--voxel-size/--isocenter, not both")
+        if args.size is not None or args.voxel_size is not None or args.isocentre is not None:
+            raise ValueError("--config: give either --config or --size/--voxel-size/--isocentre, not both")
         return load_config(args.config, geometry=False).grid, os.path.abspath(args.config)
     if args.size is not None and args.size <= 0:
         raise ValueError(f"--size: expected a positive integer, got {args.size}")
     if args.voxel_size is not None and not (np.isfinite(args.voxel_size) and args.voxel_size > 0):
         raise ValueError(f"--voxel-size: expected a positive number, got {args.voxel_size}")
-    if args.isocenter is not None and not np.isfinite(args.isocenter):
-        raise ValueError(f"--isocenter: expected a finite number, got {args.isocenter}")
+    if args.isocentre is not None and not np.isfinite(args.isocentre):
+        raise ValueError(f"--isocentre: expected a finite number, got {args.isocentre}")
     if args.kind == "sine" and args.size is None:
-        if args.isocenter is not None:
-            raise ValueError("--isocenter: needs --size for the sine phantom (it otherwise fits its own centred grid)")
+        if args.isocentre is not None:
+            raise ValueError("--isocentre: needs --size for the sine phantom (it otherwise fits its own centred grid)")
         return None, None  # the sine phantom fits its own grid
     size = 128 if args.size is None else args.size
     voxel = (0.25 if args.kind == "sine" else 1.0) if args.voxel_size is None else args.voxel_size
-    origin = None if args.isocenter is None else (args.isocenter,) * 3
+    origin = None if args.isocentre is None else (args.isocentre,) * 3
     return VolumeGrid((size, size, size), voxel, origin), None
 
 
 # API argument names in errors -> the options the user typed
 _OPTION_OF = {"voxel_size_mm": "--voxel-size", "supersample": "--supersample", "grid shape": "--size",
-              "origin_mm": "--isocenter"}
+              "origin_mm": "--isocentre"}
 
 
 def run(args) -> int:

@@ -17,7 +17,7 @@ HELP = (
     "chosen from its edges, Hough clusters of edge orientations and views tangent to the dominant "
     "edges, or --select tuy for coverage of Tuy's condition; then both robots' IK, the fastest order "
     "and --output PLAN.json, which a config's 'input file geometry' accepts for cbct project and "
-    "cbct backproject), from imaging views (--views POSES, the SPEC pose "
+    "cbct backproject), from imaging views (--views POSES, a pose "
     "file: 12 numbers per line, source, detector centre, u, v in mm) planned through the robots' "
     "inverse kinematics (every UTR x PA-10 solution pair is a branch; a move takes as long as the "
     "slower robot), from joint configurations (--configs CSV, or --random-views N) or from a cost "
@@ -29,7 +29,7 @@ HELP = (
 
 METHOD_CHOICES = ("exact", "bnb", "to-the-right", "nearest", "local")
 SOURCES = ("views", "configs", "costs", "random_views", "prior")
-#: reference distances (SPEC section 8): source to isocentre, isocentre to detector (mm)
+#: the dissertation's reference distances (chapter 5 Methods): source to isocentre, isocentre to detector (mm)
 DEFAULT_SID_MM, DEFAULT_ISO_DET_MM = 647.7, 520.7
 
 

@@ -52,7 +52,8 @@ def add_arguments(p) -> None:
     p.add_argument("--voxel-size", type=float, dest="voxel_size_mm", help="voxel size in mm (default 0.5)")
     p.add_argument("--views", type=int, help="number of views on the circle (default 360)")
     p.add_argument("--detector", type=int, nargs=2, metavar=("NU", "NV"),
-                   help="detector columns and rows (default: cropped to the field of view; --full 1014 374)")
+                   help="detector columns, then rows -- columns first, unlike the API's (nv, nu) shapes "
+                        "(default: cropped to the field of view; --full 1014 374)")
     p.add_argument("--seeds", type=int, help="random realisations per case (default 3)")
     p.add_argument("--seed", type=int, help="first seed (default 0)")
     p.add_argument("--cases", type=str, help="comma-separated case numbers (default: all of Table 5-1)")
