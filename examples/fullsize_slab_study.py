@@ -17,7 +17,8 @@ import numpy as np
 import cbct
 from cbct import metrics as m
 from phantoms import shepp_logan_3d
-from robots.errors import table_5_1_cases, draw_unit_errors, apply_uniform_errors
+from cbct.study.errors import apply_uniform_errors
+from robots.errors import draw_unit_errors, table_5_1_cases
 
 filt = sys.argv[1] if len(sys.argv) > 1 else "ram-lak"
 seeds = int(sys.argv[2]) if len(sys.argv) > 2 else 1

@@ -4,7 +4,7 @@
 Modules: :mod:`robots.chain` (DH chains: FK, Jacobian, condition number), :mod:`robots.utr`,
 :mod:`robots.pa10` (robot models with analytic IK), :mod:`robots.views` (two-robot view
 solver, room placement), :mod:`robots.calibration` (chapter 2 calibration), :mod:`robots.errors`
-(Table 5-1 and robot-derived positioning errors).  Units: mm and rad.
+(Table 5-1 and robot-derived positioning errors, as 4x4 pose perturbations: robots know no CT).  Units: mm and rad.
 """
 
 from cbct.lazy import lazy_exports  # the foundation's loader (imports nothing of the CT layer)
@@ -26,9 +26,10 @@ _LAZY = {
     "calibrate": "robots.calibration",
     "calibrate_from_csv": "robots.calibration",
     "draw_unit_errors": "robots.errors",
-    "apply_uniform_errors": "robots.errors",
+    "uniform_pose_perturbations": "robots.errors",
+    "end_effector_levers": "robots.errors",
     "table_5_1_cases": "robots.errors",
-    "robot_derived_geometry": "robots.errors",
+    "robot_derived_poses": "robots.errors",
 }
 
 __all__ = list(_LAZY)

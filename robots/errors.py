@@ -1,15 +1,18 @@
 """Positioning-error models for the sensitivity study (dissertation chapter 5).
 
-Two models give the *actual* geometry the projector should see, while the reconstruction uses
-the nominal one:
+Two models give the *actual* end-effector poses the projector should see, while the
+reconstruction uses the nominal ones.  This module knows no CT: it takes and returns points,
+axes and 4x4 poses (mm, world); :mod:`cbct.study.errors` turns them into a ``cbct.Geometry``.
 
 (a) **Table 5-1** -- independent uniform errors per view, bounded by a position magnitude on the
     x, y, z of the source and the detector and by an orientation magnitude on three small
     rotations about the world x, y, z axes.  :func:`draw_unit_errors` draws the U[-1, 1] numbers
-    once (seeded); :func:`apply_uniform_errors` scales them by the magnitudes, so cases that share
-    a magnitude share the draws and case 3's errors are exactly twice case 2's.
+    once (seeded); :func:`uniform_pose_perturbations` scales them by the magnitudes, so cases that
+    share a magnitude share the draws and case 3's errors are exactly twice case 2's.  The
+    orientation error turns each end effector about the point its robot turns it about
+    (:func:`end_effector_levers`: the UTR's rotary-stage axis, the PA-10's wrist centre).
 
-(b) **Robot-derived** -- :func:`robot_derived_geometry` solves each view for the two robots
+(b) **Robot-derived** -- :func:`robot_derived_poses` solves each view for the two robots
     (:mod:`robots.views`), then drives perturbed robots to those joint values: residual DH
     deviations after calibration, joint-encoder quantisation (UTR: 5 um / 0.0025 deg / 0.18 deg
     per step, section 2) and optionally the deflection of compliant joints under the payload,
@@ -28,10 +31,12 @@ __all__ = [
     "UnitPoseErrors",
     "ErrorCase",
     "draw_unit_errors",
-    "apply_uniform_errors",
+    "rigid_perturbations",
+    "uniform_pose_perturbations",
+    "end_effector_levers",
     "table_5_1_cases",
     "small_rotations",
-    "robot_derived_geometry",
+    "robot_derived_poses",
     "GRAVITY_MM_S2",
 ]
 
@@ -118,68 +123,127 @@ def _magnitude(name: str, value) -> float:
     return x
 
 
-def apply_uniform_errors(geometry, unit_errors: UnitPoseErrors, position_mm: float, orientation_rad: float, *,
-                         source_lever_mm: float = 0.0, detector_lever_mm: float = 0.0):
-    """The actual (perturbed) geometry for Table 5-1-type errors.
+def rigid_perturbations(rotations, pivots_mm, translations_mm) -> np.ndarray:
+    """World-frame perturbations ``E`` ``(n, 4, 4)``: ``x -> c + R (x - c) + t`` -- turn by ``R``
+    about the pivot ``c``, then move by ``t``.  The actual pose of a frame is ``E @ T_nominal``."""
+    R = np.asarray(rotations, dtype=np.float64)
+    c = np.asarray(pivots_mm, dtype=np.float64)
+    t = np.asarray(translations_mm, dtype=np.float64)
+    E = np.zeros((R.shape[0], 4, 4))
+    E[:, :3, :3] = R
+    E[:, :3, 3] = c - np.einsum("nij,nj->ni", R, c) + t
+    E[:, 3, 3] = 1.0
+    return E
+
+
+def _points(name, value, n=None) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3 or (n is not None and a.shape[0] != n) or not np.all(np.isfinite(a)):
+        want = f"({n}, 3)" if n is not None else "(n, 3)"
+        raise ValueError(f"{name}: expected finite points of shape {want} (mm), got shape {a.shape}")
+    return a
+
+
+def uniform_pose_perturbations(source_mm, detector_mm, unit_errors: UnitPoseErrors, position_mm: float,
+                               orientation_rad: float, *, source_lever_mm=None, detector_lever_mm=None):
+    """Table 5-1 errors of one view set as world-frame perturbations of the two end effectors.
 
     Parameters
     ----------
-    geometry : cbct.Geometry
-        Nominal views.
+    source_mm, detector_mm : (n, 3)
+        Nominal focal spots and detector centres (mm, world).
     unit_errors : UnitPoseErrors
         Draws from :func:`draw_unit_errors` (one row per view).
     position_mm : float
         Bound of the uniform position error on each of x, y, z (mm), source and detector.
     orientation_rad : float
-        Bound of each of the three small rotations (rad), source and detector.
-    source_lever_mm : float
-        Distance (mm) from the source's rotation centre to the focal spot; the centre lies on the
-        central ray, ``source_lever_mm`` behind the focal spot (away from the detector centre).
-        A point source's orientation does not change the projection, so with the default 0 the
-        source orientation draws have no effect; with a lever arm, rotating the tube about its
-        centre moves the focal spot by ``(R - I) . lever * ray``.
-    detector_lever_mm : float
-        Distance (mm) from the detector's rotation centre to its face centre; the centre lies on
-        the central ray, ``detector_lever_mm`` behind the face (away from the source), as the
-        flange of the arm holding it does.  With the default 0 the detector turns about its own
-        centre; with a lever arm the face centre also moves by ``(R - I) . (-lever * ray)``,
-        about ``lever * angle`` sideways, which moves the central ray too (the turn about the
-        centre does not).
+        Bound of each of the three small rotations about the world x, y, z axes (rad,
+        ``R = Rz Ry Rx``), source and detector.
+    source_lever_mm, detector_lever_mm : (n, 3) or (3,), optional
+        Vector from the point the robot turns the tube / the detector about (its pivot) to the
+        focal spot / the detector centre (mm, world), e.g. :func:`end_effector_levers`.  Default
+        zero: each turns about itself (a point source's orientation then has no effect).
 
     Returns
     -------
-    cbct.Geometry with: detector centre ``d + position_mm * e_d`` (+ its lever-arm term); detector
-    axes ``u, v`` rotated by ``R = Rz Ry Rx`` of ``orientation_rad * e_o`` (world axes); source
-    ``s + position_mm * e_s`` (+ its lever-arm term).  The ray direction of the lever arms is the
-    nominal central ray's.
+    (E_source, E_detector), each ``(n, 4, 4)``: actual = ``E @ nominal`` for a pose, ``E @ (x, 1)``
+    for a point.  The position error moves the focal spot / the detector centre by
+    ``position_mm * e_position``; the orientation error turns it about its pivot by
+    ``R = small_rotations(orientation_rad * e_orientation)``, which also moves it by ``(R - I) lever``.
     """
-    from cbct.geometry import Geometry
-
-    if not isinstance(geometry, Geometry):
-        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
     if not isinstance(unit_errors, UnitPoseErrors):
         raise ValueError(f"unit_errors: expected UnitPoseErrors from draw_unit_errors, got {type(unit_errors).__name__}")
-    if unit_errors.n_views != geometry.n_views:
-        raise ValueError(f"unit_errors: drawn for {unit_errors.n_views} views, the geometry has {geometry.n_views}")
+    n = unit_errors.n_views
+    s = _points("source_mm", source_mm)
+    if s.shape[0] != n:
+        raise ValueError(f"unit_errors: drawn for {n} views, the geometry has {s.shape[0]}")
+    d = _points("detector_mm", detector_mm, n)
     pos = _magnitude("position_mm", position_mm)
     ori = _magnitude("orientation_rad", orientation_rad)
-    source_lever = _magnitude("source_lever_mm", source_lever_mm)
-    detector_lever = _magnitude("detector_lever_mm", detector_lever_mm)
-    ray = geometry.detector - geometry.source
-    ray /= np.linalg.norm(ray, axis=1)[:, None]
-    R_det = small_rotations(ori * unit_errors.detector_orientation)
-    detector = geometry.detector + pos * unit_errors.detector_position
-    if detector_lever > 0 and ori > 0:
-        arm = -detector_lever * ray  # from the rotation centre (behind the face) to the face centre
-        detector = detector + np.einsum("nij,nj->ni", R_det, arm) - arm
-    u = np.einsum("nij,nj->ni", R_det, geometry.u)
-    v = np.einsum("nij,nj->ni", R_det, geometry.v)
-    source = geometry.source + pos * unit_errors.source_position
-    if source_lever > 0 and ori > 0:
-        R_src = small_rotations(ori * unit_errors.source_orientation)
-        arm = source_lever * ray  # from the rotation centre to the focal spot
-        source = source + np.einsum("nij,nj->ni", R_src, arm) - arm
-    return geometry.with_poses(source=source, detector=detector, u=u, v=v)
+    out = []
+    for label, point, lever, e_pos, e_ori in (
+            ("source_lever_mm", s, source_lever_mm, unit_errors.source_position, unit_errors.source_orientation),
+            ("detector_lever_mm", d, detector_lever_mm, unit_errors.detector_position, unit_errors.detector_orientation)):
+        arm = np.zeros((n, 3)) if lever is None else _points(label, np.broadcast_to(np.asarray(lever, dtype=np.float64), (n, 3)), n)
+        out.append(rigid_perturbations(small_rotations(ori * e_ori), point - arm, pos * e_pos))
+    return out[0], out[1]
+
+
+def end_effector_levers(source_mm, detector_mm, detector_normal, placement=None):
+    """Where the two robots turn their end effectors about, as lever vectors (mm, world).
+
+    * **Source (UTR)**: the tube's orientation is set by the rotary stage (theta3, about the
+      vertical) and the tilt axis (theta5, through the focal spot, Table 2-3).  An orientation
+      error turns the tube about the rotary stage's axis: the focal spot sits on the tilt arm
+      at ``sqrt(a3^2 + d5^2)`` = 213.6 mm (200 mm arm, 75 mm tilt-axis offset) from that axis.
+      The pivot is the point of the theta3 axis at the focal spot's height; the lever is the
+      horizontal vector from it to the focal spot, for the IK branch that points the central
+      ray at the detector (eqs. 2.3-2.4; azimuth 0 for a vertical ray).
+    * **Detector (PA-10)**: the panel's orientation is set by the spherical wrist; an orientation
+      error turns it about the wrist centre, ``D6`` = 70 mm behind the flange, and the panel
+      centre is ``placement.detector_offset_mm`` (100 mm) in front of the flange: the lever is
+      170 mm along the detector normal.
+
+    Parameters
+    ----------
+    source_mm, detector_mm : (n, 3)
+        Focal spots and detector centres (mm, world: +y up, as :mod:`robots.views`).
+    detector_normal : (n, 3)
+        Detector normals pointing towards the source (``u x v``).
+    placement : robots.views.RoomPlacement, optional
+        Robot bases and mounts (default :func:`robots.views.default_placement`).
+
+    Returns
+    -------
+    (source_lever, detector_lever), each ``(n, 3)``: the vector from the pivot to the focal spot /
+    the detector centre.
+    """
+    from .chain import homogeneous
+    from .pa10 import D6
+    from .utr import UTR
+    from .views import default_placement
+
+    s = _points("source_mm", source_mm)
+    n = s.shape[0]
+    d = _points("detector_mm", detector_mm, n)
+    normal = _points("detector_normal", detector_normal, n)
+    normal = normal / np.linalg.norm(normal, axis=1)[:, None]
+    placement = default_placement() if placement is None else placement
+    base = np.asarray(placement.utr_base, dtype=np.float64)
+    ray = d - s
+    rb = (ray / np.linalg.norm(ray, axis=1)[:, None]) @ base[:3, :3]  # R^T r: the ray in base axes
+    horiz = np.hypot(rb[:, 0], rb[:, 2])
+    q = np.zeros((n, 5))
+    q[:, 2] = np.where(horiz < 1e-12, 0.0, np.arctan2(rb[:, 0], rb[:, 2]))  # azimuth (eq. 2.3)
+    q[:, 4] = np.arctan2(rb[:, 1], horiz)  # elevation (eq. 2.4)
+    chain = UTR(base=homogeneous(), focal_spot_mm=placement.focal_spot_mm).chain
+    focal = chain.fk(q)[:, :3, 3]
+    axis_frame = chain.frames(q)[:, 2]  # theta3 turns about frame 2's z axis
+    axis, origin = axis_frame[:, :3, 2], axis_frame[:, :3, 3]
+    along = np.einsum("ij,ij->i", focal - origin, axis)
+    source_lever = (focal - origin - along[:, None] * axis) @ base[:3, :3].T  # back to world axes
+    detector_lever = (float(placement.detector_offset_mm) + D6) * normal
+    return source_lever, detector_lever
 
 
 # -- (b) robot-derived errors -----------------------------------------------------------------
@@ -225,13 +289,14 @@ def _choose_pairs(solutions, choose: str):
     return qu, qp
 
 
-def robot_derived_geometry(geometry, *, seed, encoder: bool = True, dh_residual_mm: float = 0.05,
+def robot_derived_poses(source_mm, detector_mm, u, v, *, seed, encoder: bool = True, dh_residual_mm: float = 0.05,
                            dh_residual_deg: float = 0.005, calibrated: bool = False, load_kg: float = 0.0,
                            source_load_kg: float = 0.0, placement=None, choose: str = "first",
                            utr_encoder_step=None, pa10_encoder_step=None):
-    """Actual views when real (imperfect) robots realise the nominal ``geometry``.
+    """Actual end-effector poses when real (imperfect) robots realise the nominal views.
 
-    Each view is solved for the two robots (:func:`robots.views.solve_views`; one pair per
+    A view is the focal spot ``source_mm``, the detector centre ``detector_mm`` and the detector
+    axes ``u``, ``v`` (each ``(n, 3)``, mm, world; ``u``, ``v`` perpendicular).  Each view is solved for the two robots (:func:`robots.views.solve_views`; one pair per
     view, ``choose="first"`` or ``"continuous"`` -- nearest to the previous view's
     configuration).  The controller commands those joint values; the actual robots differ:
 
@@ -255,21 +320,22 @@ def robot_derived_geometry(geometry, *, seed, encoder: bool = True, dh_residual_
 
     Returns
     -------
-    (cbct.Geometry, dict)
-        The actual geometry and ``info``: ``q_utr`` (n, 5), ``q_pa10`` (n, 6), the true
+    (source_poses, detector_poses, info)
+        The actual tube frames (origin the focal spot, x the central ray) and detector frames
+        (origin the centre, x along ``u``, y along ``v``), each ``(n, 4, 4)``, and ``info``:
+        ``q_utr`` (n, 5), ``q_pa10`` (n, 6), the true
         ``utr_dh_deviation`` / ``pa10_dh_deviation`` residuals (rad / mm), ``source_error_mm``
         and ``detector_error_mm`` (n, 3), ``detector_rotation_rad`` (n,), ``n_pairs`` (n,).
 
     Raises ``ValueError`` naming the first unreachable view and why.
     """
-    from cbct.geometry import Geometry
-
     from .pa10 import PA10_ENCODER_STEP
     from .utr import UTR_ENCODER_STEP
-    from .views import default_placement, solve_views
+    from .views import default_placement, solve_view_arrays
 
-    if not isinstance(geometry, Geometry):
-        raise ValueError(f"geometry: expected a cbct.Geometry, got {type(geometry).__name__}")
+    source = _points("source_mm", source_mm)
+    n = source.shape[0]
+    detector, u, v = (_points(name, a, n) for name, a in (("detector_mm", detector_mm), ("u", u), ("v", v)))
     if choose not in ("first", "continuous"):
         raise ValueError(f"choose: expected 'first' or 'continuous', got {choose!r}")
     res_mm = _magnitude("dh_residual_mm", dh_residual_mm)
@@ -277,7 +343,7 @@ def robot_derived_geometry(geometry, *, seed, encoder: bool = True, dh_residual_
     load = _magnitude("load_kg", load_kg)
     source_load = _magnitude("source_load_kg", source_load_kg)
     placement = default_placement() if placement is None else placement
-    solutions = solve_views(geometry, placement)
+    solutions = solve_view_arrays(source, detector, u, v, placement)
     bad = solutions.unreachable
     if bad:
         i, why = bad[0]
@@ -318,27 +384,24 @@ def robot_derived_geometry(geometry, *, seed, encoder: bool = True, dh_residual_
         dq += _deflection(true, q, weight, stiffness)
         actual[label] = nom.fk(q) @ np.linalg.inv(model.fk(q)) @ true.fk(q + dq)
     Ts, Td = actual["utr"], actual["pa10"]
-    pitch = geometry.pixel_pitch_mm
-    actual_geometry = geometry.with_poses(source=Ts[:, :3, 3], detector=Td[:, :3, 3],
-                                          u=pitch[:, :1] * Td[:, :3, 0], v=pitch[:, 1:] * Td[:, :3, 1])
     info = {
         "q_utr": q_u,
         "q_pa10": q_p,
         "utr_dh_deviation": chains["utr"][2],
         "pa10_dh_deviation": chains["pa10"][2],
-        "source_error_mm": actual_geometry.source - geometry.source,
-        "detector_error_mm": actual_geometry.detector - geometry.detector,
-        "detector_rotation_rad": _rotation_angle(Td, geometry),
+        "source_error_mm": Ts[:, :3, 3] - source,
+        "detector_error_mm": Td[:, :3, 3] - detector,
+        "detector_rotation_rad": _rotation_angle(Td, detector, u, v),
         "n_pairs": solutions.n_pairs,
     }
-    return actual_geometry, info
+    return Ts, Td, info
 
 
-def _rotation_angle(Td, geometry) -> np.ndarray:
+def _rotation_angle(Td, detector, u, v) -> np.ndarray:
     """Angle (rad) of the rotation taking the nominal detector frame (u, v, n) to the actual one."""
     from .views import detector_pose
 
-    nominal = detector_pose(geometry.detector, geometry.u, geometry.v)
+    nominal = detector_pose(detector, u, v)
     R = np.swapaxes(nominal[:, :3, :3], 1, 2) @ Td[:, :3, :3]
     c = np.clip(0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
     s = 0.5 * np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1), axis=1)

@@ -34,8 +34,6 @@ CT_FOUNDATION = {"cbct.geometry"}
 KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {
     ("robots.views", "cbct.geometry"): "solve_views / realised_geometry still take and build a cbct.Geometry "
                                        "(to become 4x4 poses, with Geometry.from_poses on the CT side)",
-    ("robots.errors", "cbct.geometry"): "apply_uniform_errors / robot_derived_geometry still take and build a "
-                                        "cbct.Geometry (to become 4x4 poses)",
 }
 
 
@@ -202,7 +200,7 @@ def test_the_reader_finds_imports_of_every_kind():
     assert "cbct.atomic" in GRAPH["robots.calibration"]  # function-level `from cbct.atomic import ...`
     assert "kernels.projectors" in GRAPH["kernels.joseph_projection"]  # `from .projectors import ...`
     assert "cbct.lazy" in GRAPH["robots"]  # package __init__
-    assert "cbct.reconstruct" in GRAPH["cbct.study"]  # `from . import fdk, forward_project` (lazy names)
+    assert "cbct.reconstruct" in GRAPH["cbct.study.run"]  # `from .. import fdk, forward_project` (lazy names)
     assert "cbct.fdk" in GRAPH["cbct.reconstruct"]  # import_module("cbct.fdk")
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _cycles({"a": {"b"}, "b": set()}) == []

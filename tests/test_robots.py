@@ -9,7 +9,8 @@ from cbct.geometry import circular_geometry
 from robots.calibration import (FAROARM_ACCURACY_MM, calibrate, calibrate_from_csv, parameter_units,
                                 read_measurements_csv, robot_chain, simulate_calibration, write_measurements_csv)
 from robots.chain import DHChain, homogeneous, pose_difference
-from robots.errors import (apply_uniform_errors, draw_unit_errors, robot_derived_geometry, small_rotations,
+from cbct.study.errors import apply_uniform_errors, robot_derived_geometry
+from robots.errors import (draw_unit_errors, small_rotations,
                            table_5_1_cases)
 from robots.pa10 import PA10
 from robots.utr import UTR, UTR_ENCODER_STEP
@@ -391,11 +392,11 @@ def test_uniform_errors_follow_table_5_1():
     np.testing.assert_allclose(d3, 2 * d2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(actual[3].source - g.source, 2 * (actual[2].source - g.source), atol=1e-12)
     assert np.abs(d2).max() <= 0.5 and np.abs(d2).max() > 0.49
-    np.testing.assert_array_equal(actual[2].u, g.u)  # no orientation error in case 2
+    np.testing.assert_allclose(actual[2].u, g.u, rtol=0, atol=1e-12)  # no orientation error in case 2 (pose round trip rounding)
     # case 6: recover the detector rotation from (u, v, n) and check it against the bounded draws
     c6 = cases[6]
     g6 = actual[6]
-    np.testing.assert_array_equal(g6.source, g.source + 1.8 * e.source_position)  # point source: orientation is moot
+    np.testing.assert_allclose(g6.source, g.source + 1.8 * e.source_position, rtol=0, atol=1e-9)  # point source: orientation is moot
     frame = lambda geo: np.stack([geo.u / np.linalg.norm(geo.u, axis=1)[:, None],
                                   geo.v / np.linalg.norm(geo.v, axis=1)[:, None], geo.normal], axis=2)
     R = frame(g6) @ np.swapaxes(frame(g), 1, 2)
@@ -421,7 +422,7 @@ def test_uniform_errors_follow_table_5_1():
     np.testing.assert_allclose((flange.detector - centre) / 300.0, -flange.normal, atol=1e-12)  # the arm stays normal to the face
     swing = np.linalg.norm(flange.detector - g.detector, axis=1)
     assert swing.max() > 0.5 * 300.0 * c6.orientation_rad and swing.max() <= 300.0 * max_angle
-    np.testing.assert_array_equal(flange.source, g.source)
+    np.testing.assert_allclose(flange.source, g.source, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="unit_errors"):
         apply_uniform_errors(g[:10], e, 0.5, 0.0)
     with pytest.raises(ValueError, match="position_mm"):

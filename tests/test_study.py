@@ -128,19 +128,22 @@ def test_jitter_prediction_is_a_product_of_sincs():
     np.testing.assert_allclose(pred, expected, rtol=1e-9)
 
 
-def test_jitter_prediction_matches_the_perturbed_rays():
+@pytest.mark.parametrize("levers", [dict(source_lever_mm=200.0, detector_lever_mm=300.0), dict(pivots="robots")])
+def test_jitter_prediction_matches_the_perturbed_rays(levers):
     """Independent of the formula: perturb one pose (rows along x) many times, intersect each
     actual ray through the detector centre with the plane through the isocentre across the
-    nominal ray, and average cos(2 pi f shift) over the draws."""
+    nominal ray, and average cos(2 pi f shift) over the draws; with explicit levers and with the
+    robots' own pivots (UTR rotary-stage axis, PA-10 wrist centre)."""
     from cbct.geometry import circular_geometry
-    from robots.errors import apply_uniform_errors, draw_unit_errors
+    from cbct.study.errors import apply_uniform_errors
+    from robots.errors import draw_unit_errors
 
     n = 40000
     nominal = circular_geometry(np.full(n, np.pi / 2), 647.7, 1168.4, 0.776, (8, 8))  # ray along -y, u along -x
-    case = StudyCase(9, "levers", position_mm=0.5, orientation_rad=math.radians(0.1),
-                     source_lever_mm=200.0, detector_lever_mm=300.0)
+    case = StudyCase(9, "levers", position_mm=0.5, orientation_rad=math.radians(0.1), **levers)
     actual = apply_uniform_errors(nominal, draw_unit_errors(n, seed=3), case.position_mm, case.orientation_rad,
-                                  source_lever_mm=case.source_lever_mm, detector_lever_mm=case.detector_lever_mm)
+                                  source_lever_mm=case.source_lever_mm, detector_lever_mm=case.detector_lever_mm,
+                                  pivots=case.pivots)
     ray = nominal.detector[0] - nominal.source[0]
     ray /= np.linalg.norm(ray)
     d = actual.detector - actual.source
@@ -149,9 +152,42 @@ def test_jitter_prediction_matches_the_perturbed_rays():
     f = np.array([0.25, 0.5, 0.75, 1.0])
     measured = np.cos(2 * np.pi * f[None, :] * shift[:, None]).mean(axis=0)
     predicted = predicted_jitter_mtf(case, nominal, f)
-    without_levers = predicted_jitter_mtf(StudyCase(9, "x", position_mm=0.5, orientation_rad=case.orientation_rad), nominal, f)
+    without_levers = predicted_jitter_mtf(StudyCase(9, "x", position_mm=0.5, orientation_rad=case.orientation_rad,
+                                                    pivots="self"), nominal, f)
     np.testing.assert_allclose(measured, predicted, atol=0.01)
-    assert np.all(without_levers - predicted > 0.03)  # the levers' part is well above the sampling noise
+    assert np.all(without_levers - predicted > 0.015)  # the levers' part is well above the sampling noise (~0.004)
+
+
+def test_robot_pivots_move_focal_spot_and_detector_by_their_levers():
+    """A known rotation about the world z axis moves the focal spot and the detector centre by
+    angle x lever: 213.6 mm (UTR rotary-stage axis to the focal spot) and 170 mm (PA-10 wrist
+    centre to the detector centre), and a ray through the isocentre by the expected amount."""
+    from cbct.geometry import circular_geometry
+    from cbct.study.errors import apply_uniform_errors
+    from robots.errors import UnitPoseErrors, end_effector_levers
+
+    nominal = circular_geometry([np.pi / 2, 0.0], 647.7, 1168.4, 0.776, (8, 8))  # source above, then lateral
+    s_lever, d_lever = end_effector_levers(nominal.source, nominal.detector, -nominal.normal)
+    np.testing.assert_allclose(np.linalg.norm(s_lever, axis=1), math.hypot(200.0, 75.0), rtol=1e-12)
+    np.testing.assert_allclose(d_lever, 170.0 * -nominal.normal, atol=1e-12)
+    np.testing.assert_allclose(s_lever[:, 1], 0.0, atol=1e-9)  # horizontal: the theta3 axis is vertical
+    angle = 1e-3
+    zero = np.zeros((2, 3))
+    turn = np.tile([0.0, 0.0, 1.0], (2, 1))  # about world z only, the full bound
+    unit = UnitPoseErrors(zero, turn, zero, turn)
+    actual = apply_uniform_errors(nominal, unit, 0.0, angle, pivots="robots")
+    expected_s = np.cross([0.0, 0.0, angle], s_lever)  # small rotation: omega x lever
+    expected_d = np.cross([0.0, 0.0, angle], d_lever)
+    np.testing.assert_allclose(actual.source - nominal.source, expected_s, atol=0.5 * angle**2 * 214)
+    np.testing.assert_allclose(actual.detector - nominal.detector, expected_d, atol=0.5 * angle**2 * 170)
+    # view 0 (source straight above, ray along -y): the ray through the isocentre moves along x by
+    # c_s dx_s + c_d dx_d, c_s = 520.7/1168.4, c_d = 647.7/1168.4
+    d = actual.detector[0] - actual.source[0]
+    lam = -actual.source[0, 1] / d[1]
+    shift = actual.source[0, 0] + lam * d[0]
+    want = 520.7 / 1168.4 * expected_s[0, 0] + 647.7 / 1168.4 * expected_d[0, 0]
+    assert abs(want) > 0.05  # 1 mrad moves it by about a tenth of a millimetre (here the detector's part)
+    assert shift == pytest.approx(want, rel=1e-3)
 
 
 @pytest.fixture(scope="module")

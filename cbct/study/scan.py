@@ -1,0 +1,141 @@
+"""The study's scans: the nominal circular scan and its grid, the sine phantom's MTF scan, and
+the phantom (its analytic model and voxel volume)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..geometry import Geometry, VolumeGrid, circular_geometry
+from .config import StudyConfig
+
+__all__ = ["detector_covering", "nominal_scan", "mtf_scan", "study_phantom", "profile_row_offset", "memory_estimate",
+           "check_memory"]
+
+
+def detector_covering(grid: VolumeGrid, sid_mm: float, sdd_mm: float, pitch_mm, margin_px: int) -> tuple[int, int]:
+    """Smallest detector ``(nu, nv)`` of the given pitch that sees the whole grid from every
+    angle of a circular scan about z (flat detector centred on the central ray), plus a margin."""
+    lo, hi = grid.bounds_mm
+    radius = float(np.max(np.hypot(np.array([lo[0], hi[0]])[:, None], np.array([lo[1], hi[1]])[None, :])))
+    half_height = float(max(abs(lo[2]), abs(hi[2])))
+    if radius >= sid_mm:
+        raise ValueError(f"size: the volume (radius {radius:.1f} mm) reaches the source (SID {sid_mm} mm)")
+    half_u = sdd_mm * radius / math.sqrt(sid_mm**2 - radius**2)
+    half_v = sdd_mm * half_height / (sid_mm - radius)
+    nu = 2 * math.ceil(half_u / pitch_mm[0]) + 2 * margin_px
+    nv = 2 * math.ceil(half_v / pitch_mm[1]) + 2 * margin_px
+    return nu, nv
+
+
+def _detector_shape(config: StudyConfig, grid: VolumeGrid) -> tuple[int, int]:
+    """``(nu, nv)`` of the study's detector: given, or the smallest one covering the grid."""
+    if config.detector is None:
+        sid = config.source_to_isocentre_mm
+        return detector_covering(grid, sid, sid + config.isocentre_to_detector_mm, config.pixel_pitch_mm,
+                                 config.detector_margin_px)
+    return tuple(int(n) for n in config.detector)
+
+
+def memory_estimate(config: StudyConfig) -> int:
+    """A lower bound on the host memory (bytes) a study holds at once, computed before any
+    work: three float32 copies of one case's projections (projected, noise or filtering copy,
+    the filtered views), the per-view geometry (about 0.5 KiB a view: poses, matrices,
+    weights) and five volumes (phantom, gold standard, the case, mask, the FDK accumulator)."""
+    grid = VolumeGrid(config.size, config.voxel_size_mm)
+    nu, nv = _detector_shape(config, grid)
+    views = int(config.views)
+    return 3 * views * nu * nv * 4 + views * 512 + 5 * int(np.prod(grid.shape, dtype=np.int64)) * 4
+
+
+def check_memory(config: StudyConfig, available: int | None = None) -> None:
+    """Refuse, in one line and before any work, a study that cannot fit the host's memory."""
+    from ..limits import check_host_memory
+
+    grid = VolumeGrid(config.size, config.voxel_size_mm)
+    nu, nv = _detector_shape(config, grid)
+    check_host_memory(f"views: {config.views} views of {nu} x {nv} pixels and a {config.size}^3 volume",
+                      memory_estimate(config), "use fewer views, a smaller detector or a smaller size",
+                      available=available)
+
+
+def nominal_scan(config: StudyConfig) -> tuple[Geometry, VolumeGrid]:
+    """The error-free circular scan and the reconstruction grid of a study."""
+    grid = VolumeGrid(config.size, config.voxel_size_mm)
+    sid = config.source_to_isocentre_mm
+    sdd = sid + config.isocentre_to_detector_mm
+    nu, nv = _detector_shape(config, grid)
+    if config.trajectory == "circle":
+        angles = np.linspace(0.0, 2 * np.pi, config.views, endpoint=False)
+    else:
+        angles = np.deg2rad(np.linspace(config.arc_deg[0], config.arc_deg[1], config.views))
+    return circular_geometry(angles, sid, sdd, config.pixel_pitch_mm, (nv, nu)), grid
+
+
+def mtf_scan(config: StudyConfig, nominal: Geometry):
+    """The sine phantom, the thin slab of its grid that is reconstructed, and a detector of the
+    reference pitch cropped to the rows that slab needs (filtering runs along rows only)."""
+    from phantoms import sine_phantom
+    from phantoms.sine import DEFAULT_MTF_FREQUENCIES
+
+    freqs = config.mtf_frequencies or DEFAULT_MTF_FREQUENCIES
+    sine = sine_phantom(frequencies_lp_per_mm=freqs, voxel_size_mm=config.mtf_voxel_size_mm)
+    layout = sine.layout
+    band = max(1, config.mtf_half_band)
+    z0, z1 = layout.z_index - band, layout.z_index + band + 1
+    y0, y1 = layout.y_index - band, layout.y_index + band + 1
+    full = sine.grid
+    ox, oy, oz = full.origin_mm
+    dx, dy, dz = full.voxel_size_mm
+    slab = VolumeGrid((z1 - z0, y1 - y0, full.nx), full.voxel_size_mm, (ox, oy + y0 * dy, oz + z0 * dz))
+    sid = float(nominal.source_to_isocentre_mm[0])
+    sdd = float(nominal.source_to_detector_mm[0])
+    nu, _ = detector_covering(slab, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
+    # rows: the slab's height, plus room for the largest position error (1.8 mm) and tilt
+    half_height = 0.5 * (z1 - z0) * dz + 4.0
+    lo, hi = slab.bounds_mm
+    radius = float(np.max(np.abs([lo[:2], hi[:2]])))
+    nv = 2 * math.ceil(sdd * half_height / (sid - radius) / config.pixel_pitch_mm[1]) + 2 * config.detector_margin_px
+    angles = np.arctan2(nominal.source[:, 1], nominal.source[:, 0])
+    geometry = circular_geometry(angles, sid, sdd, config.pixel_pitch_mm, (nv, nu))
+    return sine, slab, (z0, y0), geometry
+
+
+def profile_row_offset(grid: VolumeGrid) -> int:
+    """Row of the centre slice for the line profiles: through the three small ellipsoids of the
+    Shepp-Logan phantom (y = -0.605 of the half-width), as in Fig. 5-2."""
+    return int(round(-0.605 * grid.ny / 2))
+
+
+def study_phantom(config: StudyConfig, grid: VolumeGrid, device):
+    """The analytic phantom (None for a loaded or blurred volume) and its voxel volume on ``grid``."""
+    phantom, volume = _unblurred_phantom(config, grid, device)
+    if config.phantom_blur_mm > 0:
+        from scipy.ndimage import gaussian_filter
+
+        # a clinical head CT volume is band-limited by its scanner (in-plane PSF FWHM about 1 mm,
+        # slices 1-5 mm): sigma 0.5-1 mm; the gold standard and every case see the same volume
+        sigma_voxels = [config.phantom_blur_mm / h for h in grid.voxel_size_mm[::-1]]  # (z, y, x)
+        return None, gaussian_filter(volume, sigma_voxels, mode="constant").astype(np.float32)
+    return phantom, volume
+
+
+def _unblurred_phantom(config: StudyConfig, grid: VolumeGrid, device):
+    if config.phantom_volume:
+        from ..io import read_volume
+
+        volume, vol_grid = read_volume(config.phantom_volume, grid=grid)
+        if tuple(volume.shape) != grid.shape:
+            raise ValueError(f"phantom_volume: {config.phantom_volume} has shape {volume.shape}, "
+                             f"expected {grid.shape} for size {config.size}")
+        if config.projector == "analytic":
+            raise ValueError("projector: a loaded phantom volume has no analytic line integrals; use projector='raymarch'")
+        return None, np.asarray(volume, dtype=np.float32)
+    from phantoms import shepp_logan_3d
+
+    fov = grid.nx * grid.voxel_size_mm[0]
+    phantom = shepp_logan_3d(fov_mm=fov)
+    return phantom, phantom.voxelize(grid, supersample=config.supersample, device=device)
+
+
