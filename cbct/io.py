@@ -78,6 +78,7 @@ import numpy as np
 from .atomic import (_check_target, atomic_path, atomic_paths, atomic_write, remove_leftover_temporaries,  # noqa: F401
                      temporary_path)
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
+from .volume_formats import ITK_EXTENSIONS, itk_extension, itk_volume_shape, read_itk_volume, write_itk_volume
 
 __all__ = [
     "atomic_write",
@@ -205,12 +206,16 @@ def file_format(path, what: str | None = None) -> str:
     """``"raw"``, ``"hdf5"`` or ``"tiff"`` from the extension of ``path`` (case-insensitive).
 
     ``what`` (e.g. ``"scan.cfg line 3: 'output file'"``) prefixes the error message.
+    ``"itk"`` for the volume formats of :mod:`cbct.volume_formats` (``.mha``, ``.mhd``,
+    ``.nrrd``, ``.nii``, ``.nii.gz``).
     """
+    if itk_extension(path):
+        return "itk"
     ext = os.path.splitext(os.fspath(path))[1].lower()
     try:
         return FORMATS[ext]
     except KeyError:
-        expected = ", ".join(FORMATS)
+        expected = ", ".join([*FORMATS, *ITK_EXTENSIONS])
         prefix = f"{what}: " if what else ""
         raise ValueError(f"{prefix}{os.fspath(path)}: unknown extension {ext!r} (expected one of {expected})") from None
 
@@ -880,6 +885,9 @@ def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None
     """
     volume = _real("volume", volume)
     _check_grid(grid).check_volume(volume)
+    if file_format(path) == "itk":  # MetaImage / NRRD / NIfTI (the grid is in the header)
+        write_itk_volume(path, volume, grid, compression=bool(compression))
+        return
     if file_format(path) == "tiff":  # in memory already: no staging file
         meta = _grid_metadata(grid) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
         write_tiff_stack(path, volume, metadata=meta, compression="deflate" if compression else None)
@@ -1035,7 +1043,7 @@ def _check_space(path, shape, compression) -> None:
     if compression:
         return
     nbytes = 4 * int(np.prod(shape, dtype=np.float64))
-    check_free_disk(path, nbytes * (2 if file_format(path) == "tiff" else 1))
+    check_free_disk(path, nbytes * (2 if file_format(path) in ("tiff", "itk") else 1))
 
 
 @contextlib.contextmanager
@@ -1057,6 +1065,9 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
         with _h5_writer(path, grid.shape, lambda f, kw: _h5_volume_dataset(f, grid, kw),
                         "gzip" if compression else None, None, attrs) as out:
             yield out
+    elif fmt == "itk":
+        with _itk_writer(path, grid, compression) as out:
+            yield out
     else:
         meta = _grid_metadata(grid)
         if attrs is not None:
@@ -1066,10 +1077,40 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
 
 
 @contextlib.contextmanager
+def _itk_writer(path, grid: VolumeGrid, compression):
+    """Slabs staged in a hidden memory map beside ``path``, written as MetaImage/NRRD/NIfTI
+    (:func:`cbct.volume_formats.write_itk_volume`) when complete."""
+    path = _check_target(path)
+    tmp = temporary_path(path, suffix=".stage.raw")
+    stack = None
+    try:
+        stack = np.memmap(tmp, dtype=_RAW_DTYPE, mode="w+", shape=grid.shape)
+
+        def write(start, block):
+            stack[start : start + block.shape[0]] = block
+
+        writer = BlockWriter(grid.shape, write, path)
+        yield writer
+        writer.check_complete()
+        write_itk_volume(path, stack, grid, compression=bool(compression))
+    finally:
+        stack = None  # unmap before removing the staging file  # noqa: F841
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _volumes_only(path, fmt: str) -> None:
+    if fmt == "itk":
+        raise ValueError(f"{os.fspath(path)}: {itk_extension(path)} files hold volumes; projections are read and written "
+                         "as .raw, .h5 or .tif (or a folder of images)")
+
+
+@contextlib.contextmanager
 def projections_writer(path, geometry: Geometry, *, compression=None, attrs=None):
     """Context manager for writing a projections file view chunk by view chunk; yields a
     :class:`BlockWriter` of shape ``(n_views, nv, nu)``.  Atomic like :func:`volume_writer`."""
     fmt = file_format(path)
+    _volumes_only(path, fmt)
     shape = (geometry.n_views, *geometry.shape)
     _check_space(path, shape, compression)
     if fmt == "raw":
@@ -1103,6 +1144,11 @@ def read_volume(path, grid: VolumeGrid | None = None):
             with open_volume_reader(path) as reader:  # the sidecar's grid, or a one-line error
                 grid = reader.grid
         return read_raw(path, grid.shape), grid
+    if fmt == "itk":
+        volume, stored = read_itk_volume(path)
+        if grid is not None and volume.shape != grid.shape:
+            raise ValueError(f"{path}: volume has shape {volume.shape}, expected {grid.shape} (nz, ny, nx)")
+        return volume, stored
     if fmt == "hdf5":
         volume, stored = read_volume_h5(path)
     else:
@@ -1128,6 +1174,7 @@ def write_projections(path, projections, geometry: Geometry, *, compression=None
     """
     projections = np.asarray(projections)
     _check_projections(projections, geometry)
+    _volumes_only(path, file_format(path))
     if file_format(path) == "tiff":  # in memory already: no staging file
         meta = _geometry_metadata(geometry) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
         write_tiff_stack(path, projections, metadata=meta, compression="deflate" if compression else None)
@@ -1148,6 +1195,7 @@ def read_projections(path, shape=None, *, mmap: bool = False):
     """
     path = os.fspath(path)
     fmt = file_format(path)
+    _volumes_only(path, fmt)
     if fmt == "raw":
         if shape is None:
             raise ValueError(f"{path}: raw projections need their shape (n_views, nv, nu) to be given")
@@ -1308,6 +1356,7 @@ def open_projections_reader(source, shape=None) -> BlockReader:
         return _array_reader("projections", source, shape, what)
     path = _require_file(source)
     fmt = file_format(path)
+    _volumes_only(path, fmt)
     if fmt == "raw":
         if shape is None:
             info = read_sidecar(path)
@@ -1355,6 +1404,13 @@ def open_volume_reader(source, grid: VolumeGrid | None = None) -> BlockReader:
     path = _require_file(source)
     fmt = file_format(path)
     stored = None
+    if fmt == "itk":  # the libraries read whole files; slabs then come from memory
+        volume, stored = read_itk_volume(path)
+        if grid is not None and volume.shape != grid.shape:
+            raise ValueError(f"{path}: volume has shape {volume.shape}, expected {grid.shape} (nz, ny, nx)")
+        reader = _array_reader(path, volume, None, what)
+        reader.grid = stored
+        return reader
     if fmt == "raw":
         info = read_sidecar(path) if grid is None else None
         if grid is None:
@@ -1395,6 +1451,7 @@ def projections_file_geometry(path) -> Geometry | None:
     read without the projection data."""
     path = _require_file(path)
     fmt = file_format(path)
+    _volumes_only(path, fmt)
     if fmt == "raw":
         return None
     if fmt == "hdf5":
@@ -1426,6 +1483,10 @@ def _stored_shape(path, dataset: str):
     fmt = file_format(path)
     if fmt == "raw":
         return None
+    if fmt == "itk":
+        if dataset != "volume":
+            _volumes_only(path, fmt)
+        return itk_volume_shape(path)
     if fmt == "hdf5":
         with _open_h5(path) as f:
             return tuple(_dataset(f, path, dataset, 3, "a 3-D array").shape)

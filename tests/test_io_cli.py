@@ -296,8 +296,8 @@ def test_writers_refuse_complex_data_and_missing_grids(tmp_path, ext):
 
 
 def test_unknown_extension_names_the_file(tmp_path):
-    with pytest.raises(ValueError, match=r"out\.nrrd: unknown extension '\.nrrd'"):
-        io.write_volume(tmp_path / "out.nrrd", np.zeros((1, 1, 1)), VolumeGrid(1))
+    with pytest.raises(ValueError, match=r"out\.vtk: unknown extension '\.vtk'"):  # .nrrd is known since issue 24
+        io.write_volume(tmp_path / "out.vtk", np.zeros((1, 1, 1)), VolumeGrid(1))
 
 
 # -- text files ---------------------------------------------------------------------------------

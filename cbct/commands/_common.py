@@ -111,6 +111,8 @@ def check_compress(args, output: str, where: str = "output") -> None:
     if getattr(args, "compress", False) and file_format(output, where) == "raw":
         raise ValueError(f"--compress: {output} is a raw file, which is never compressed (write .h5 or .tif, "
                          "or leave --compress out)")
+    if getattr(args, "compress", False) and output.lower().endswith((".nii", ".nii.gz")):
+        raise ValueError(f"--compress: {output} is NIfTI, compressed by its name (.nii.gz) and never by --compress")
 
 
 def describe_output(path: str, shape) -> str:
