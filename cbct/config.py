@@ -451,7 +451,13 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
                          f"got {values['subsets']}")
     nv, nu = values["n_detectors_y"], values["n_detectors_x"]
     size = values["volume_size"]
-    grid = VolumeGrid((size, size, size), values["voxel_size_mm"], (values["isocentre_mm"],) * 3)
+    try:
+        grid = VolumeGrid((size, size, size), values["voxel_size_mm"], (values["isocentre_mm"],) * 3)
+    except ValueError as exc:  # name the config line the value came from
+        message = str(exc)
+        key = {"grid shape": "volume size", "voxel_size_mm": "voxel size (isotropic)", "origin_mm": "isocenter"}.get(
+            message.split(":", 1)[0])
+        raise ValueError(f"{where(key)}: {message.split(':', 1)[1].strip()}" if key else message) from None
     pixel = None
     if "pixel_size_x_mm" in values and "pixel_size_y_mm" in values:
         pixel = (values["pixel_size_x_mm"], values["pixel_size_y_mm"])

@@ -108,6 +108,7 @@ __all__ = [
     "projections_file_shape",
     "projections_file_geometry",
     "volume_file_shape",
+    "check_output_space",
     "BlockReader",
     "BlockWriter",
     "open_projections_reader",
@@ -1034,7 +1035,7 @@ def _tiff_writer(path, shape, metadata, compression):
             os.unlink(tmp)
 
 
-def _check_space(path, shape, compression) -> None:
+def check_output_space(path, shape, compression=None) -> None:
     """Refuse, before anything is written, an output the disk cannot hold: float32 ``shape``
     (uncompressed; a compressed file's size is unknown and not checked), twice that for a TIFF
     stack, which is staged in a raw file beside it."""
@@ -1055,7 +1056,7 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
     its previous contents.  Memory stays bounded by the blocks written.
     """
     fmt = file_format(path)
-    _check_space(path, grid.shape, compression)
+    check_output_space(path, grid.shape, compression)
     if fmt == "raw":
         sidecar = None if attrs is None else (
             {"kind": "volume", "shape": list(grid.shape), "axes": "z, y, x", **_grid_metadata(grid)}, attrs)
@@ -1112,7 +1113,7 @@ def projections_writer(path, geometry: Geometry, *, compression=None, attrs=None
     fmt = file_format(path)
     _volumes_only(path, fmt)
     shape = (geometry.n_views, *geometry.shape)
-    _check_space(path, shape, compression)
+    check_output_space(path, shape, compression)
     if fmt == "raw":
         sidecar = None if attrs is None else (
             {"shape": list(shape), "axes": "view, row (v), column (u)", **_geometry_metadata(geometry)}, attrs)

@@ -494,3 +494,42 @@ def test_damaged_files_give_a_value_error_naming_the_file_or_a_read_of_the_right
     assert all(a.shape == arrays[0].shape for a in arrays)  # every reader of the file saw the same stack
     if how == "grow" and name == "v.raw":
         raise AssertionError("a raw file of the wrong size was read")
+
+
+# -- item 4: requests too big for the memory or the disk are refused up front, in one line ----------
+def test_huge_requests_are_refused_before_any_work(tmp_path, monkeypatch):
+    import cbct.limits
+
+    # 'volume size: 100000' (was "[Errno 27] File too large"): more than a kernel can index, naming the line
+    (tmp_path / "angles.txt").write_text("0\n90\n180\n270\n")
+    np.zeros((4, 6, 5), "<f4").tofile(tmp_path / "proj.raw")
+    cfg = tmp_path / "scan.cfg"
+    text = _config_text(volume="proj.raw", output="out.raw", n_views=4, size=6)
+    cfg.write_text(text.replace("volume size: 6", "volume size: 100000"))
+    message = one_error_line(run_cli(["backproject", str(cfg), "-q"]), "backproject")
+    assert message.startswith(f"{cfg} line 13: 'volume size': expected at most"), message
+    # a volume larger than the free disk (made up: 1 KiB free): a 12^3 volume (6.8 KiB), before any work
+    from cbct import io
+
+    monkeypatch.setattr(cbct.limits, "free_disk_bytes", lambda path: 1024)
+    cfg.write_text(text.replace("volume size: 6", "volume size: 12").replace("isocenter: -2.5", "isocenter: -5.5"))
+    message = one_error_line(run_cli(["backproject", str(cfg), "-q"]), "backproject")
+    assert message == (f"{tmp_path / 'out.raw'}: the output needs 6.8 KiB but {tmp_path} has only 1.0 KiB free; "
+                       "free some space, write elsewhere or make the output smaller"), message
+    # a 6^3 volume (864 B) fits, 8^3 not
+    io.check_output_space(tmp_path / "a.raw", (6, 6, 6))
+    with pytest.raises(ValueError, match=r"a\.raw: the output needs 2\.0 KiB but .* has only 1\.0 KiB free"):
+        io.check_output_space(tmp_path / "a.raw", (8, 8, 8))
+    with pytest.raises(ValueError, match=r"a\.tif: the output needs 1\.7 KiB"):  # a TIFF is staged: twice
+        io.check_output_space(tmp_path / "a.tif", (6, 6, 6))
+    io.check_output_space(tmp_path / "a.h5", (8, 8, 8), compression=True)  # compressed size unknown: not checked
+    monkeypatch.undo()
+    # memory (made up: 1 GiB available): the phantom's volume, the planner's move-time matrix
+    monkeypatch.setattr(cbct.limits, "host_memory_available", lambda: 1 << 30)
+    message = one_error_line(run_cli(["phantom", "ball", str(tmp_path / "b.raw"), "--size", "1000", "-q"]), "phantom")
+    assert message == ("--size: the 1000 x 1000 x 1000 float32 voxels need at least 3.7 GiB of memory, more than the "
+                       "1.0 GiB available; give a smaller --size"), message
+    message = one_error_line(run_cli(["plan", "--random-views", "100000"]), "plan")  # was 17 GB and growing
+    assert message.startswith("--random-views: 100000 joint configurations (a 100000 x 100000 move-time matrix) need "
+                              "at least 521.5 GiB of memory, more than the 1.0 GiB available; plan fewer views"), message
+    assert sorted(os.listdir(tmp_path)) == ["angles.txt", "proj.raw", "scan.cfg"]

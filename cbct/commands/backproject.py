@@ -57,6 +57,7 @@ def _run(args) -> int:
     if cfg.algorithm != "fdk":
         return _run_iterative(args, cfg, notes, device, budget, pre, geometry)
     check_fdk(geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
+    io.check_output_space(cfg.output_path, cfg.grid.shape, args.compress)  # and the disk
     say(args, f"cbct backproject: {cfg.summary()}; device {device}"
               + (f"; memory budget {format_bytes(budget)}" if budget is not None else ""))
     for note in cfg.notes + notes:
@@ -147,8 +148,8 @@ def _run_iterative(args, cfg, notes, device, budget, pre, geometry) -> int:
                          "or use 'algorithm: fdk', which streams")
     from cbct.limits import check_host_memory
 
-    check_host_memory(f"{cfg.path or 'config'}: {cfg.algorithm.upper()} on {cfg.n_projections} views and a "
-                      f"{' x '.join(map(str, cfg.grid.shape[::-1]))} volume (projections and work arrays)", need,
+    check_host_memory(f"{cfg.path or 'config'}: the projections and work arrays of {cfg.algorithm.upper()} on "
+                      f"{cfg.n_projections} views and a {' x '.join(map(str, cfg.grid.shape[::-1]))} volume", need,
                       "use fewer views or a smaller volume, or 'algorithm: fdk', which streams under --memory")
     say(args, f"cbct backproject: {cfg.summary()}; device {device}")
     for note in cfg.notes + notes:

@@ -104,6 +104,12 @@ def _run(args) -> int:
     if not np.isfinite(args.density) or args.density == 0:
         raise ValueError(f"--density: expected a non-zero finite number, got {args.density}")
     device = cli_device(args.device)
+    if grid is not None:  # voxelised in memory, then written: both checked before any work
+        from cbct.limits import check_host_memory
+
+        check_host_memory(f"--size: the {' x '.join(map(str, grid.shape[::-1]))} float32 voxels", 4.0 * grid.n_voxels,
+                          "give a smaller --size")
+        io.check_output_space(output, grid.shape, args.compress)
     attrs = provenance("phantom", args, device=device)
 
     if args.kind == "sine":

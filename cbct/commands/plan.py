@@ -187,6 +187,7 @@ def _run(args) -> int:
             raise ValueError("--random-views: only UTR views are drawn (use --robot utr)")
         if args.random_views < 2:
             raise ValueError(f"--random-views: expected at least 2 views, got {args.random_views}")
+        _check_matrix_memory("--random-views", args.random_views, limits.shape[0])
         views = [q[None, :] for q in random_views(args.random_views, rng=args.seed)]
         source = "--random-views"
     else:
@@ -195,6 +196,7 @@ def _run(args) -> int:
     n = len(views)
     if n < 2:
         raise ValueError(f"{source}: expected at least 2 views, got {n}")
+    _check_matrix_memory(source, sum(v.shape[0] for v in views), limits.shape[0])
     rng = np.random.default_rng(args.seed)
     random_order = rng.permutation(n)
     given_order = np.arange(n)
@@ -392,3 +394,12 @@ def _print_human(out: dict) -> None:
     w(f"solver time  {out['seconds']:.3f} s\n")
     for item in out.get("unreachable", []):
         w(f"unreachable  view {item['view']}: {item['reason']}\n")
+
+
+def _check_matrix_memory(source: str, n_configs: int, n_joints: int) -> None:
+    """Refuse, before anything is allocated, a plan whose move-time matrix cannot fit: the
+    matrix is n x n float64, built from n x n x joints float64 differences (a lower bound)."""
+    from cbct.limits import check_host_memory
+
+    check_host_memory(f"{source}: {n_configs} joint configurations (a {n_configs} x {n_configs} move-time matrix)",
+                      8.0 * n_configs * n_configs * (n_joints + 2), "plan fewer views (or split them into groups)")

@@ -202,6 +202,7 @@ def _run(args) -> int:
             raise ValueError(f"--memory: {format_bytes(budget)} is too small: the noise of one view needs "
                              f"{format_bytes(reserve)} besides the projection")
     project_budget = None if budget is None else budget - reserve
+    io.check_output_space(output, (geometry.n_views, *geometry.shape), args.compress)  # the disk, before any work
     if volume_path is None:
         phantom, what = analytic_phantom(args.phantom, cfg.grid, fov=args.fov, radius=args.radius,
                                          density=1.0 if args.density is None else args.density,
