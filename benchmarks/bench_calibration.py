@@ -26,22 +26,21 @@ SID, SDD, PITCH = 647.7, 647.7 + 520.7, (0.388, 0.776)
 
 
 def _case(n):
-    from robots.errors import table_5_1_cases
+    from cbct.study import default_cases
 
-    return {c.number: c for c in table_5_1_cases()}[n]
+    return {c.number: c for c in default_cases()}[n]
 
 
 def _marker_row(quick: bool, device) -> dict:
     import cbct
     from cbct.marker_calibration import calibrate_from_markers, pose_errors
     from phantoms import marker_phantom
-    from robots.errors import apply_uniform_errors, draw_unit_errors
+    from cbct.study import actual_geometry
 
     n = 6 if quick else 60
     nominal = cbct.circular_geometry(np.linspace(0, 2 * np.pi, n, endpoint=False), SID, SDD, PITCH, (374, 1014))
     mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2)
-    c6 = _case(6)
-    actual = apply_uniform_errors(nominal, draw_unit_errors(n, 3), c6.position_mm, c6.orientation_rad)
+    actual, _ = actual_geometry(_case(6), nominal, 3)
     projections = cbct.transmission_noise(mk.line_integrals(actual, device=device), 1e5, seed=1)
     calibrate_from_markers(projections[:2], nominal[:2], mk)  # warm-up
     t0 = time.perf_counter()
@@ -62,8 +61,8 @@ def _refine_row(quick: bool, device) -> dict:
     from cbct import metrics as m
     from cbct.refine import refine_poses
     from cbct.study import StudyConfig, nominal_scan
+    from cbct.study import actual_geometry
     from phantoms import shepp_logan_3d
-    from robots.errors import apply_uniform_errors, draw_unit_errors
 
     config = StudyConfig(size=48, views=60, seeds=1, mtf=False) if quick else StudyConfig.full(seeds=1, mtf=False)
     nominal, grid = nominal_scan(config)
@@ -71,11 +70,9 @@ def _refine_row(quick: bool, device) -> dict:
     phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
     mask = m.fov_mask(grid, nominal, margin_px=1.0)
     gold = cbct.fdk(phantom.line_integrals(nominal, device=device), nominal, grid, device=device)
-    unit = draw_unit_errors(nominal.n_views, 0)
     errors = {}
     for n in (2, 6):
-        c = _case(n)
-        actual = apply_uniform_errors(nominal, unit, c.position_mm, c.orientation_rad)
+        actual, _ = actual_geometry(_case(n), nominal, 0)
         projections = phantom.line_integrals(actual, device=device)
         errors[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device=device), gold, mask=mask)
     # warm-up: the same kernels on a tiny problem

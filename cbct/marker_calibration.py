@@ -348,7 +348,7 @@ def fit_centres(projections, geometry: Geometry, markers, detections: "MarkerDet
             mb, _, _ = _model_windows(geometry, k, moved + h * step_v, radii[b], ci, cj, hi, hj)
             centre = project_points(geometry[k], moved)[0]
             rho = np.sqrt(((wc - centre[:, 0, None, None]) / ri) ** 2 + ((wr - centre[:, 1, None, None]) / rj) ** 2)
-            use = (rho < 1.6).astype(np.float64)
+            use = (rho < 1.6).astype(np.float64)  # (weighting by exp(-p), the photon noise's inverse variance, did not help)
             basis = np.stack([m0, (ma - m0) / h, (mb - m0) / h, np.ones_like(m0), wc - ci[:, None, None],
                               wr - cj[:, None, None]], axis=-1)
             normal_m = np.einsum("nabk,nabl,nab->nkl", basis, basis, use) + 1e-12 * np.eye(6)

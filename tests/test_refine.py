@@ -12,7 +12,7 @@ from cbct.cli import main
 from cbct.marker_calibration import pose_errors, project_points
 from cbct.refine import apply_pose_corrections, bin_geometry, bin_projections, refine_poses
 from phantoms import ball, shepp_logan_3d
-from robots.errors import apply_uniform_errors, draw_unit_errors, table_5_1_cases
+from cbct.study import StudyCase, actual_geometry, default_cases
 
 
 def test_pose_corrections_move_the_detector_in_its_own_frame():
@@ -72,18 +72,17 @@ def test_registration_against_a_known_volume_recovers_detector_shifts():
 def case_6():
     """The study's scan at a CI size (48^3 voxels of 0.5 mm, 60 views, the reference detector
     pitch and distances), the modified Shepp-Logan phantom's exact projections, Table 5-1's cases
-    2 and 6 drawn as the study draws them (seed 0), and case 6 refined."""
+    2 and 6 as the study draws and applies them (seed 0), and case 6 refined."""
     from cbct.study import StudyConfig, nominal_scan
 
     nominal, grid = nominal_scan(StudyConfig(size=48, views=60, seeds=1, mtf=False))
     phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
     mask = m.fov_mask(grid, nominal, margin_px=1.0)
     gold = cbct.fdk(phantom.line_integrals(nominal, device="cpu"), nominal, grid, device="cpu")
-    cases = {c.number: c for c in table_5_1_cases()}
-    unit = draw_unit_errors(nominal.n_views, 0)
+    cases = {c.number: c for c in default_cases()}
     error = {}
     for n in (2, 6):
-        actual = apply_uniform_errors(nominal, unit, cases[n].position_mm, cases[n].orientation_rad)
+        actual, _ = actual_geometry(cases[n], nominal, 0)
         projections = phantom.line_integrals(actual, device="cpu")
         error[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device="cpu"), gold, mask=mask)
     result = refine_poses(projections, nominal, grid, levels=(2, 1), iterations=(4, 2), device="cpu")
@@ -118,7 +117,7 @@ def test_refinement_recovers_positions_within_200_um(case_6):
 def test_refine_cli(tmp_path):
     n_views, shape = 24, (24, 40)
     g = cbct.circular_geometry(np.linspace(0, 2 * np.pi, n_views, endpoint=False), 200.0, 300.0, (1.0, 1.0), shape)
-    actual = apply_uniform_errors(g, draw_unit_errors(n_views, 1), 1.0, 0.0)
+    actual, _ = actual_geometry(StudyCase(9, "1 mm", position_mm=1.0), g, 1)
     io.write_raw(tmp_path / "proj.raw", shepp_logan_3d(fov_mm=20.0).line_integrals(actual, device="cpu"))
     io.write_angles(tmp_path / "angles.txt", np.linspace(0, 360, n_views, endpoint=False))
     (tmp_path / "scan.cfg").write_text(
