@@ -3,12 +3,14 @@
 Every writer is atomic: data go to a temporary file in the target folder that is renamed over the
 target only once it is complete (:func:`atomic_write`, :func:`atomic_path`), so a failed or
 interrupted run never leaves a truncated file where a good one is expected (a run killed with
-SIGKILL may leave a hidden ``.NAME.*.tmp*`` file beside the target, never a partial target).
+SIGKILL may leave a hidden ``.NAME.cbct-tmp-PID-*`` file beside the target, never a partial
+target, and the next run writing that target removes it).  A raw file and its sidecar are
+committed as one unit.  Before writing, the free disk is checked against the output's size.
 Large arrays are read and written block by block (:func:`open_projections_reader`,
 :func:`open_volume_reader`, :func:`volume_writer`, :func:`projections_writer`), so memory stays
-bounded however big the files are.  Every reader checks
-what it reads and raises a one-line ``ValueError`` naming the file (and line, key or dataset) and
-what was expected.
+bounded however big the files are.  Every reader checks what it reads and raises a one-line
+``ValueError`` naming the file (and line, key or dataset) and what was expected -- also for a
+damaged file, whatever the library underneath (Pillow, h5py) raised.
 
 Formats
 -------

@@ -1,22 +1,20 @@
 """Up-front limits: what a kernel can count, what memory and disk a request needs.
 
-Foundation module (numpy and the standard library only).  Every integer that reaches a Warp
-kernel is a 32-bit ``int`` there, so counts are range-checked here before a launch
-(:func:`check_kernel_count`); requests whose memory or disk can be estimated before any work
-are checked against what the machine has (:func:`check_host_memory`, :func:`check_free_disk`)
-and refused with one line naming the budget or the free space and what to change.
+Standard library only (any layer may use it; today the application layer does).  Every integer
+that reaches a Warp kernel is a 32-bit ``int`` there, so counts are range-checked before a launch
+(:func:`max_ray_steps` here; grid and detector sizes in :mod:`cbct.geometry`); requests whose
+memory or disk can be estimated before any work are checked against what the machine has
+(:func:`check_host_memory`, :func:`check_free_disk`) and refused with one line naming the
+budget or the free space and what to change.
 """
 
 from __future__ import annotations
 
-import math
 import os
 
 __all__ = [
-    "INT32_MAX",
     "MAX_RAY_STEPS",
     "max_ray_steps",
-    "check_kernel_count",
     "host_memory_available",
     "check_host_memory",
     "free_disk_bytes",
@@ -24,7 +22,6 @@ __all__ = [
     "format_bytes",
 ]
 
-INT32_MAX = 2**31 - 1
 # Steps (or planes) per ray of the ray-marching kernels.  They count in int32 and place the
 # samples at float32 fractions (k + 1/2) / n, exact only up to 2**24.  Below that the time is
 # the limit (it grows with the steps, and a launch cannot be interrupted): the cap is 1024 steps
@@ -47,32 +44,6 @@ def format_bytes(n: float) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1024
     return f"{n:.1f} PiB"  # pragma: no cover
-
-
-def check_kernel_count(name: str, value, *, maximum: int = INT32_MAX, minimum: int = 1, why: str = "") -> int:
-    """``value`` as a Python int in ``[minimum, maximum]``, else a one-line ``ValueError``
-    naming ``name`` (the argument or option the user gave) and the range.
-
-    Floats are accepted only when they are whole numbers (``1e3``); booleans, NaN, infinities
-    and fractions are refused rather than truncated.
-    """
-    if isinstance(value, bool):
-        raise ValueError(f"{name}: expected an integer from {minimum} to {maximum}, got {value!r}")
-    try:
-        if isinstance(value, float) or type(value).__name__.startswith("float"):
-            f = float(value)
-            if not (math.isfinite(f) and f == int(f)):
-                raise ValueError
-            number = int(f)
-        else:
-            number = int(value)
-            if number != value:
-                raise ValueError
-    except (TypeError, ValueError, OverflowError):
-        raise ValueError(f"{name}: expected an integer from {minimum} to {maximum}, got {value!r}") from None
-    if not minimum <= number <= maximum:
-        raise ValueError(f"{name}: expected an integer from {minimum} to {maximum}{why}, got {number}")
-    return number
 
 
 def host_memory_available() -> int | None:

@@ -113,7 +113,7 @@ class ImagingPlan:
                 raise ValueError(f"{source}: missing key {key!r}")
             try:
                 a = np.asarray(data[key], dtype=dtype)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ValueError(f"{source}: {key!r} must hold numbers") from None
             if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or (dtype is float and not np.all(np.isfinite(a))):
                 raise ValueError(f"{source}: {key!r} must be finite numbers of shape (n, {', '.join(map(str, shape_tail))})"
@@ -136,7 +136,7 @@ class ImagingPlan:
                        int(data.get("requested_views", n)), float(data.get("given_order_s", np.nan)),
                        float(data.get("random_order_s", np.nan)), str(data.get("solver", "")),
                        float(data.get("solve_seconds", np.nan)), dict(data.get("info", {})))
-        except (TypeError, ValueError, KeyError) as exc:
+        except (TypeError, ValueError, KeyError, OverflowError) as exc:
             raise ValueError(f"{source}: malformed plan ({exc})") from None
 
 

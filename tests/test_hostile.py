@@ -337,10 +337,11 @@ def test_temporaries_of_a_killed_writer_are_removed_by_the_next_run(tmp_path, na
 
     from cbct import VolumeGrid, io
 
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    # the child imports the package this test imported (the tree or the installed one)
+    package_root = os.path.dirname(os.path.dirname(os.path.abspath(io.__file__)))
     target = tmp_path / name
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(target)], stdout=subprocess.PIPE, text=True,
-                            cwd=repo, env=dict(os.environ, PYTHONPATH=repo))
+                            cwd=str(tmp_path), env=dict(os.environ, PYTHONPATH=package_root))
     try:
         assert proc.stdout.readline().strip() == "writing"
         proc.send_signal(signal.SIGKILL)
@@ -395,8 +396,13 @@ def _good_files(folder) -> dict:
                                    "position_um = 100\norientation_deg = 0.1\n")
     chain = robot_chain("utr")
     write_measurements_csv(folder / "m.csv", chain, np.zeros((3, chain.n_joints)), np.ones((3, 3)))
-    names = ["v.raw", "v.raw.json", "v.h5", "v.tif", "vz.tif", "p.h5", "p.tif", "a.txt", "poses.txt", "scan.cfg",
-             "s.toml", "m.csv"]
+    from planning.imaging import PLAN_FORMAT
+
+    eye = np.eye(4).tolist()
+    (folder / "plan.json").write_text(json.dumps({
+        "format": PLAN_FORMAT, "order": [1, 0], "source_poses_mm": [eye, eye], "detector_poses_mm": [eye, eye],
+        "q_utr": [[0.0] * 5] * 2, "q_pa10": [[0.0] * 6] * 2, "move_times_s": [1.5, 1.5], "total_time_s": 3.0}))
+    names = NAMES
     return {n: (folder / n).read_bytes() for n in names}
 
 
@@ -427,6 +433,10 @@ def _read(folder, name):
         return [load_config(path)]
     if name == "s.toml":
         return [load_study(path)]
+    if name == "plan.json":
+        from cbct.planfile import read_plan
+
+        return [read_plan(path)]
     return [read_measurements_csv(path, robot_chain("utr"))]
 
 
@@ -450,7 +460,7 @@ def _damage(data: bytes, how: str, where: float, bits: int, extra: bytes) -> byt
 
 
 NAMES = ["v.raw", "v.raw.json", "v.h5", "v.tif", "vz.tif", "p.h5", "p.tif", "a.txt", "poses.txt", "scan.cfg", "s.toml",
-         "m.csv"]
+         "m.csv", "plan.json"]
 
 
 @pytest.fixture(scope="module")
@@ -466,6 +476,7 @@ def test_damaged_files_give_a_value_error_naming_the_file_or_a_read_of_the_right
     from cbct import Geometry
     from cbct.config import BackprojectorConfig
     from cbct.study import StudyConfig
+    from planning.imaging import ImagingPlan
 
     folder = tmp_path_factory.mktemp("damaged")
     for n, (data) in good_files.items():
@@ -489,7 +500,7 @@ def test_damaged_files_give_a_value_error_naming_the_file_or_a_read_of_the_right
         elif isinstance(r, np.ndarray):  # angles
             assert r.ndim == 1 and r.size > 0 and np.all(np.isfinite(r))
         else:
-            assert r is None or isinstance(r, (Geometry, BackprojectorConfig, StudyConfig, tuple)), type(r)
+            assert r is None or isinstance(r, (Geometry, BackprojectorConfig, StudyConfig, ImagingPlan, tuple)), type(r)
     arrays = [r for r in results if isinstance(r, np.ndarray) and r.ndim == 3]
     assert all(a.shape == arrays[0].shape for a in arrays)  # every reader of the file saw the same stack
     if how == "grow" and name == "v.raw":
