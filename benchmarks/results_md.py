@@ -48,6 +48,56 @@ def _details(r: dict) -> str:
     return "; ".join(out)
 
 
+# the ASTRA comparison (benchmarks/bench_astra.py): operation -> (ASTRA's row, [(our label, our row)],
+# accuracy rows (ASTRA's, ours)); rows matched by name prefix
+_ASTRA_OPS = [
+    ("forward projection, device->device", "forward/ASTRA FP3D_CUDA device->device",
+     [("Joseph, 1 plane per voxel, texture-half-quads", "forward/ours joseph-texture-half-quads (512 planes) device->device"),
+      ("Joseph, 1 plane per voxel, exact", "forward/ours joseph-exact (512 planes) device->device"),
+      ("Joseph, 2048 planes, texture-half-quads", "forward/ours joseph-texture-half-quads (2048 planes) device->device")]),
+    ("forward projection, host->host", "forward/ASTRA FP3D_CUDA host->host",
+     [("Joseph, 1 plane per voxel, texture-half-quads", "forward/ours joseph-texture-half-quads (512 planes) host->host")]),
+    ("backprojection, device->device", "backprojection/ASTRA BP3D_CUDA device->device",
+     [("voxel-driven, half", "backprojection/ours fdk_backproject (half) device->device"),
+      ("voxel-driven, columns", "backprojection/ours fdk_backproject (columns) device->device")]),
+    ("backprojection, host->host", "backprojection/ASTRA BP3D_CUDA host->host",
+     [("voxel-driven, half", "backprojection/ours fdk_backproject (half) host->host")]),
+    ("FDK, device->device", "fdk/ASTRA FDK_CUDA device->device",
+     [("cbct.fdk, columns", "fdk/ours cbct.fdk (columns) device->device"),
+      ("cbct.fdk, half", "fdk/ours cbct.fdk (half) device->device")]),
+    ("FDK, host->host", "fdk/ASTRA FDK_CUDA host->host", [("cbct.fdk, columns", "fdk/ours cbct.fdk (columns) host->host")]),
+]
+
+
+def astra_summary(payload: dict) -> str:
+    """A table of ASTRA's time over ours per operation, from a run holding ``astra`` rows
+    (empty when it has none)."""
+    rows = [r for r in payload.get("rows", []) if r.get("area") == "astra" and r.get("seconds") is not None]
+
+    def find(prefix):
+        return next((r for r in rows if str(r.get("name", "")).startswith(prefix)), None)
+
+    lines = []
+    for op, theirs_name, ours in _ASTRA_OPS:
+        theirs = find(theirs_name)
+        for label, ours_name in ours:
+            mine = find(ours_name)
+            if theirs is None or mine is None:
+                continue
+            lines.append(f"| {op} | {theirs['seconds']:.4g} | {label} | {mine['seconds']:.4g} | "
+                         f"{theirs['seconds'] / mine['seconds']:.3g}x |")
+    checks = [r for r in payload.get("rows", []) if r.get("area") == "astra" and r.get("rate") is not None
+              and str(r.get("name", "")).split("/")[0] in ("forward accuracy", "forward agreement", "fdk accuracy",
+                                                           "fdk agreement")]
+    if not lines:
+        return ""
+    lines += ["", "| accuracy (same run) | value |", "|---|---|"]
+    lines += [f"| {r['name']} | {_fmt(r['rate'])} {r.get('rate_unit', '')} |" for r in checks]
+    head = ["ASTRA against ours, same card, same process (ASTRA's time over ours: above 1 = ours faster):", "",
+            "| operation | ASTRA s | ours | ours s | ASTRA / ours |", "|---|---|---|---|---|"]
+    return "\n".join(head + lines) + "\n"
+
+
 def section(payload: dict, source: str) -> str:
     env = payload.get("environment", {})
     title = f"{env.get('device_name', '?')} ({env.get('device', '?')})"
@@ -55,6 +105,9 @@ def section(payload: dict, source: str) -> str:
     lines.append(f"Warp {env.get('warp', '?')}, cbct {env.get('cbct', '?')}, numpy {env.get('numpy', '?')}, "
                  f"Python {env.get('python', '?')}; {env.get('cpu_count', '?')} CPU cores "
                  f"({env.get('cpu_threads', '?')} used); {env.get('date', '?')}; from `{os.path.basename(source)}`.")
+    summary = astra_summary(payload)
+    if summary:
+        lines += ["", summary.rstrip("\n")]
     lines += ["", "| area | benchmark | size | seconds | rate | note |", "|---|---|---|---|---|---|"]
     for r in payload.get("rows", []):
         rate = f"{_fmt(r.get('rate'))} {r.get('rate_unit', '')}".strip() if r.get("rate") is not None else ""
