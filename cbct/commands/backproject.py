@@ -29,6 +29,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("config", help="config file ('key: value' lines, the appendix's keys)")
     add_common(parser)
     add_memory(parser)
+    parser.add_argument("--cluster", metavar="SPEC",
+                        help="reconstruct z-slabs on a Dask cluster: local:N or tcp://HOST:PORT (FDK only, HDF5 output: "
+                             "one file per slab in OUTPUT.slabs/ and a virtual dataset over them; the workers must "
+                             "see the projections file at its path)")
+    parser.add_argument("--slab-planes", type=int, metavar="N",
+                        help="--cluster: z-planes per slab task (default: two slabs per worker, at most 256 planes)")
     parser.add_argument("--nan-policy", choices=("error", "zero"), default="error",
                         help="projections holding NaN or Inf: stop with an error naming the first bad view "
                              "(error, default) or replace those values with 0 (zero)")
@@ -54,6 +60,10 @@ def _run(args) -> int:
     geometry = cfg.geometry if pre is None else pre.geometry(cfg.geometry)
     device = choose_device(args, cfg)
     check_compress(args, cfg.output_path, cfg.where("output file"))
+    if args.slab_planes is not None and args.cluster is None:
+        raise ValueError("--slab-planes: only used with --cluster")
+    if args.cluster is not None:
+        return _run_cluster(args, cfg, notes, device, budget, pre)
     if cfg.algorithm != "fdk":
         return _run_iterative(args, cfg, notes, device, budget, pre, geometry)
     check_fdk(geometry, cfg.grid, memory_bytes=budget, device=device)  # geometry and budget, before any output
@@ -112,6 +122,41 @@ def _say_preprocessing(args, pre) -> None:
         parts.append(f"detector {pre.detector_shape[1]} x {pre.detector_shape[0]} -> {pre.output_shape[1]} x "
                      f"{pre.output_shape[0]} (x by y)")
     say(args, "cbct backproject: preprocessing: " + "; ".join(parts))
+
+
+def _run_cluster(args, cfg, notes, device, budget, pre) -> int:
+    """``--cluster``: FDK z-slab by z-slab on a Dask cluster (:func:`cbct.distributed.fdk_on_cluster`)."""
+    from cbct.distributed import _check_output, cluster_client, fdk_on_cluster, parse_cluster
+    from cbct.progress import ProgressBar
+
+    parse_cluster(args.cluster)
+    if cfg.algorithm != "fdk":
+        raise ValueError(f"--cluster: only 'algorithm: fdk' runs on a cluster, the config asks for {cfg.algorithm!r}")
+    if pre is not None:
+        raise ValueError("--cluster: the config's preprocessing (counts, bad pixels, crop, binning) does not run on a "
+                         "cluster yet; convert the projections to line integrals first (cbct backproject without "
+                         "--cluster runs it)")
+    if budget is not None:
+        raise ValueError("--memory: not used with --cluster (each worker holds one slab and its detector rows; "
+                         "set their size with --slab-planes)")
+    if args.slab_planes is not None and args.slab_planes < 1:
+        raise ValueError(f"--slab-planes: expected a positive integer, got {args.slab_planes}")
+    _check_output(cfg.output_path, cfg.where("output file"))
+    say(args, f"cbct backproject: {cfg.summary()}; device {device} on each worker")
+    for note in cfg.notes + notes:
+        say(args, f"cbct backproject: note: {note}")
+    attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    with cluster_client(args.cluster, device=device, log=lambda line: say(args, f"cbct backproject: {line}")) as client, \
+            ProgressBar("cbct backproject (slabs)", enabled=not args.quiet) as bar:
+        info = fdk_on_cluster(client, cfg.projections_path, cfg.geometry, cfg.grid, cfg.output_path,
+                              slab_planes=args.slab_planes, filter=cfg.filter, device=device,
+                              compression="gzip" if args.compress else None, attrs=attrs, nan_policy=args.nan_policy,
+                              nan_hint="use --nan-policy zero to replace them with 0", progress=bar)
+    if info["non_finite_replaced"]:
+        say(args, f"cbct backproject: note: replaced {info['non_finite_replaced']} NaN/Inf projection values with 0")
+    say(args, f"cbct backproject: {len(info['slabs'])} slab(s) written to {info['slab_folder']}")
+    say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape) + ", a virtual dataset over the slabs")
+    return 0
 
 
 def _iterative_bytes(cfg) -> int:

@@ -77,6 +77,9 @@ def add_arguments(p) -> None:
     p.add_argument("--full", action="store_true", help="the dissertation's sizes: 512^3, 360 views of 1014x374 (GPU)")
     p.add_argument("--out", default="study-out", help="output folder (default study-out)")
     p.add_argument("--resume", action="store_true", help="reuse finished cases from an interrupted run in --out")
+    p.add_argument("--cluster", metavar="SPEC",
+                   help="run the cases on a Dask cluster: local:N (N worker processes here; with GPUs one each) or "
+                        "tcp://HOST:PORT (a running scheduler); needs the 'cluster' extra")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or per-case lines")
 
 
@@ -85,7 +88,11 @@ def run(args) -> int:
     from ..study import StudyConfig, check_memory, load_config, run_study
     from ._common import cli_device
 
-    if args.device is not None:
+    if args.cluster is not None:
+        from ..distributed import parse_cluster
+
+        parse_cluster(args.cluster)  # a malformed spec is refused before any work
+    elif args.device is not None:
         cli_device(args.device)  # a GPU asked for but absent: a one-line error naming --device, before any work
 
     overrides = {
@@ -125,13 +132,28 @@ def run(args) -> int:
         if not args.quiet:
             print(("\r\x1b[K" if sys.stderr.isatty() else "") + line, file=sys.stderr, flush=True)
 
-    # compile (first run) the kernels the study launches now, at one visible moment, not behind the bar
-    from ..device import preload_kernels, resolve_device
+    import contextlib
 
-    device = resolve_device(config.device)
-    preload_kernels(STUDY_KERNELS + (STUDY_CPU_KERNELS if device == "cpu" else ()), device)
-    with ProgressBar("study", enabled=not args.quiet) as bar:
-        results = run_study(config, out, resume=args.resume, progress=bar, log=log)
+    with contextlib.ExitStack() as stack:
+        client = None
+        if args.cluster is not None:
+            # connect first: a dead scheduler address is refused before any work; on the cluster the
+            # workers load their own kernels, and the bar counts tasks done of total
+            from ..distributed import cluster_client
+
+            client = stack.enter_context(cluster_client(args.cluster, device=config.device, log=log))
+        # compile (first run) the kernels the study launches now, at one visible moment, not behind the bar
+        from ..device import preload_kernels, resolve_device
+
+        try:
+            device = resolve_device(config.device)
+        except ValueError:
+            if client is None:
+                raise
+            device = "cpu"  # a client without the workers' GPU builds the phantom and mask on the CPU (run_study)
+        preload_kernels(STUDY_KERNELS + (STUDY_CPU_KERNELS if device == "cpu" else ()), device)
+        with ProgressBar("study" if client is None else "study (tasks)", enabled=not args.quiet) as bar:
+            results = run_study(config, out, resume=args.resume, progress=bar, log=log, client=client)
     print(summary_table(results))
     print(f"\nwrote {os.path.join(out, 'report.md')}, results.json, results.csv and figures")
     return 0

@@ -37,7 +37,7 @@ from .errors import actual_geometry, predicted_jitter_mtf
 from .noise import noise_seed, study_noise
 from .report import TABLE_5_2, ordering_verdict, report_markdown
 from . import run as run_module
-from .run import run_study
+from .run import StudyScan, run_study, study_tasks
 from .scan import check_memory, detector_covering, memory_estimate, mtf_scan, nominal_scan, study_phantom
 
 #: the old name of :func:`load_study_config` (one loader, two names; kept for one release)
@@ -50,4 +50,4 @@ _save_npz = run_module._save_npz
 
 __all__ = ["StudyCase", "StudyConfig", "default_cases", "load_study_config", "load_config", "run_study",
            "study_noise", "noise_seed", "METRIC_NAMES", "actual_geometry", "nominal_scan", "predicted_jitter_mtf",
-           "ordering_verdict", "report_markdown", "detector_covering", "TABLE_5_2"]
+           "ordering_verdict", "report_markdown", "detector_covering", "TABLE_5_2", "StudyScan", "study_tasks"]

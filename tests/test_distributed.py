@@ -1,0 +1,233 @@
+"""The study and FDK on a Dask cluster (cbct.distributed), on a LocalCluster of 2 processes.
+
+Truths used: a serial run of the same study (every metric equal to float tolerance, the same
+partial/ files), a worker killed at the start of a task (the study still equals the serial run
+and partial/ holds each task once, no temporaries), resume across runs (files of finished tasks
+untouched), and the single-process cbct.fdk for the z-slab reconstruction (file and in-memory
+projections, the CLI).  Kept small: 16^3, 30 views, 2 cases, 1 seed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from cbct import fdk, io  # noqa: E402
+from cbct.cli import main  # noqa: E402
+from cbct.distributed import cluster_client, crop_rows, fdk_on_cluster, parse_cluster, slab_rows  # noqa: E402
+from cbct.geometry import VolumeGrid, circular_geometry  # noqa: E402
+from cbct.study import METRIC_NAMES, StudyConfig, run_study  # noqa: E402
+
+CONFIG = StudyConfig(size=16, views=30, seeds=1, cases=(2, 3), mtf=False, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def client():
+    with cluster_client("local:2", device="cpu") as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    out = tmp_path_factory.mktemp("serial")
+    return run_study(CONFIG, str(out)), out
+
+
+def _assert_same_results(results, reference):
+    assert [c["case"] for c in results["cases"]] == [c["case"] for c in reference["cases"]]
+    for mine, theirs in zip(results["cases"], reference["cases"]):
+        for ref in ("vs_gold", "vs_phantom"):
+            for key in METRIC_NAMES:
+                np.testing.assert_allclose(mine[ref][key]["mean"], theirs[ref][key]["mean"], rtol=1e-6, atol=1e-9,
+                                           err_msg=f"case {mine['case']} {ref} {key}")
+
+
+def _partial_files(out):
+    return sorted(os.listdir(os.path.join(out, "partial")))
+
+
+def _centre(out, name):
+    with np.load(os.path.join(out, "partial", name)) as data:
+        return data["centre"]
+
+
+def test_parse_cluster_specs():
+    assert parse_cluster("local:2") == ("local", 2)
+    assert parse_cluster("tcp://10.0.0.5:8786") == ("address", "tcp://10.0.0.5:8786")
+    for bad in ("local:0", "local:", "tcp://host", "tcp://host:99999", "http://host:8786", "2"):
+        with pytest.raises(ValueError, match="^--cluster: "):
+            parse_cluster(bad)
+
+
+def test_study_on_cluster_equals_serial(client, serial, tmp_path):
+    reference, ref_out = serial
+    results = run_study(CONFIG, str(tmp_path), client=client)
+    _assert_same_results(results, reference)
+    assert results["cluster"]["workers"] == 2
+    assert _partial_files(tmp_path) == _partial_files(ref_out) == ["case2_seed0.npz", "case3_seed0.npz", "gold.npz"]
+    for name in ("case2_seed0.npz", "case3_seed0.npz"):
+        np.testing.assert_allclose(_centre(tmp_path, name), _centre(ref_out, name), rtol=1e-5, atol=1e-6)
+
+
+def test_killed_worker_loses_and_duplicates_nothing_and_resume_reuses(client, serial, tmp_path):
+    """A worker dies as a case task starts executing: Dask reruns the task elsewhere, the results
+    equal the serial run's, partial/ holds each task once; a resumed run then recomputes nothing."""
+    from distributed import WorkerPlugin
+
+    marker = str(tmp_path / "killed")
+
+    def make_plugin():
+        class KillOnce(WorkerPlugin):  # defined here so that it travels by value to the workers
+            name = "cbct-test-kill-once"
+
+            def transition(self, key, start, finish, **kwargs):
+                if finish == "executing" and "-case" in str(key):
+                    try:
+                        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                    except FileExistsError:
+                        return
+                    with open(marker, "w") as fh:
+                        fh.write(str(key))
+                    os.kill(os.getpid(), 9)
+
+        return KillOnce()
+
+    client.register_plugin(make_plugin())
+    try:
+        out = tmp_path / "out"
+        results = run_study(CONFIG, str(out), client=client)
+    finally:
+        client.unregister_worker_plugin("cbct-test-kill-once")
+    killed = open(marker).read()
+    assert "-case" in killed  # a worker did die running a case task
+    reference, _ = serial
+    _assert_same_results(results, reference)
+    assert _partial_files(out) == ["case2_seed0.npz", "case3_seed0.npz", "gold.npz"]  # once each, no temporaries
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
+
+    # resume across runs: a run that lost one task's file recomputes that one and no other
+    before = {name: os.stat(out / "partial" / name).st_mtime_ns for name in _partial_files(out)}
+    os.remove(out / "partial" / "case3_seed0.npz")
+    again = run_study(CONFIG, str(out), client=client, resume=True)
+    _assert_same_results(again, reference)
+    after = {name: os.stat(out / "partial" / name).st_mtime_ns for name in _partial_files(out)}
+    assert after["gold.npz"] == before["gold.npz"] and after["case2_seed0.npz"] == before["case2_seed0.npz"]
+    assert "case3_seed0.npz" in after
+
+
+def test_study_cli_on_cluster_prints_dashboard_and_counts_tasks(client, serial, tmp_path, capsys):
+    out = tmp_path / "cli"
+    status = main(["study", "--size", "16", "--views", "30", "--seeds", "1", "--cases", "2,3", "--no-mtf",
+                   "--device", "cpu", "--cluster", client.scheduler.address, "--out", str(out)])
+    assert status == 0
+    err = capsys.readouterr().err
+    assert "Dask dashboard: " in err and f"scheduler {client.scheduler.address}, 2 worker(s)" in err
+    assert "study (tasks): 3/3" in err  # one bar: the gold standard and two cases
+    _assert_same_results(json.loads((out / "results.json").read_text()), serial[0])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_dead_scheduler_refused_in_one_line(tmp_path, capsys):
+    import dask
+
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        status = main(["study", "--size", "16", "--views", "30", "--seeds", "1", "--no-mtf", "--cluster", address,
+                       "--out", str(tmp_path / "dead")])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"cbct study: error: --cluster: no Dask scheduler answers at {address}"), err
+    assert not (tmp_path / "dead").exists()  # refused before any work
+
+
+def _scan(n_views=30, shape=(24, 24)):
+    import phantoms
+
+    grid = VolumeGrid((20, 16, 16), 1.0)
+    angles = np.linspace(0, 2 * np.pi, n_views, endpoint=False)
+    geometry = circular_geometry(angles, 300.0, 500.0, (1.5, 1.5), shape)
+    projections = phantoms.shepp_logan_3d(fov_mm=16).line_integrals(geometry, device="cpu")
+    return projections, geometry, grid
+
+
+def test_slab_rows_cover_exactly_what_the_slab_needs():
+    projections, geometry, grid = _scan()
+    slab = VolumeGrid((4, 16, 16), 1.0, (grid.origin_mm[0], grid.origin_mm[1], grid.origin_mm[2]))  # the lowest planes
+    r0, r1 = slab_rows(geometry, slab)
+    assert 0 == r0 < r1 < geometry.nv  # the bottom slab needs the bottom rows only
+    # the rows' geometry is the same detector: FDK of the slab from those rows equals FDK of the slab from all rows
+    whole = fdk(projections, geometry, slab, device="cpu")
+    cropped = fdk(projections[:, r0:r1], crop_rows(geometry, r0, r1), slab, device="cpu")
+    np.testing.assert_allclose(cropped, whole, rtol=0, atol=1e-5 * np.abs(whole).max())
+    # half of those rows and the slab misses data: the rows left out are not needed, those kept are
+    half = r0 + (r1 - r0) // 2
+    tight = fdk(projections[:, r0:half], crop_rows(geometry, r0, half), slab, device="cpu")
+    assert np.abs(tight - whole).max() > 1e-3 * np.abs(whole).max()
+
+
+def test_fdk_on_cluster_equals_fdk(client, tmp_path):
+    projections, geometry, grid = _scan()
+    reference = fdk(projections, geometry, grid, device="cpu")
+    io.write_projections(tmp_path / "p.raw", projections, geometry)
+    info = fdk_on_cluster(client, str(tmp_path / "p.raw"), geometry, grid, tmp_path / "v.h5", slab_planes=6, device="cpu")
+    assert [s[:2] for s in info["slabs"]] == [(0, 6), (6, 12), (12, 18), (18, 20)]
+    assert all(r1 - r0 < geometry.nv for _, _, (r0, r1) in info["slabs"][:1])  # the first slab reads part of the rows
+    volume, vgrid = io.read_volume(tmp_path / "v.h5")  # one dataset: the virtual dataset over the slab files
+    assert vgrid == grid
+    np.testing.assert_allclose(volume, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
+    assert sorted(os.listdir(tmp_path / "v.h5.slabs")) == ["z00000-00005.h5", "z00006-00011.h5", "z00012-00017.h5",
+                                                           "z00018-00019.h5"]
+    # in-memory projections: each slab's rows go to its worker
+    fdk_on_cluster(client, projections, geometry, grid, tmp_path / "w.h5", slab_planes=7, device="cpu")
+    np.testing.assert_allclose(io.read_volume(tmp_path / "w.h5")[0], reference, rtol=0,
+                               atol=1e-5 * np.abs(reference).max())
+
+
+def _backproject_config(folder, projections, geometry, grid, output="out.h5"):
+    io.write_poses(folder / "poses.txt", geometry)
+    io.write_raw(folder / "proj.raw", projections)
+    nv, nu = geometry.shape
+    (folder / "scan.cfg").write_text(
+        "input file volume: proj.raw\ninput file geometry: poses.txt\n"
+        f"output file: {output}\nnumber of projections: {geometry.n_views}\nvoxel size (isotropic): 1\n"
+        f"isocenter: {grid.origin_mm[0]}\ndetector element size x (mm): 1.5\ndetector element size y (mm): 1.5\n"
+        f"number of detectors x: {nu}\nnumber of detectors y: {nv}\nsource to isocenter: 300\n"
+        f"isocenter to detector: 200\nvolume size: {grid.nx}\n")
+    return folder / "scan.cfg"
+
+
+def test_backproject_cli_on_cluster_equals_fdk_and_refuses_what_does_not_apply(client, tmp_path, capsys):
+    from cbct.config import load_config
+
+    projections, geometry, _ = _scan()
+    grid = VolumeGrid(16, 1.0)
+    cfg = _backproject_config(tmp_path, projections, geometry, grid)
+    loaded = load_config(str(cfg))
+    reference = fdk(projections, loaded.geometry, loaded.grid, device="cpu")
+    address = client.scheduler.address
+    assert main(["backproject", str(cfg), "--cluster", address, "--slab-planes", "5", "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "Dask dashboard: " in err and "4 slab(s) written" in err
+    volume, _ = io.read_volume(tmp_path / "out.h5")
+    np.testing.assert_allclose(volume, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
+    for extra, message in ((["--slab-planes", "4"], "--slab-planes: only used with --cluster"),
+                           (["--cluster", address, "--memory", "1GB"], "--memory: not used with --cluster"),
+                           (["--cluster", "local:x"], "--cluster: expected local:N")):
+        assert main(["backproject", str(cfg), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+    raw_cfg = _backproject_config(tmp_path, projections, geometry, grid, output="out.raw")
+    assert main(["backproject", str(raw_cfg), "--cluster", address]) == 2
+    assert "a reconstruction on a cluster writes HDF5" in capsys.readouterr().err
