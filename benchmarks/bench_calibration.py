@@ -4,7 +4,7 @@ Rows (the projections are simulated before the clock starts; kernel compilation 
 a small warm-up run of the same functions):
 
 * ``marker calibration``: :func:`cbct.calibrate_from_markers` on a case-6 scan (Table 5-1,
-  1.8 mm / 1.2 deg) of a 64-ball helix on the dissertation's 1014 x 374 detector, 1e5 photons
+  1.8 mm / 1.2 deg) of a 64-ball helix (3 mm balls) on the dissertation's 1014 x 374 detector, 1e5 photons
   per pixel: ball detection, DLT, the 9-parameter fits, the bias correction and the shadow fit (numpy/scipy on
   the host, whatever the device); the mean and largest pose errors after it.
 * ``refine_poses``: :func:`cbct.refine_poses` (default parameters, levels 4, 2, 1 with 4, 2, 1
@@ -39,7 +39,7 @@ def _marker_row(quick: bool, device) -> dict:
 
     n = 6 if quick else 60
     nominal = cbct.circular_geometry(np.linspace(0, 2 * np.pi, n, endpoint=False), SID, SDD, PITCH, (374, 1014))
-    mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2)
+    mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2, ball_diameter_mm=3.0)
     actual, _ = actual_geometry(_case(6), nominal, 3)
     projections = cbct.transmission_noise(mk.line_integrals(actual, device=device), 1e5, seed=1)
     calibrate_from_markers(projections[:2], nominal[:2], mk)  # warm-up

@@ -28,7 +28,7 @@ CALIBRATION_I0 = 1e5
 
 
 def calibration_phantom(geometry: Geometry, shape=CALIBRATION_DETECTOR):
-    """A 64-ball helix (2 mm steel balls, two turns) sized to fill about three quarters of the
+    """A 64-ball helix (3 mm steel balls, two turns) sized to fill about three quarters of the
     calibration detector's field of view at the isocentre (radius 80 mm, 120 mm tall on the
     reference panel)."""
     from phantoms import marker_phantom
@@ -38,7 +38,8 @@ def calibration_phantom(geometry: Geometry, shape=CALIBRATION_DETECTOR):
     pitch = geometry.pixel_pitch_mm.mean(axis=0)
     width = shape[1] * pitch[0] / magnification
     height = shape[0] * pitch[1] / magnification
-    return marker_phantom("helix", n_balls=64, radius_mm=0.367 * width, height_mm=0.745 * height, turns=2)
+    return marker_phantom("helix", n_balls=64, radius_mm=0.367 * width, height_mm=0.745 * height, turns=2,
+                          ball_diameter_mm=3.0)
 
 
 def transfer_poses(calibrated: Geometry, target_nominal: Geometry, calibration_nominal: Geometry) -> Geometry:

@@ -61,16 +61,16 @@ def test_dlt_recovers_the_projection_matrix():
 
 def test_case_6_errors_recovered_from_noisy_marker_scan():
     """Table 5-1 case 6 (1800 um, 1.2 deg per view) on the dissertation's detector, 64 steel balls
-    of 2 mm on a helix (radius 80 mm, 120 mm tall), Poisson noise at 1e5 photons per pixel."""
+    of 3 mm on a helix (radius 80 mm, 120 mm tall), Poisson noise at 1e5 photons per pixel."""
     n = 12
     nominal = _scan(n)
-    mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2, ball_diameter_mm=2.0)
+    mk = marker_phantom("helix", n_balls=64, radius_mm=80, height_mm=120, turns=2, ball_diameter_mm=3.0)
     actual = _case_6(nominal, 3)
     before = pose_errors(nominal, actual)
     assert before["detector_mm"].max() > 1.5 and before["orientation_deg"].max() > 1.0
     projections = cbct.transmission_noise(mk.line_integrals(actual, device="cpu"), 1e5, seed=1)
     cal = calibrate_from_markers(projections, nominal, mk)
-    assert cal.detections.n_used.min() >= 30  # overlapping and edge balls skipped, most used
+    assert cal.detections.n_used.min() >= 25  # overlapping and edge balls skipped, most used
     err = pose_errors(cal.geometry, actual)
     assert err["source_mm"].max() < 0.05
     assert err["detector_mm"].max() < 0.05
