@@ -18,8 +18,12 @@ import numpy as np
 
 from .geometry import Geometry, _check_geometry
 
-__all__ = ["CALIBRATION_DETECTOR", "CALIBRATION_I0", "calibration_phantom", "marker_calibrated_geometry",
-           "transfer_poses"]
+__all__ = ["CALIBRATION_DETECTOR", "CALIBRATION_I0", "CORRECTIONS", "calibration_phantom", "marker_calibrated_geometry",
+           "transfer_poses", "corrected_geometry"]
+
+#: the corrections a study case may apply: none (reconstruct with the nominal poses), a marker
+#: calibration along the same poses, or marker-free refinement from the scan itself
+CORRECTIONS = ("none", "markers", "refine")
 
 #: the detector the calibration scan reads out, (nv, nu): the dissertation's whole panel
 CALIBRATION_DETECTOR = (374, 1014)
@@ -103,3 +107,38 @@ def marker_calibrated_geometry(nominal: Geometry, actual: Geometry, *, seed: int
         **{f"residual_{k}_max": float(v.max()) for k, v in errors.items()},
     }
     return corrected, summary
+
+
+def corrected_geometry(correction: str, projections, nominal: Geometry, actual: Geometry, grid, *, seed: int,
+                       device=None, refine_options: dict | None = None) -> tuple[Geometry, dict]:
+    """The geometry to reconstruct a scan with, after ``correction`` (one of :data:`CORRECTIONS`).
+
+    ``"none"``: ``nominal``.  ``"markers"``: :func:`marker_calibrated_geometry` (the calibration
+    scan's noise drawn from ``seed``).  ``"refine"``: :func:`cbct.refine_poses` on
+    ``projections`` (``refine_options`` passed on).  ``actual`` (the poses the projector saw) is
+    used only by the calibration scan's simulation and for the summary: the mean and largest
+    remaining source / detector position errors (mm) and orientation errors (deg) of the result,
+    and the seconds the correction took.
+    """
+    import time
+
+    from .marker_calibration import pose_errors
+
+    if correction not in CORRECTIONS:
+        raise ValueError(f"correction: expected one of {', '.join(CORRECTIONS)}, got {correction!r}")
+    if correction == "none":
+        return nominal, {}
+    t0 = time.perf_counter()
+    if correction == "markers":
+        geometry, info = marker_calibrated_geometry(nominal, actual, seed=seed, device=device)
+    else:
+        from .refine import refine_poses
+
+        result = refine_poses(projections, nominal, grid, device=device, **(refine_options or {}))
+        geometry = result.geometry
+        errors = pose_errors(geometry, actual)
+        info = {"refinement_cost": [float(c) for c in result.cost], "refinement_levels": list(result.levels),
+                **{f"residual_{k}_mean": float(v.mean()) for k, v in errors.items()},
+                **{f"residual_{k}_max": float(v.max()) for k, v in errors.items()}}
+    info["correction_seconds"] = time.perf_counter() - t0
+    return geometry, info

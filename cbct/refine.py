@@ -177,7 +177,8 @@ def _bin_volume(volume, factor: int, shape) -> np.ndarray:
 
 def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameters=DEFAULT_PARAMETERS,
                  levels=(4, 2, 1), iterations=(6, 4, 3), method: str = "joseph", filter: str = "hann",
-                 reference_volume=None, smooth_px: float = 1.0, device=None, callback=None) -> RefinementResult:
+                 reference_volume=None, smooth_px: float = 1.0, max_correction_mm: float = 10.0,
+                 max_correction_rad: float = 0.05, device=None, callback=None) -> RefinementResult:
     """Correct each view's pose so that the projections agree with a reconstruction from them.
 
     Parameters
@@ -200,6 +201,9 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         measured projections differ most at high frequencies (voxel aliasing of sharp edges);
         that mismatch pulls the fit, so comparing low-passed images helps (measured on the
         study's case 6 at 48^3: 54.4% relative error after refinement without, 51.7% with 1 pixel).
+    max_correction_mm, max_correction_rad : bounds on each parameter's total correction per view
+        (default 10 mm and 0.05 rad, several times case 6's errors): parameters the images hardly
+        see (the magnification of a small object) cannot wander off.
     device : None (CUDA if present, else CPU), ``"cpu"``, ``"cuda"``...
     callback : optional ``callback(level, iteration, cost)`` after each iteration.
 
@@ -232,6 +236,9 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         raise ValueError(f"iterations: expected one non-negative integer per level ({len(levels)}), got {iterations!r}")
     if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, float)) or not (np.isfinite(smooth_px) and smooth_px >= 0):
         raise ValueError(f"smooth_px: expected a non-negative number of pixels, got {smooth_px!r}")
+    for name, value in (("max_correction_mm", max_correction_mm), ("max_correction_rad", max_correction_rad)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name}: expected a positive number, got {value!r}")
     if method not in ("joseph", "siddon"):
         raise ValueError(f"method: expected 'joseph' or 'siddon', got {method!r}")
     if geometry.n_views < 2:
@@ -255,8 +262,11 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         mag = sdd / float(np.mean(binned.source_to_isocentre_mm))
         rim = 0.5 * float(np.min(np.array(sub_grid.voxel_size_mm) * np.array(sub_grid.shape[::-1]))) * mag
         per_unit = np.array([PARAMETERS[p](pitch, rim, sdd, mag) for p in parameters]) / pitch  # pixels per unit
-        steps = _FD_PIXELS / per_unit
-        max_step = _MAX_STEP_PIXELS / per_unit
+        is_rotation = np.array([p in _ROTATIONS for p in parameters])
+        # weakly seen parameters (magnification, tilts of a small object) get no giant steps
+        steps = np.minimum(_FD_PIXELS / per_unit, np.where(is_rotation, 5e-3, 1.0))
+        max_step = np.minimum(_MAX_STEP_PIXELS / per_unit, np.where(is_rotation, 1e-2, 2.0))
+        bound = np.where(is_rotation, max_correction_rad, max_correction_mm)
         damping = np.full(n_views, 1e-3)
 
         def misfit(g, volume):
@@ -299,6 +309,7 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
             if gauge:
                 delta -= delta.mean(axis=0)
             damping = np.where(better, np.maximum(damping / 3.0, 1e-6), damping * 10.0)
+            delta = np.clip(total + delta, -bound, bound) - total  # no view moves beyond the bounds
             current = apply_pose_corrections(current, delta, parameters)
             total += delta
             cost = float(np.sum(np.where(better, c1, c0))) / norm

@@ -105,7 +105,7 @@ def test_refinement_brings_case_6_to_case_2_quality(case_6):
 
 @pytest.mark.xfail(strict=True, reason="issue 26's target of recovered source/detector positions within 200 um on "
                    "average is not met: the images of a 24 mm object hardly separate a source shift from a detector "
-                   "shift (measured with the robots' pivots: mean detector error 4.23 mm after refinement, 3.09 mm "
+                   "shift (measured with the robots' pivots: mean detector error 3.36 mm after refinement, 3.09 mm "
                    "before; source 3.79 mm, not fitted; with the end effectors turning about themselves 1.79 vs 1.75 "
                    "mm; fitting source_u/v too made both worse, and even registering against the exact volume sends "
                    "them to several mm)")
