@@ -137,3 +137,15 @@ def test_refine_cli(tmp_path):
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--levels", "2,x"]) == 2
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--parameters", "detector_x"]) == 2
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(tmp_path / "no" / "p.txt")]) == 2
+
+
+def test_corrected_geometry_choices():
+    from cbct.pose_correction import corrected_geometry
+
+    g = cbct.circular_geometry(np.linspace(0, 2 * np.pi, 4, endpoint=False), 200.0, 300.0, 1.0, (8, 8))
+    grid = cbct.VolumeGrid(4, 1.0)
+    assert corrected_geometry("none", None, g, g, grid, seed=0) == (g, {})
+    with pytest.raises(ValueError, match="correction"):
+        corrected_geometry("fiducials", None, g, g, grid, seed=0)
+    with pytest.raises(ValueError, match="max_correction_mm"):
+        refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, max_correction_mm=0)
