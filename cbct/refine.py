@@ -228,6 +228,10 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     levels = tuple(levels)
     if not levels or any(isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1 for f in levels):
         raise ValueError(f"levels: expected positive integer binning factors, got {levels!r}")
+    for f in levels:
+        if min(geometry.nv, geometry.nu) // f < 4 or min(grid.shape) // f < 4:
+            raise ValueError(f"levels: binning by {f} leaves fewer than 4 detector pixels or voxels along an axis "
+                             f"(detector {geometry.nv} x {geometry.nu}, grid {grid.shape})")
     if isinstance(iterations, (int, np.integer)):
         iterations = (int(iterations),) * len(levels)
     iterations = tuple(iterations)

@@ -148,4 +148,6 @@ def test_corrected_geometry_choices():
     with pytest.raises(ValueError, match="correction"):
         corrected_geometry("fiducials", None, g, g, grid, seed=0)
     with pytest.raises(ValueError, match="max_correction_mm"):
-        refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, max_correction_mm=0)
+        refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, levels=(1,), iterations=1, max_correction_mm=0)
+    with pytest.raises(ValueError, match="levels: binning by 4"):
+        refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, levels=(4, 1))
