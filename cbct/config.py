@@ -31,6 +31,10 @@ Extensions, all optional:
   ``input file angles``.  The poses then define the geometry, so ``source to isocenter``,
   ``isocenter to detector`` and the detector element sizes become optional; where given they
   are checked against the poses (pixel sizes to 1e-6, distances to 1 % of the median view).
+* ``geometry format:`` what ``input file geometry`` holds: ``poses`` (default), ``rtk`` (an RTK
+  ``ThreeDCircularProjectionGeometry`` XML file, the default for ``.xml``; the projection images
+  are taken as centred on the detector, their spacing the detector element sizes, which are then
+  required) or ``projection matrices`` (3x4 per view in pixel indices, :mod:`cbct.interop`).
 * ``filter:`` ``ram-lak`` (default), ``shepp-logan``, ``cosine``, ``hamming`` or ``hann``.
 * ``device:`` ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (default: CUDA if present).
 * ``algorithm:`` ``fdk`` (default), ``sirt``, ``cgls`` or ``fista-tv`` (:mod:`cbct.iterative`, on a matched
@@ -117,6 +121,8 @@ OPTIONAL_KEYS = {
     "bad pixel mask": ("bad_pixel_path", "path"),
     "detector crop": ("crop", "window"),
     "detector binning": ("binning", "binning"),
+    # what 'input file geometry' holds (cbct.interop): poses (default), rtk (default for .xml), projection matrices
+    "geometry format": ("geometry_format", "geometry-format"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
 # keys a pose file makes optional (the poses carry them)
@@ -326,6 +332,12 @@ def _convert(kind: str, value: str, where: str):
         if name in ("no", "false", "off", "0"):
             return False
         raise ValueError(f"{where}: expected yes or no, got {value!r}")
+    if kind == "geometry-format":
+        name = " ".join(value.lower().replace("-", " ").split())
+        options = ("poses", "rtk", "projection matrices")
+        if name not in options:
+            raise ValueError(f"{where}: expected one of {', '.join(options)}, got {value!r}{_suggest(name, options)}")
+        return name
     if kind == "field-mode":
         name = " ".join(value.lower().replace("-", " ").split())
         if name not in ("mean", "per view"):
@@ -468,6 +480,11 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
     sid = values.get("source_to_isocentre_mm")
     iso_det = values.get("isocentre_to_detector_mm")
 
+    if "geometry format" in raw and not pose_mode:
+        raise ValueError(f"{where('geometry format')}: only with 'input file geometry'")
+    geometry_format = values.get("geometry_format")
+    if geometry_format is None and pose_mode:
+        geometry_format = "rtk" if values["geometry_path"].lower().endswith(".xml") else "poses"
     angles = None
     geom = None
     if geometry:
@@ -485,6 +502,22 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
                                  "and 'detector element size y (mm)' (its poses carry no pixel pitch)")
             geom = plan_geometry(values["geometry_path"], (nv, nu), pixel, expected_count=n_views)
             _check_pose_consistency(geom, pixel, sid, iso_det, where)
+        elif pose_mode and geometry_format == "rtk":
+            from .interop import read_rtk_geometry
+
+            if pixel is None:
+                raise ValueError(f"{where('input file geometry')}: an RTK geometry needs 'detector element size x (mm)' "
+                                 "and 'detector element size y (mm)' (the projection images' spacing, not in the XML)")
+            # the projection images' origin is taken as centred on the detector (RTK's default for TIFF stacks)
+            geom = read_rtk_geometry(values["geometry_path"], (nv, nu), pixel, expected_count=n_views)
+        elif pose_mode and geometry_format == "projection matrices":
+            from .interop import read_projection_matrices
+
+            sdd = sid + iso_det if sid is not None and iso_det is not None else None
+            geom = read_projection_matrices(values["geometry_path"], (nv, nu), source_to_detector_mm=sdd,
+                                            expected_count=n_views)
+            if sdd is not None:
+                _check_pose_consistency(geom, pixel, None, None, where)
         elif pose_mode:
             geom = io.read_poses(values["geometry_path"], (nv, nu), expected_count=n_views)
             _check_pose_consistency(geom, pixel, sid, iso_det, where)
