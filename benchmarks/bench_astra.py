@@ -58,6 +58,7 @@ def astra_status():
     """``(astra module, None)``, or ``(None, why it cannot run)``."""
     try:
         import astra
+        import astra.experimental  # noqa: F401  (a submodule: not loaded by "import astra")
     except ImportError as exc:
         return None, f"astra-toolbox not installed ({exc}); see benchmarks/NOTES-astra.md"
     except OSError as exc:  # its CUDA libraries could not be loaded
