@@ -5,13 +5,19 @@ The same study (``quick``: 32^3 voxels, 60 views, cases 2-6 x 2 seeds = 10 tasks
 ``LocalCluster`` of 1 and of 2 worker processes (:func:`cbct.distributed.cluster_client`).
 
 Rows: ``seconds`` is the study's wall time from ``run_study`` call to return, the cluster already
-started (its start is ``cluster_start_seconds``); the gold standard is one more task.  Kernel
+started (its start is ``cluster_start_seconds``); the gold standard is one more task.  Each
+cluster runs the study twice: "first run" (fresh workers) and "warm workers" (the same
+workers again: each keeps its scan, so the difference is the per-worker start-up cost).  Kernel
 compilation is kept out by a warm-up study in this process first (the workers then load the
 compiled kernels from Warp's cache: that load, a new process importing Warp, numpy and the
 package, and building the phantom and mask once per worker, are part of the cluster's
 overhead and stay in).  ``overhead_per_task_seconds`` = (cluster wall - serial wall) / tasks:
-what a task costs on the cluster beyond its computation, amortised over this study.
+what a task costs on the cluster beyond its computation, amortised over this study (the warm
+row's is the per-task overhead proper).  The load average before each row is recorded: on a
+shared 2-core machine other processes' load changes every number.
 ``task_compute_seconds`` is the mean of the tasks' own compute times (``record["seconds"]``).
+``dask task round trip``: Dask's own cost of one task (submit, run a no-op on a scattered
+study-sized volume, fetch the result), one at a time on a warm ``local:1``.
 
 With 2 cores, serial runs Warp's CPU launches on both cores; ``local:2`` runs two tasks at once
 with one core each (``CBCT_CPU_THREADS=1``), ``local:1`` one task with both.  A GPU host's row
@@ -62,6 +68,28 @@ def _same(results: dict, reference: dict) -> bool:
                for a, b in zip(results["cases"], reference["cases"]) for k in ("rms", "r", "relative_error_percent"))
 
 
+def _echo_shape(volume) -> tuple:
+    return volume.shape
+
+
+def _round_trip_row(client, config) -> dict:
+    """Dask's own cost of a task: one at a time, a task that does nothing with a gold-sized
+    argument (float32 volume of the study's size, scattered once), submitted and its small
+    result fetched."""
+    import numpy as np
+
+    [volume] = client.scatter([np.zeros((config.size,) * 3, dtype=np.float32)], hash=False)
+    client.submit(_echo_shape, volume, pure=False).result()  # warm-up
+    n = 20
+    t0 = time.perf_counter()
+    for _ in range(n):
+        client.submit(_echo_shape, volume, pure=False).result()
+    seconds = (time.perf_counter() - t0) / n
+    return {"name": "dask task round trip (local:1)", "size": f"no-op on a {config.size}^3 float32 argument",
+            "seconds": seconds, "rate": 1 / seconds, "rate_unit": "tasks/s", "workers": 1, "tasks": n,
+            "load_average_1min_before": _load()}
+
+
 def _load() -> float | None:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
@@ -96,15 +124,21 @@ def run(quick: bool = False, device=None) -> list[dict]:
             with cluster_client(f"local:{workers}", device=device) as client:
                 client.wait_for_workers(workers)
                 start = time.perf_counter() - t0
-                out = os.path.join(tmp, f"local{workers}")
-                load = _load()
-                seconds, results = _timed_study(config, out, client=client)
-            rows.append({"name": f"study local:{workers}", "size": size, "seconds": seconds,
-                         "rate": n_tasks / seconds, "rate_unit": "tasks/s", "workers": workers, "tasks": n_tasks,
-                         "task_compute_seconds": _task_compute_seconds(out),
-                         "cluster_start_seconds": start,
-                         "overhead_per_task_seconds": (seconds - serial_seconds) / n_tasks,
-                         "speedup_vs_serial": serial_seconds / seconds, "results_equal_serial": _same(results, serial),
-                         "load_average_1min_before": load})
-            shutil.rmtree(out)
+                # first run: the workers import the package, load the kernels and build the scan;
+                # second run: the same study on warm workers (each keeps its scan), what a long
+                # study's tasks see after the first on each worker
+                for run_name in ("first run", "warm workers"):
+                    out = os.path.join(tmp, f"local{workers}-{run_name[:5]}")
+                    load = _load()
+                    seconds, results = _timed_study(config, out, client=client)
+                    rows.append({"name": f"study local:{workers} ({run_name})", "size": size, "seconds": seconds,
+                                 "rate": n_tasks / seconds, "rate_unit": "tasks/s", "workers": workers,
+                                 "tasks": n_tasks, "task_compute_seconds": _task_compute_seconds(out),
+                                 "cluster_start_seconds": start,
+                                 "overhead_per_task_seconds": (seconds - serial_seconds) / n_tasks,
+                                 "speedup_vs_serial": serial_seconds / seconds,
+                                 "results_equal_serial": _same(results, serial), "load_average_1min_before": load})
+                    shutil.rmtree(out)
+                if workers == 1:
+                    rows.append(_round_trip_row(client, config))
     return rows

@@ -198,16 +198,18 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
     seeds = [config.seed + k for k in range(config.seeds)]
     tasks = study_tasks(config)
     started = time.perf_counter()
-    scan = StudyScan(config, device)  # here too: the outputs need its grid, phantom and mask
-    grid = scan.grid
+    from .scan import nominal_scan
+
+    grid = nominal_scan(config)[1]
+    mtf = bool(config.mtf)
 
     gold_path = os.path.join(partial_dir, "gold.npz")
-    gold = _load_npz(gold_path, fingerprint, lambda a: _check_gold(a, grid, scan.sine is not None)) if resume else None
+    gold = _load_npz(gold_path, fingerprint, lambda a: _check_gold(a, grid, mtf)) if resume else None
     saved_of = {}
     if resume:
         for case, seed in tasks:
             path = os.path.join(partial_dir, f"case{case.number}_seed{seed}.npz")
-            saved = _load_npz(path, fingerprint, lambda a: _check_case(a, grid, scan.sine is not None, case.number, seed))
+            saved = _load_npz(path, fingerprint, lambda a: _check_case(a, grid, mtf, case.number, seed))
             if saved is not None:
                 saved_of[case.number, seed] = saved
 
@@ -236,10 +238,17 @@ def run_study(config: StudyConfig, out_dir: str, *, resume: bool = False, progre
             finished(case, seed, saved)
             log_record(case, seed)
 
-        gold = run_study_tasks(client, config, fingerprint, StudyScan, pending, gold, gold_finished, task_finished,
-                               progress=progress, n_total=len(tasks) + 1, n_done=len(tasks) - len(pending))
+        # the outputs need the phantom and mask here too: built while the workers compute
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1) as pool:
+            scan_here = pool.submit(StudyScan, config, device)
+            gold = run_study_tasks(client, config, fingerprint, StudyScan, pending, gold, gold_finished, task_finished,
+                                   progress=progress, n_total=len(tasks) + 1, n_done=len(tasks) - len(pending))
+            scan = scan_here.result()
     else:
         # -- serial: here, in task order --------------------------------------------------------------
+        scan = StudyScan(config, device)
         tracker = _Progress(progress, len(tasks) + 1)
         if gold is None:
             gold = scan.gold(tracker.stage)
