@@ -23,6 +23,7 @@ import numpy as np
 
 from .device import resolve_device
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid
+from .frameworks import framework_arrays  # torch / CuPy / JAX arrays in, the same kind out
 
 __all__ = ["Projector"]
 
@@ -80,6 +81,7 @@ class Projector:
     def _steps(self) -> dict:
         return {} if self.n_steps is None else {"n_steps": self.n_steps}
 
+    @framework_arrays(1)
     def __call__(self, volume, return_device: bool = False):
         """``A x``: the line integrals of ``volume`` (numpy or ``wp.array``, ``domain_shape``)."""
         from .projectors import forward_project
@@ -89,6 +91,7 @@ class Projector:
 
     forward = __call__
 
+    @framework_arrays(1)
     def adjoint(self, projections, return_device: bool = False):
         """``A^T y``: the matched backprojection of ``projections`` (``range_shape``)."""
         from .projectors import backproject
@@ -143,6 +146,7 @@ class _Transpose:
     def range_shape(self):
         return self.of.domain_shape
 
+    @framework_arrays(1)
     def __call__(self, projections, return_device: bool = False):
         return self.of.adjoint(projections, return_device=return_device)
 

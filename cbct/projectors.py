@@ -30,6 +30,7 @@ import numpy as np
 from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid  # noqa: F401 (shared with fdk, streaming)
 from .limits import max_ray_steps
+from .frameworks import framework_arrays  # torch / CuPy / JAX arrays in, the same kind out
 
 __all__ = ["forward_project", "backproject"]
 
@@ -502,6 +503,7 @@ def forward_project(
     return result
 
 
+@framework_arrays(0)
 def backproject(
     projections,
     geometry: Geometry,

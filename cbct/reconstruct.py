@@ -22,6 +22,7 @@ from importlib import import_module
 
 from . import projectors as _projectors
 from . import streaming as _streaming
+from .frameworks import framework_arrays  # torch / CuPy / JAX arrays in, the same kind out
 
 __all__ = ["fdk", "forward_project"]
 
@@ -41,6 +42,7 @@ def _check_options(out, memory, attrs, spill_dir=None, return_device: bool = Fal
                          "a numpy array)")
 
 
+@framework_arrays(0)
 def fdk(
     projections,
     geometry,
@@ -119,6 +121,7 @@ def fdk(
     return volume if out is None else result
 
 
+@framework_arrays(0)
 def forward_project(
     volume,
     geometry,
