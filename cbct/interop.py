@@ -24,6 +24,12 @@ RTK matrices                3x4, world -> detector *physical* (mm from the   our
                             projection image origin), w = depth - SID < 0    that w = 1 at the isocentre
 projection-matrix files     3x4 per view in pixel indices (column i, row j)  :meth:`Geometry.from_matrices` /
                             (3 lines of 4, or 12 numbers on one line)        :meth:`Geometry.to_matrices`
+TIGRE ``geo`` (Python       world = our world (image centre at offOrigin);   s = E (DSO, 0, 0) + c, d = E (DSO - DSD, offU,
+order: nDetector (nV, nU),  angle (α, θ, ψ): E = Rz(α) Ry(θ) Rz(ψ); source    offV) + c, u = E D (0, dU, 0), v = E D (0, 0,
+dDetector (dV, dU),         (DSO, 0, 0), detector centre (DSO - DSD, offU,   -dV) with D = Rz(roll) Ry(pitch) Rx(yaw) and
+offDetector (V, U),         offV), u along +y, row index along -z; detector  c = COR (-sin α, cos α, 0); a circle is our
+rotDetector (yaw, pitch,    tilt rotDetector; COR shift; projections         circle at β = α with v pointing down (-z);
+roll))                      ``(angles, nV, nU)``                             the data arrays are the same
 ==========================  ===============================================  ============================================
 
 At gantry angle a (no offsets or tilts) RTK puts the source at ``SID (sin a, 0, cos a)`` with
@@ -49,7 +55,7 @@ from .geometry import Geometry, VolumeGrid, _check_geometry
 
 __all__ = ["from_astra", "to_astra", "astra_vol_geom", "grid_from_astra", "astra_projections", "from_astra_projections",
            "RTKParameters", "from_rtk", "to_rtk", "rtk_matrices", "read_rtk_geometry", "write_rtk_geometry",
-           "read_projection_matrices", "write_projection_matrices"]
+           "read_projection_matrices", "write_projection_matrices", "from_tigre", "to_tigre"]
 
 
 # -- ASTRA ------------------------------------------------------------------------------------------
@@ -395,3 +401,116 @@ def write_projection_matrices(path, geometry: Geometry) -> None:
         lines.extend(" ".join(repr(float(x)) for x in row) for row in m)
     with atomic_write(path, "w") as f:
         f.write("\n".join(lines) + "\n")
+
+
+# -- TIGRE ---------------------------------------------------------------------------------------
+
+def _get(geo, name, default=None):
+    value = geo.get(name, default) if isinstance(geo, dict) else getattr(geo, name, default)
+    return default if value is None else value
+
+
+def _per_view(name, value, n, width):
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim == 0 or (a.ndim == 1 and width > 1 and a.size == width):
+        a = np.broadcast_to(a, (n, width) if width > 1 else (n,))
+    elif a.ndim == 1 and width == 1:
+        pass
+    if width == 1:
+        a = np.broadcast_to(a.reshape(-1), (n,)) if a.size in (1, n) else a
+    if a.shape != ((n, width) if width > 1 else (n,)):
+        raise ValueError(f"geo.{name}: expected {width if width > 1 else 'one'} value(s) per view for {n} views, "
+                         f"got shape {np.shape(value)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"geo.{name}: holds NaN or Inf")
+    return np.array(a)
+
+
+def _rot_zyz(angles):
+    alpha, theta, psi = angles[:, 0], angles[:, 1], angles[:, 2]
+    return _rot_z(alpha) @ _rot_y(theta) @ _rot_z(psi)
+
+
+def _rot_rpy(rot):
+    yaw, pitch, roll = rot[:, 0], rot[:, 1], rot[:, 2]
+    return _rot_z(roll) @ _rot_y(pitch) @ _rot_x(yaw)
+
+
+def from_tigre(geo, angles=None) -> Geometry:
+    """Geometry from a TIGRE ``geo`` (a ``tigre.geometry`` object or a dict with its Python
+    attribute names and orders: ``DSD``, ``DSO`` (scalars or per view), ``nDetector = (nV, nU)``,
+    ``dDetector = (dV, dU)``, ``offDetector`` ``(V, U)`` or per view, ``rotDetector`` ``(yaw,
+    pitch, roll)`` rad, ``COR``) and its view ``angles`` (``(n,)`` rad, or ``(n, 3)`` ZYZ Euler
+    angles; default ``geo.angles``).  TIGRE's projections ``(angles, nV, nU)`` are ours as they
+    are; the row index runs along -z at zero tilt (``v`` points down).  ``offOrigin`` moves the
+    image, not the scan: give it to the :class:`VolumeGrid` (refused here when non-zero)."""
+    angles = _get(geo, "angles") if angles is None else angles
+    if angles is None:
+        raise ValueError("angles: none given and geo has no 'angles'")
+    a = np.asarray(angles, dtype=np.float64)
+    if a.ndim == 1:
+        a = np.stack([a, np.zeros_like(a), np.zeros_like(a)], 1)
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 1 or not np.all(np.isfinite(a)):
+        raise ValueError(f"angles: expected (n,) or (n, 3) finite angles in radians, got shape {np.shape(angles)}")
+    n = a.shape[0]
+    try:
+        n_v, n_u = (int(x) for x in np.asarray(_get(geo, "nDetector")).reshape(2))
+        d_v, d_u = (float(x) for x in np.asarray(_get(geo, "dDetector")).reshape(2))
+        dsd = _per_view("DSD", _get(geo, "DSD"), n, 1)
+        dso = _per_view("DSO", _get(geo, "DSO"), n, 1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"geo: expected DSD, DSO, nDetector (nV, nU) and dDetector (dV, dU) ({exc})") from None
+    off = _per_view("offDetector", _get(geo, "offDetector", np.zeros(2)), n, 2)
+    rot = _per_view("rotDetector", _get(geo, "rotDetector", np.zeros(3)), n, 3)
+    cor = _per_view("COR", _get(geo, "COR", 0.0), n, 1)
+    if np.any(np.asarray(_get(geo, "offOrigin", np.zeros(3)), dtype=np.float64) != 0):
+        raise ValueError("geo.offOrigin: non-zero; it places the image, not the scan: build the VolumeGrid with it "
+                         "(TIGRE's offOrigin is (z, y, x), the image centre) and pass geo without it")
+    mode = _get(geo, "mode", "cone")
+    if mode != "cone":
+        raise ValueError(f"geo.mode: {mode!r}, expected 'cone'")
+    E = _rot_zyz(a)
+    D = _rot_rpy(rot)
+    shift = np.stack([-cor * np.sin(a[:, 0]), cor * np.cos(a[:, 0]), np.zeros(n)], 1)
+    zero = np.zeros(n)
+    source = np.einsum("nij,nj->ni", E, np.stack([dso, zero, zero], 1)) + shift
+    detector = np.einsum("nij,nj->ni", E, np.stack([dso - dsd, off[:, 1], off[:, 0]], 1)) + shift
+    ED = E @ D
+    return Geometry(source, detector, d_u * ED[:, :, 1], -d_v * ED[:, :, 2], (n_v, n_u))
+
+
+def to_tigre(geometry: Geometry) -> dict:
+    """A TIGRE ``geo`` dict (Python orders, see :func:`from_tigre`) with ``angles`` ``(n, 3)`` ZYZ
+    (ψ = 0), per-view ``DSO``, ``DSD``, ``offDetector`` and ``rotDetector``: the inverse of
+    :func:`from_tigre` for detectors with perpendicular axes and one pixel pitch."""
+    g = _check_geometry(geometry)
+    pitch = g.pixel_pitch_mm
+    if np.abs(pitch - pitch[0]).max() > 1e-9 * pitch.max():
+        raise ValueError("geometry: the pixel pitch varies between views; TIGRE has one dDetector")
+    uh = g.u / pitch[:, :1]
+    vh = g.v / pitch[:, 1:]
+    skew = np.abs(np.einsum("ij,ij->i", uh, vh))
+    if skew.max() > 1e-6:
+        raise ValueError(f"geometry: detector axes u and v are not perpendicular in view {int(np.argmax(skew))}")
+    dso = np.linalg.norm(g.source, axis=1)
+    if np.any(dso <= 0):
+        raise ValueError("geometry: a source at the isocentre")
+    e = g.source / dso[:, None]
+    # E e_x = Rz(alpha) Ry(theta) e_x = (cos a cos t, sin a cos t, -sin t) must be the source direction
+    alpha = np.arctan2(e[:, 1], e[:, 0])
+    theta = np.arcsin(-np.clip(e[:, 2], -1.0, 1.0))
+    angles = np.stack([alpha, theta, np.zeros_like(alpha)], 1)
+    E = _rot_zyz(angles)
+    Et = np.swapaxes(E, 1, 2)
+    d_rot = np.einsum("nij,nj->ni", Et, g.detector)
+    u_rot = np.einsum("nij,nj->ni", Et, uh)
+    v_rot = np.einsum("nij,nj->ni", Et, vh)
+    # D e_y = u, D (-e_z) = v, D e_x = e_y x e_z mapped: u x (-v)
+    D = np.stack([np.cross(u_rot, -v_rot), u_rot, -v_rot], axis=2)
+    pitch_angle = np.arcsin(np.clip(-D[:, 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(D[:, 2, 1], D[:, 2, 2])
+    roll = np.arctan2(D[:, 1, 0], D[:, 0, 0])
+    return {"mode": "cone", "DSO": dso, "DSD": dso - d_rot[:, 0], "nDetector": np.array([g.nv, g.nu]),
+            "dDetector": np.array([pitch[0, 1], pitch[0, 0]]), "sDetector": np.array([g.nv * pitch[0, 1], g.nu * pitch[0, 0]]),
+            "offDetector": np.stack([d_rot[:, 2], d_rot[:, 1]], 1), "rotDetector": np.stack([yaw, pitch_angle, roll], 1),
+            "COR": np.zeros(g.n_views), "offOrigin": np.zeros(3), "angles": angles}

@@ -12,7 +12,7 @@ import pytest
 
 import phantoms
 from cbct import VolumeGrid, circular_geometry
-from cbct.interop import (astra_projections, astra_vol_geom, from_astra, from_astra_projections, from_rtk,
+from cbct.interop import (astra_projections, astra_vol_geom, from_astra, from_astra_projections, from_rtk, from_tigre, to_tigre,
                           grid_from_astra, read_projection_matrices, read_rtk_geometry, rtk_matrices, to_astra, to_rtk,
                           write_projection_matrices, write_rtk_geometry)
 
@@ -231,3 +231,39 @@ def test_rtk_reads_our_xml_and_we_read_rtks(rtk_scan, tmp_path):
     writer.WriteFile()
     theirs = read_rtk_geometry(tmp_path / "rtk.xml", SHAPE, SPACING, ORIGIN, expected_count=5)
     np.testing.assert_allclose(theirs.to_cone_vec(), g.to_cone_vec(), atol=1e-6)
+
+
+# -- TIGRE (its kernels' formulas, computeDeltas_Siddon; TIGRE itself needs CUDA and is not run) ----
+
+def test_tigre_circle_is_ours_with_rows_downwards():
+    alpha = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+    geo = {"DSD": 1000.0, "DSO": 600.0, "nDetector": (6, 9), "dDetector": (0.8, 0.4), "angles": alpha,
+           "offDetector": (0.0, 0.0)}
+    g = from_tigre(geo)
+    ours = circular_geometry(alpha, 600.0, 1000.0, (0.4, 0.8), (6, 9))
+    np.testing.assert_allclose(g.source, ours.source, atol=1e-9)
+    np.testing.assert_allclose(g.detector, ours.detector, atol=1e-9)
+    np.testing.assert_allclose(g.u, ours.u, atol=1e-12)
+    np.testing.assert_allclose(g.v, -ours.v, atol=1e-12)  # TIGRE's row index runs along -z
+    # TIGRE's first pixel (u index 0, v index 0) is at (-(DSD-DSO), dU (0.5 - nU/2) + offU, dV (nV/2 - 0.5) + offV)
+    geo["offDetector"] = (1.5, -2.0)  # (V, U)
+    g = from_tigre(dict(geo, angles=[0.0]))
+    np.testing.assert_allclose(g.pixel_centres(0)[0, 0], [-400.0, 0.4 * (0.5 - 4.5) - 2.0, 0.8 * (3 - 0.5) + 1.5],
+                               atol=1e-9)
+
+
+def test_tigre_round_trip_with_tilts_and_offsets():
+    rng = np.random.default_rng(3)
+    n = 5
+    geo = {"DSD": rng.uniform(900, 1100, n), "DSO": rng.uniform(500, 700, n), "nDetector": (20, 24),
+           "dDetector": (2.5, 2.0), "offDetector": rng.uniform(-5, 5, (n, 2)), "rotDetector": rng.uniform(-0.1, 0.1, (n, 3)),
+           "angles": np.stack([rng.uniform(0, 2 * np.pi, n), rng.uniform(-0.2, 0.2, n), np.zeros(n)], 1)}
+    g = from_tigre(geo)
+    back = to_tigre(g)
+    for key in ("DSD", "DSO", "offDetector", "rotDetector", "angles"):
+        np.testing.assert_allclose(np.mod(back[key] + np.pi, 2 * np.pi) - np.pi if key == "angles" else back[key],
+                                   np.mod(geo[key] + np.pi, 2 * np.pi) - np.pi if key == "angles" else geo[key],
+                                   atol=1e-9, err_msg=key)
+    np.testing.assert_allclose(from_tigre(back).to_cone_vec(), g.to_cone_vec(), atol=1e-9)
+    with pytest.raises(ValueError, match="offOrigin"):
+        from_tigre(dict(geo, offOrigin=(1.0, 0.0, 0.0)))
