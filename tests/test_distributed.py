@@ -231,3 +231,15 @@ def test_backproject_cli_on_cluster_equals_fdk_and_refuses_what_does_not_apply(c
     raw_cfg = _backproject_config(tmp_path, projections, geometry, grid, output="out.raw")
     assert main(["backproject", str(raw_cfg), "--cluster", address]) == 2
     assert "a reconstruction on a cluster writes HDF5" in capsys.readouterr().err
+
+
+def test_local_workers_get_one_gpu_each_round_robin_and_a_share_of_the_cores():
+    from cbct.distributed import local_worker_specs
+
+    specs = local_worker_specs(3, gpus=["2", "5"], cpu_threads=4)
+    envs = [spec["options"]["env"] for spec in specs.values()]
+    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["2", "5", "2"]  # the parent's visible GPUs, in turn
+    assert all(e["CBCT_CPU_THREADS"] == "4" and spec["options"]["nthreads"] == 1
+               for e, spec in zip(envs, specs.values()))
+    cpu_only = local_worker_specs(2, gpus=[])
+    assert all("CUDA_VISIBLE_DEVICES" not in spec["options"]["env"] for spec in cpu_only.values())
