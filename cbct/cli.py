@@ -35,6 +35,7 @@ COMMANDS = {
     "calibrate": "simulate and fit a robot calibration (dissertation chapter 2)",
     "refine": "marker-free correction of each view's pose from the projections (writes a pose file)",
     "plan": "order views for the shortest imaging time (dissertation chapter 4)",
+    "preprocess": "detector counts with flat/dark fields, bad pixels, crop, binning -> line integrals (from a config)",
 }
 
 EXIT_INPUT_ERROR = 2

@@ -172,3 +172,30 @@ def test_bad_scanner_input_one_line_nothing_written(tmp_path, acquisition, capsy
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
     assert not (tmp_path / "out.h5").exists()
+
+
+def test_cbct_preprocess_writes_line_integrals_with_their_geometry(tmp_path, acquisition, capsys):
+    from cbct import io
+    from cbct.preprocess import bin_detector, crop_detector
+
+    geometry, p, flat, dark, counts = acquisition
+    _tiff_folder(tmp_path / "views", counts)
+    tifffile.imwrite(tmp_path / "flat.tif", flat.astype(np.float32))
+    tifffile.imwrite(tmp_path / "dark.tif", dark.astype(np.float32))
+    mask = np.zeros((NV, NU), np.uint8)
+    mask[4, 7] = 1
+    tifffile.imwrite(tmp_path / "bad.tif", mask)
+    cfg = _config(tmp_path, "views", "input file flat: flat.tif\ninput file dark: dark.tif\nbad pixel mask: bad.tif\n"
+                                     "detector crop: 0 10 1 13\ndetector binning: 2\n")
+    assert main(["preprocess", cfg, "--output", str(tmp_path / "p.h5")]) == 0
+    assert "0 non-positive I - dark value(s) clipped" in capsys.readouterr().err
+    got, stored = io.read_projections(tmp_path / "p.h5")
+    want, g = bin_detector(*crop_detector(p, geometry, (0, 10, 1, 13)), 2)
+    assert stored == g and got.shape == (N_VIEWS, 5, 6)
+    error = np.abs(got - want)
+    assert error[:, 2, 3].max() < 1e-2  # the bin holding the interpolated bad pixel (row 4, column 7 -> bin 2, 3)
+    error[:, 2, 3] = 0
+    assert error.max() < 1e-4  # elsewhere only the rounding of the counts to integers
+    # a volume format is refused before anything is read
+    assert main(["preprocess", cfg, "--output", str(tmp_path / "p.nrrd"), "--quiet"]) == 2
+    assert "files hold volumes" in capsys.readouterr().err and not (tmp_path / "p.nrrd").exists()

@@ -121,12 +121,14 @@ def test_flipped_axes_are_made_identity_and_oblique_refused(tmp_path):
         io.read_volume(tmp_path / "oblique.nrrd")
 
 
-def test_header_disagreeing_with_its_data_is_one_line(tmp_path):
-    pytest.importorskip("nrrd")
-    path = tmp_path / "short.nrrd"
+@pytest.mark.parametrize("ext", [".nrrd", ".nii", ".mha", ".mhd"])
+def test_header_disagreeing_with_its_data_is_one_line(tmp_path, ext):
+    pytest.importorskip({".nrrd": "nrrd", ".nii": "nibabel"}.get(ext, "SimpleITK"))
+    path = tmp_path / f"short{ext}"
     io.write_volume(path, _volume(), GRID)
-    data = path.read_bytes()
-    path.write_bytes(data[:-40])  # the header promises 5 x 6 x 7 floats; fewer follow
+    data_file = path.with_suffix(".raw") if ext == ".mhd" else path
+    data = data_file.read_bytes()
+    data_file.write_bytes(data[:-40])  # the header promises 5 x 6 x 7 floats; fewer follow
     with pytest.raises(ValueError) as info:
         io.read_volume(path)
     assert str(info.value).startswith(str(path)) and "\n" not in str(info.value)
