@@ -39,7 +39,7 @@ DETAILS = [("method", "{}"), ("seed", "seed {}"), ("cost", "cost {:.6g} s"), ("l
 def _details(r: dict) -> str:
     out = []
     for key, fmt in DETAILS:
-        if r.get(key) is None:
+        if r.get(key) is None or isinstance(r[key], (list, dict)):  # e.g. refine_poses' per-round costs
             continue
         if key == "optimal":
             out.append("proven optimal" if r[key] else "not proven")

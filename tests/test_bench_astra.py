@@ -30,3 +30,17 @@ def test_volume_window_is_the_grids_outer_faces():
     assert (o["WindowMinX"], o["WindowMaxX"]) == (-4.0, 8.0)
     assert (o["WindowMinY"], o["WindowMaxY"]) == (0.0, 10.0)
     assert (o["WindowMinZ"], o["WindowMaxZ"]) == (9.0, 17.0)
+
+
+def test_results_md_gives_astras_time_over_ours_and_skips_list_details():
+    from benchmarks.results_md import section
+
+    rows = [{"area": "astra", "name": "fdk/ASTRA FDK_CUDA device->device (astra 2.5.0)", "seconds": 0.3},
+            {"area": "astra", "name": "fdk/ours cbct.fdk (half) device->device", "seconds": 0.12},
+            {"area": "astra", "name": "fdk accuracy/ours (half) vs phantom (central FOV)", "seconds": None,
+             "rate": 0.125, "rate_unit": "rel. L2 error"},
+            {"area": "calibration", "name": "refine_poses", "seconds": 1.0, "cost": [0.1, 0.2]}]
+    text = section({"environment": {}, "rows": rows}, "run.json")
+    assert "| FDK, device->device | 0.3 | cbct.fdk, half | 0.12 | 2.5x |" in text
+    assert "| fdk accuracy/ours (half) vs phantom (central FOV) | 0.125 rel. L2 error |" in text
+    assert "| calibration | refine_poses |" in text
