@@ -510,8 +510,9 @@ def _break_missing_key(d, cfg):
 
 
 def _break_misspelled_key(d, cfg):
-    _replace_line(cfg, "isocenter to detector", "isocentre to detector: 50")
-    return "unknown key 'isocentre to detector' (did you mean 'isocenter to detector'?)"
+    # ('isocentre to detector' is an accepted spelling of the appendix's key, so misspell otherwise)
+    _replace_line(cfg, "isocenter to detector", "isocenter to detecter: 50")
+    return "unknown key 'isocenter to detecter' (did you mean 'isocenter to detector'?)"
 
 
 def _break_non_numeric(d, cfg):
