@@ -1,7 +1,12 @@
 """Two-robot view solver: a cone-beam view -> (UTR, PA-10) joint configurations that realise it.
 
-A view (the convention of :mod:`cbct.geometry`) is the source ``s``, the detector centre ``d`` and the detector axes
-``u`` (columns) and ``v`` (rows), as in :class:`cbct.Geometry`.
+Views come in as poses and go out as poses (4x4 world <- frame matrices, mm): the focal spot and
+the detector frame (centre; x along ``u``, the columns; y along ``v``, the rows; z = u x v
+towards the source), the convention of ``cbct.Geometry.from_poses`` / ``to_poses`` (a view is the source ``s``, the
+detector centre ``d`` and the detector axes ``u``, ``v``, as in :mod:`cbct.geometry`).
+:func:`solve_poses` (or :func:`solve_view_arrays` for ``s, d, u, v`` arrays) solves both robots'
+IK; :func:`realised_poses` is the forward kinematics back.  :func:`solve_views` and
+:func:`realised_geometry` keep the older ``cbct.Geometry`` interface as thin shims.
 
 * The **UTR** puts its focal spot at ``s`` and points the central ray at the detector centre
   ``d`` (:meth:`robots.utr.UTR.ik`).

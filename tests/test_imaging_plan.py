@@ -148,3 +148,9 @@ def test_cli_prior_errors(tmp_path, capsys):
     fails(["--prior", str(prior), "--views", "6", "--candidates", "sphere", "--n-candidates", "300"],
           "cannot be reached")
     assert not (tmp_path / "p.json").exists()
+    # --skip-unreachable plans the others and lists each unreachable choice with the robots' reason
+    assert cli_main(["plan", "--prior", str(prior), "--views", "6", "--candidates", "sphere", "--n-candidates", "300",
+                     "--skip-unreachable", "--open", "--time-limit", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["unreachable"] and all(("UTR" in u["reason"]) or ("PA-10" in u["reason"]) for u in out["unreachable"])
+    assert sorted(out["order"] + [u["view"] for u in out["unreachable"]]) == list(range(6))
