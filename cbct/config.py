@@ -34,7 +34,8 @@ Extensions, all optional:
 * ``geometry format:`` what ``input file geometry`` holds: ``poses`` (default), ``rtk`` (an RTK
   ``ThreeDCircularProjectionGeometry`` XML file, the default for ``.xml``; the projection images
   are taken as centred on the detector, their spacing the detector element sizes, which are then
-  required) or ``projection matrices`` (3x4 per view in pixel indices, :mod:`cbct.interop`).
+  required), ``projection matrices`` (3x4 per view in pixel indices, :mod:`cbct.interop`) or
+  ``plan`` (an imaging plan from ``cbct plan``, the default for ``.json``).
 * ``filter:`` ``ram-lak`` (default), ``shepp-logan``, ``cosine``, ``hamming`` or ``hann``.
 * ``device:`` ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (default: CUDA if present).
 * ``algorithm:`` ``fdk`` (default), ``sirt``, ``cgls`` or ``fista-tv`` (:mod:`cbct.iterative`, on a matched
@@ -121,7 +122,8 @@ OPTIONAL_KEYS = {
     "bad pixel mask": ("bad_pixel_path", "path"),
     "detector crop": ("crop", "window"),
     "detector binning": ("binning", "binning"),
-    # what 'input file geometry' holds (cbct.interop): poses (default), rtk (default for .xml), projection matrices
+    # what 'input file geometry' holds (cbct.interop): poses (default), rtk (default for .xml), projection matrices,
+    # plan (a `cbct plan` file, default for .json)
     "geometry format": ("geometry_format", "geometry-format"),
 }
 ALL_KEYS = {**APPENDIX_KEYS, **OPTIONAL_KEYS}
@@ -334,7 +336,7 @@ def _convert(kind: str, value: str, where: str):
         raise ValueError(f"{where}: expected yes or no, got {value!r}")
     if kind == "geometry-format":
         name = " ".join(value.lower().replace("-", " ").split())
-        options = ("poses", "rtk", "projection matrices")
+        options = ("poses", "rtk", "projection matrices", "plan")
         if name not in options:
             raise ValueError(f"{where}: expected one of {', '.join(options)}, got {value!r}{_suggest(name, options)}")
         return name
@@ -484,7 +486,8 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
         raise ValueError(f"{where('geometry format')}: only with 'input file geometry'")
     geometry_format = values.get("geometry_format")
     if geometry_format is None and pose_mode:
-        geometry_format = "rtk" if values["geometry_path"].lower().endswith(".xml") else "poses"
+        geometry_format = ("rtk" if values["geometry_path"].lower().endswith(".xml") else
+                           "plan" if is_plan_file(values["geometry_path"]) else "poses")
     angles = None
     geom = None
     if geometry:
@@ -495,7 +498,7 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
                     raise ValueError(f"{where(key)}: file {p} does not exist")
                 if not os.path.isfile(p):
                     raise ValueError(f"{where(key)}: {p} is not a file")
-        if pose_mode and is_plan_file(values["geometry_path"]):
+        if pose_mode and geometry_format == "plan":
             # an imaging plan from `cbct plan`: poses without a pixel pitch, so the config gives it
             if pixel is None:
                 raise ValueError(f"{where('input file geometry')}: a plan file needs 'detector element size x (mm)' "

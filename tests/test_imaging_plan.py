@@ -123,6 +123,12 @@ def test_cli_prior_to_plan_to_projections(tmp_path, capsys):
     assert cli_main(["project", str(cfg), str(prior), "--device", "cpu", "-q"]) == 0
     proj, stored = io.read_projections(str(tmp_path / "proj.h5"))[:2]
     assert proj.shape == (5, 16, 20) and proj.max() > 20.0  # ~24 mm of a unit-density cube
+    # any file name with 'geometry format: plan'; the same views
+    (tmp_path / "plan.txt").write_text(plan_path.read_text())
+    text = cfg.read_text()
+    cfg.write_text(text.replace("plan.json", "plan.txt") + "geometry format: plan\n")
+    np.testing.assert_array_equal(load_config(str(cfg)).geometry.detector, g.detector)
+    cfg.write_text(text)
     # a plan file needs the pixel pitch from the config
     cfg.write_text(cfg.read_text().replace("detector element size x (mm): 3\n", ""))
     with pytest.raises(ValueError, match="detector element size"):
