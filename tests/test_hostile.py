@@ -62,7 +62,7 @@ def test_study_refuses_degenerate_sizes_repeated_cases_and_huge_requests_before_
     config = StudyConfig(size=16, views=10, detector=(30, 20))
     assert memory_estimate(config) >= 3 * 10 * 30 * 20 * 4 + 5 * 16**3 * 4
     check_memory(config, available=memory_estimate(config))  # fits exactly: accepted
-    with pytest.raises(ValueError, match=r"^views: 10 views of 30 x 20 pixels .* more than the 1\.0 KiB available; use fewer"):
+    with pytest.raises(ValueError, match=r"^views: 10 views of 30 x 20 pixels, .* more than the 1\.0 KiB available; use fewer"):
         check_memory(config, available=1024)
 
 
@@ -544,3 +544,20 @@ def test_huge_requests_are_refused_before_any_work(tmp_path, monkeypatch):
     assert message.startswith("--random-views: 100000 joint configurations (a 100000 x 100000 move-time matrix) need "
                               "at least 521.5 GiB of memory, more than the 1.0 GiB available; plan fewer views"), message
     assert sorted(os.listdir(tmp_path)) == ["angles.txt", "proj.raw", "scan.cfg"]
+
+
+def test_study_and_plan_messages_name_the_case_or_option(tmp_path, monkeypatch):
+    import cbct.limits
+    from cbct.study.run import _metrics
+
+    flat = np.ones((3, 4, 4), np.float32)
+    mask = np.ones_like(flat, dtype=bool)
+    with pytest.raises(ValueError, match=r"^case 6, seed 2 vs the gold standard: f: is constant .*use more --views"):
+        _metrics(flat, flat + np.arange(4, dtype=np.float32), mask[1], mask, "case 6, seed 2 vs the gold standard")
+    monkeypatch.setattr(cbct.limits, "host_memory_available", lambda: 1 << 30)
+    message = one_error_line(run_cli(["study", "--size", "8", "--seeds", "100000000000", "--out", str(tmp_path / "s"),
+                                      "-q"]), "study")  # was: a list of 6e11 tasks built in memory
+    assert message.startswith("--seeds: 360 views of ") and "600000000000 case x seed results" in message, message
+    assert not (tmp_path / "s").exists()
+    message = one_error_line(run_cli(["plan", "--random-views", "5", "--seed", "-1"]), "plan")
+    assert message == "--seed: expected a non-negative integer, got -1"

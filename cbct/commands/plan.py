@@ -122,6 +122,8 @@ def _check_sources(args) -> None:
 
 def run(args) -> int:
     _check_sources(args)
+    if args.seed < 0:  # numpy's own message ("expected non-negative integer") names nothing
+        raise ValueError(f"--seed: expected a non-negative integer, got {args.seed}")
     if args.prior is not None:
         return run_with_option_names(_run_prior, args, _OPTION_OF)
     for option in ("costs", "views", "configs"):

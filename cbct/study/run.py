@@ -31,15 +31,19 @@ class _Progress:
             self.bar(int(self.scale * self.task / self.n_tasks), self.scale)
 
 
-def _metrics(f, f0, mask_slice, mask) -> dict:
+def _metrics(f, f0, mask_slice, mask, what: str = "the reconstruction") -> dict:
     from .. import metrics as m
 
-    return {
-        "r": m.correlation(f, f0, mask=mask_slice),
-        "rms_eq53": m.rms_error_eq53(f, f0, mask=mask),
-        "rms": m.rms_error(f, f0, mask=mask),
-        "relative_error_percent": m.relative_error_percent(f, f0, mask=mask),
-    }
+    try:
+        return {
+            "r": m.correlation(f, f0, mask=mask_slice),
+            "rms_eq53": m.rms_error_eq53(f, f0, mask=mask),
+            "rms": m.rms_error(f, f0, mask=mask),
+            "relative_error_percent": m.relative_error_percent(f, f0, mask=mask),
+        }
+    except ValueError as exc:  # "f: is constant ...": say which reconstruction and what to change
+        raise ValueError(f"{what}: {exc} (too few views or voxels for the metrics; use more --views or a "
+                         "larger --size)") from None
 
 
 # -- the study ----------------------------------------------------------------------------------
@@ -135,8 +139,10 @@ class StudyScan:
         volume = fdk(projections, self.nominal, grid, **self.recon_kwargs)
         record = {
             "case": case.number, "seed": seed,
-            "vs_gold": _metrics(volume, gold_volume, self.mask_slice, self.mask),
-            "vs_phantom": _metrics(volume, self.phantom_volume, self.mask_slice, self.mask),
+            "vs_gold": _metrics(volume, gold_volume, self.mask_slice, self.mask,
+                                f"case {case.number}, seed {seed} vs the gold standard"),
+            "vs_phantom": _metrics(volume, self.phantom_volume, self.mask_slice, self.mask,
+                                   f"case {case.number}, seed {seed} vs the phantom"),
             "errors": info,
         }
         if self.sine is not None:

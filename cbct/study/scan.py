@@ -46,7 +46,11 @@ def memory_estimate(config: StudyConfig) -> int:
     grid = VolumeGrid(config.size, config.voxel_size_mm)
     nu, nv = _detector_shape(config, grid)
     views = int(config.views)
-    return 3 * views * nu * nv * 4 + views * 512 + 5 * int(np.prod(grid.shape, dtype=np.int64)) * 4
+    # and per case x seed about 1 KiB (its record, metrics, task entry) besides its centre slice
+    tasks = len(config.selected_cases()) * int(config.seeds)
+    per_task = 1024 + 4 * grid.ny * grid.nx
+    return (3 * views * nu * nv * 4 + views * 512 + 5 * int(np.prod(grid.shape, dtype=np.int64)) * 4
+            + tasks * per_task)
 
 
 def check_memory(config: StudyConfig, available: int | None = None) -> None:
@@ -55,9 +59,11 @@ def check_memory(config: StudyConfig, available: int | None = None) -> None:
 
     grid = VolumeGrid(config.size, config.voxel_size_mm)
     nu, nv = _detector_shape(config, grid)
-    check_host_memory(f"views: {config.views} views of {nu} x {nv} pixels and a {config.size}^3 volume",
-                      memory_estimate(config), "use fewer views, a smaller detector or a smaller size",
-                      available=available)
+    tasks = len(config.selected_cases()) * int(config.seeds)
+    lead = "seeds" if tasks * 1024 > 3 * config.views * nu * nv * 4 else "views"
+    check_host_memory(f"{lead}: {config.views} views of {nu} x {nv} pixels, a {config.size}^3 volume and "
+                      f"{tasks} case x seed results", memory_estimate(config),
+                      "use fewer views or seeds, a smaller detector or a smaller size", available=available)
 
 
 def nominal_scan(config: StudyConfig) -> tuple[Geometry, VolumeGrid]:
