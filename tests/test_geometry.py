@@ -187,8 +187,8 @@ def test_from_poses_inverts_to_poses_and_z_points_back_along_the_beam():
 
 
 def test_from_poses_matches_the_robots_constructions():
-    """The same views as robots.views.realised_geometry and robots.errors.robot_derived_geometry build."""
-    from robots.errors import robot_derived_geometry
+    """The same views as robots.views.realised_geometry and the study's robot_derived_geometry build."""
+    from cbct.study.errors import robot_derived_geometry
     from robots.views import default_placement, detector_pose, realised_geometry, solve_views
 
     g = circular_geometry(np.deg2rad(np.linspace(-190.0, 10.0, 5)), 647.7, 647.7 + 520.7, (0.388, 0.776), (374, 1014))
