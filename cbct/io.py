@@ -878,6 +878,20 @@ def _geometry_metadata(geometry: Geometry) -> dict:
     return {"kind": "projections", "detector_shape": list(geometry.shape), "cone_vec": geometry.to_cone_vec().tolist()}
 
 
+def _write_whole(path, stack, metadata: dict, open_writer, compression, attrs) -> None:
+    """Write an in-memory 3-D ``stack`` (a volume or projections): a TIFF in one go (it is in
+    memory already: no staging file), other formats through ``open_writer()`` in blocks of about
+    ``_WRITE_BLOCK_BYTES`` along the first axis (bounded extra memory)."""
+    if file_format(path) == "tiff":
+        meta = metadata | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
+        write_tiff_stack(path, stack, metadata=meta, compression="deflate" if compression else None)
+        return
+    with open_writer() as out:
+        step = max(1, _WRITE_BLOCK_BYTES // max(1, stack[0].size * 4))
+        for start in range(0, stack.shape[0], step):
+            out.write(start, stack[start : start + step])
+
+
 def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None) -> None:
     """Write a volume in the format given by the extension (.raw/.vol, .h5/.hdf5, .tif/.tiff).
 
@@ -891,14 +905,8 @@ def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None
     if file_format(path) == "itk":  # MetaImage / NRRD / NIfTI (the grid is in the header)
         write_itk_volume(path, volume, grid, compression=bool(compression))
         return
-    if file_format(path) == "tiff":  # in memory already: no staging file
-        meta = _grid_metadata(grid) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
-        write_tiff_stack(path, volume, metadata=meta, compression="deflate" if compression else None)
-        return
-    with volume_writer(path, grid, compression=compression, attrs=attrs) as out:
-        step = max(1, _WRITE_BLOCK_BYTES // max(1, grid.ny * grid.nx * 4))
-        for start in range(0, grid.nz, step):
-            out.write(start, volume[start : start + step])
+    _write_whole(path, volume, _grid_metadata(grid), lambda: volume_writer(path, grid, compression=compression, attrs=attrs),
+                 compression, attrs)
 
 
 class BlockWriter:
@@ -1178,14 +1186,8 @@ def write_projections(path, projections, geometry: Geometry, *, compression=None
     projections = np.asarray(projections)
     _check_projections(projections, geometry)
     _volumes_only(path, file_format(path))
-    if file_format(path) == "tiff":  # in memory already: no staging file
-        meta = _geometry_metadata(geometry) | ({"provenance": _json_provenance(attrs)} if attrs is not None else {})
-        write_tiff_stack(path, projections, metadata=meta, compression="deflate" if compression else None)
-        return
-    with projections_writer(path, geometry, compression=compression, attrs=attrs) as out:
-        step = max(1, _WRITE_BLOCK_BYTES // max(1, geometry.nv * geometry.nu * 4))
-        for start in range(0, geometry.n_views, step):
-            out.write(start, projections[start : start + step])
+    _write_whole(path, projections, _geometry_metadata(geometry),
+                 lambda: projections_writer(path, geometry, compression=compression, attrs=attrs), compression, attrs)
 
 
 @_names_damaged_file

@@ -203,6 +203,8 @@ def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
     return IterativeResult(x if return_device else x.numpy(), np.asarray(residual_norms, dtype=np.float64))
 
 
+# the solvers' keyword lists are written out in each (not **kwargs) so that help() and editors
+# show them; the shared handling is _operands / _check_inputs / _setup
 def sirt(
     A,
     projections,

@@ -136,9 +136,10 @@ def _per_geometry(what: str, geometry: Geometry, key: tuple, compute: Callable):
 
 # -- geometry in the kernels' edge-index space -----------------------------------------------------
 def _edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: str):
-    """Per-view source, first-pixel centre and pixel axes in edge-index coordinates, as Warp
-    vec3 arrays on ``device``, plus the voxel size (a vec3, mm).  Kept for the next call with
-    the same geometry, grid and device (the arrays are only read)."""
+    """The rays as the kernels take them (:class:`kernels.projectors.RayGeometry`): per-view
+    source, first-pixel centre and pixel axes in edge-index coordinates, as Warp vec3 arrays on
+    ``device``, and the voxel size (mm).  Kept for the next call with the same geometry, grid
+    and device (the arrays are only read)."""
     return _per_geometry("edge-index", geometry, (grid, device), lambda: _compute_edge_index_geometry(geometry, grid, device))
 
 
@@ -152,13 +153,15 @@ def _compute_edge_index_geometry(geometry: Geometry, grid: VolumeGrid, device: s
     def put(a):
         return wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.vec3, device=device)
 
-    return (
-        put((geometry.source - lower) / size),
-        put((pixel0 - lower) / size),
-        put(geometry.u / size),
-        put(geometry.v / size),
-        wp.vec3(*size.astype(np.float32)),
-    )
+    from kernels.projectors import RayGeometry
+
+    rays = RayGeometry()
+    rays.source = put((geometry.source - lower) / size)
+    rays.pixel0 = put((pixel0 - lower) / size)
+    rays.u = put(geometry.u / size)
+    rays.v = put(geometry.v / size)
+    rays.voxel_mm = wp.vec3(*size.astype(np.float32))
+    return rays
 
 
 def _plane_axes(geometry: Geometry, grid: VolumeGrid) -> list[int]:
@@ -443,7 +446,7 @@ def forward_project(
     device = resolve_device(device)
     K = _load_kernels(device)
     vol = _device_float32("volume", volume, grid.shape, "(nz, ny, nx) matching the grid", device)
-    src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
+    rays = _edge_index_geometry(geometry, grid, device)
     if method == "joseph":
         joseph, copies, present = _plane_copies(lambda: iter([(0, vol)]), grid, _plane_axes(geometry, grid), sampler,
                                                 device, vol=vol)
@@ -464,16 +467,16 @@ def forward_project(
 
     def launch(a: int, b: int, out, out_offset: int):
         if method == "siddon":
-            args = [vol, voxel_mm, src, pix0, u, v, a, out_offset, *whole, out]
+            args = [vol, rays, a, out_offset, *whole, out]
             wp.launch(K.siddon_forward, dim=(b - a, nv, nu), inputs=args, device=device)
         elif method == "joseph":
-            args = [*copies, present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a, out_offset, out]
+            args = [*copies, present, shape_i, rays, n_steps, a, out_offset, out]
             wp.launch(joseph, dim=(b - a, nv, nu), inputs=args, device=device)
         elif sampler != "exact":
-            args = [texture, shape_xyz, voxel_mm, src, pix0, u, v, n_steps, step_mm, a, out_offset, out]
+            args = [texture, shape_xyz, rays, n_steps, step_mm, a, out_offset, out]
             wp.launch(fast_projection.raymarch_forward_texture, dim=(b - a, nv, nu), inputs=args, device=device)
         else:
-            args = [vol, voxel_mm, src, pix0, u, v, n_steps, step_mm, a, out_offset, *whole_samples, out]
+            args = [vol, rays, n_steps, step_mm, a, out_offset, *whole_samples, out]
             wp.launch(K.raymarch_forward, dim=(b - a, nv, nu), inputs=args, device=device)
 
     if device == "cpu":
@@ -568,9 +571,9 @@ def backproject(
         projections = _host_float32("projections", projections, shape, what)
     elif tuple(projections.shape) != shape:
         raise ValueError(f"projections: expected shape {shape} {what}, got {tuple(projections.shape)}")
-    src, pix0, u, v, voxel_mm = _edge_index_geometry(geometry, grid, device)
+    rays = _edge_index_geometry(geometry, grid, device)
     if method == "joseph":
-        vol = _backproject_joseph(projections, geometry, grid, n_steps, (src, pix0, u, v, voxel_mm), device, progress)
+        vol = _backproject_joseph(projections, geometry, grid, n_steps, rays, device, progress)
         return vol if return_device else vol.numpy()
     vol = wp.zeros(grid.shape, dtype=wp.float32, device=device)
     nz = grid.nz
@@ -580,7 +583,7 @@ def backproject(
         chunk = _projection_chunk(projections, a, b, (nv, nu), what, device)
 
         def run_slab(zr, chunk=chunk, a=a, b=b):
-            args = [chunk, voxel_mm, src, pix0, u, v, a, zr[0], zr[1], vol]
+            args = [chunk, rays, a, zr[0], zr[1], vol]
             wp.launch(K.siddon_adjoint, dim=(b - a, nv, nu), inputs=args, device=device)
 
         if device == "cpu":
@@ -607,7 +610,7 @@ def _backproject_joseph(projections, geometry: Geometry, grid: VolumeGrid, n_ste
     wp = init_warp()
     from kernels import joseph_projection
 
-    src, pix0, u, v, voxel_mm = edge_geometry
+    rays = edge_geometry
     axes = _plane_axes(geometry, grid)
     shapes = _plane_copy_shapes(grid)
     copy_bytes, _ = _plane_copy_bytes(grid, axes, "exact")
@@ -628,7 +631,7 @@ def _backproject_joseph(projections, geometry: Geometry, grid: VolumeGrid, n_ste
         chunk = _projection_chunk(projections, a, b, (nv, nu), "(n_views, nv, nu) matching the geometry", device)
 
         def run(slab, chunk=chunk, a=a, b=b):
-            args = [chunk, present, shape_i, voxel_mm, src, pix0, u, v, n_steps, a, slab[0], slab[1], *copies]
+            args = [chunk, present, shape_i, rays, n_steps, a, slab[0], slab[1], *copies]
             wp.launch(joseph_projection.joseph_adjoint, dim=(b - a, nv, nu), inputs=args, device=device)
 
         cpu_parallel_map(run, slabs, len(slabs))

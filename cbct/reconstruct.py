@@ -42,6 +42,8 @@ def _check_options(out, memory, attrs, spill_dir=None, return_device: bool = Fal
                          "a numpy array)")
 
 
+# the keyword lists repeat the in-memory functions' and cbct.streaming's on purpose: this is the
+# public signature users read (help(cbct.fdk)); both paths are tested to give the same bits
 @framework_arrays(0)
 def fdk(
     projections,

@@ -223,8 +223,20 @@ _TO_FILE = "write the result to a file or give a larger budget"
 
 
 # -- FDK plan -------------------------------------------------------------------------------------
+class _PlanDict:
+    """``to_dict`` of the plans (JSON-ready: the slabs as lists).  Both plans also end with the
+    same trailing fields (estimated peak, method, sampler, plane axes, copy and build bytes) so
+    that their dicts read alike; dataclass fields stay written out in each (a shared base would
+    put its defaulted fields before theirs)."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["slabs"] = [list(s) for s in self.slabs]
+        return d
+
+
 @dataclass(frozen=True)
-class FdkPlan:
+class FdkPlan(_PlanDict):
     """How :func:`cbct.fdk` (streaming) splits the work (sizes in bytes, counts in views and planes).
 
     ``store``: where the filtered views are kept between the two phases: ``"device"``,
@@ -252,11 +264,6 @@ class FdkPlan:
     plane_axes: tuple = ()
     copy_bytes: int = 0
     build_bytes: int = 0
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["slabs"] = [list(s) for s in self.slabs]
-        return d
 
 
 def _views_per_pixels(pixels_per_view: int) -> int:
@@ -991,7 +998,7 @@ def _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda):
 
 # -- forward projection ---------------------------------------------------------------------------
 @dataclass(frozen=True)
-class ForwardPlan:
+class ForwardPlan(_PlanDict):
     """How :func:`cbct.forward_project` (streaming) splits the work.
 
     ``resident``: the whole volume is on the device (one pass over chunks of ``view_chunk``
@@ -1018,11 +1025,6 @@ class ForwardPlan:
     plane_axes: tuple = ()
     copy_bytes: int = 0
     build_bytes: int = 0
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["slabs"] = [list(s) for s in self.slabs]
-        return d
 
 
 def plan_forward(geometry: Geometry, grid: VolumeGrid, *, memory_bytes=None, device=None,
@@ -1315,7 +1317,7 @@ class _ForwardRun:
 
     def __init__(self, wp, K, plan, ledger, grid, geom, method, sampling, det_shape):
         self.wp, self.K, self.plan, self.ledger, self.grid = wp, K, plan, ledger, grid
-        self.src, self.pix0, self.u, self.v, self.voxel_mm = geom
+        self.rays = geom  # kernels.projectors.RayGeometry
         self.method, (self.n_steps, self.step_mm) = method, sampling  # (n_steps, step_mm) of _ray_sampling
         self.nv, self.nu = det_shape
         self.device = plan.device
@@ -1336,18 +1338,18 @@ class _ForwardRun:
             acc = accum[p - a : q - a] if accum is not None else self.dummy
             dest = out[p - a : q - a]
             if self.method == "siddon":
-                args = [volume, self.voxel_mm, self.src, self.pix0, self.u, self.v, p, 0, nz, z_lo, z_hi, z_lo,
+                args = [volume, self.rays, p, 0, nz, z_lo, z_hi, z_lo,
                         direction, first, last, acc, dest]
                 wp.launch(K.siddon_forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)
             elif self.method == "joseph":  # resident only: the whole volume in the plane copies
                 forward, copies, present = self.joseph
-                args = [*copies, present, self.shape_xyz, self.voxel_mm, self.src, self.pix0, self.u, self.v,
+                args = [*copies, present, self.shape_xyz, self.rays,
                         self.n_steps, p, 0, dest]
                 wp.launch(forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)
             else:
                 lo = -K.NO_BOUND if z_lo == 0 else z_lo
                 hi = K.NO_BOUND if z_hi == nz else z_hi
-                args = [volume, self.voxel_mm, self.src, self.pix0, self.u, self.v, self.n_steps, self.step_mm, p, 0,
+                args = [volume, self.rays, self.n_steps, self.step_mm, p, 0,
                         nz, lo, hi,
                         z_lo, direction, first, last, acc, dest]
                 wp.launch(K.raymarch_forward, dim=(q - p, self.nv, self.nu), inputs=args, device=device)

@@ -53,6 +53,7 @@ def main(n_views: int = 40, size: int = 64) -> None:
     report("FDK (Parker, Hann)", cbct.fdk(projections, geometry, grid, filter="hann"), time.perf_counter() - t)
     A = cbct.Projector(geometry, grid)  # the matched Siddon pair; the solvers take the operator
     joseph = cbct.Projector(geometry, grid, method="joseph")
+    # one timed call per solver, written out so each line reads as the call a user would make
     t = time.perf_counter()
     sirt, _ = cbct.sirt(A, projections, iterations=100, lower=0.0)
     report("SIRT, 100 iterations, x >= 0", sirt, time.perf_counter() - t)

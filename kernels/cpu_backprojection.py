@@ -44,6 +44,9 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 1})
 COLUMN = 32  # voxels per thread along z
 
 
+# the same projective set-up as kernels.fast_backprojection and kernels.quad_backprojection,
+# kept here on purpose: this kernel is shaped for Warp's CPU back end (32-voxel loop columns,
+# no unrolling), those for the GPU; their results are tested against one float64 reference
 @wp.kernel
 def backproject_columns_cpu(
     projections: wp.array3d(dtype=wp.float32),  # (n_views, nv + 2, nu + 2), zero border

@@ -103,6 +103,8 @@ def backproject_columns_padded(
             volume[z_first + k - volume_z0, iy, ix] = acc[k]
 
 
+# the texture twin of backproject_columns_padded: the same column set-up, a different sampler
+# argument type (a kernel of its own, as Warp needs)
 @wp.kernel
 def backproject_columns_texture(
     projections: wp.Texture3D,  # the zero-bordered stack; depth = views, LINEAR, BORDER, unnormalised coords

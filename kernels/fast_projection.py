@@ -13,20 +13,18 @@ storage rounding of up to 2^-11 relative.
 
 import warp as wp
 
-from .projectors import _mm_length, _ray, _ray_steps, _support_interval
+from .projectors import RayGeometry, _mm_length, _ray, _ray_steps, _support_interval
 
 wp.set_module_options({"enable_backward": False})
 
 
+# its own kernel beside kernels.projectors.raymarch_forward (the texture argument and sampler
+# differ; Warp kernels take typed arguments): the entry lines (ray, support, steps) are the same
 @wp.kernel
 def raymarch_forward_texture(
     volume: wp.Texture3D,  # (nz, ny, nx) data, LINEAR, BORDER, unnormalised coordinates
     shape_xyz: wp.vec3,  # (nx, ny, nz)
-    voxel_mm: wp.vec3,
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
+    rays: RayGeometry,
     n_steps: int,
     step_mm: float,
     view_offset: int,
@@ -35,14 +33,14 @@ def raymarch_forward_texture(
 ):
     k, j, i = wp.tid()
     view = view_offset + k
-    s = source[view]
-    d = _ray(source, pixel0, u, v, view, j, i)
+    s = rays.source[view]
+    d = _ray(rays, view, j, i)
     support = _support_interval(s, d, shape_xyz)
     a_min = support[0]
     a_max = support[1]
     acc = float(0.0)
     if a_min < a_max:
-        n = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, voxel_mm))
+        n = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, rays.voxel_mm))
         step = (a_max - a_min) / float(n)
         p = s + (a_min + 0.5 * step) * d
         dp = step * d
@@ -50,7 +48,7 @@ def raymarch_forward_texture(
             acc += wp.texture_sample(volume, p, dtype=float)
             p = p + dp
         acc = acc * step
-    out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+    out[out_offset + k, j, i] = acc * _mm_length(d, rays.voxel_mm)
 
 
 @wp.kernel

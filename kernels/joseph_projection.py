@@ -32,7 +32,7 @@ import functools
 
 import warp as wp
 
-from .projectors import _mm_length, _ray, _support_interval
+from .projectors import RayGeometry, _mm_length, _ray, _support_interval
 
 wp.set_module_options({"enable_backward": False})
 
@@ -316,11 +316,7 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         copy_z: wp.array3d(dtype=copy_type),
         present: wp.vec3,  # 1.0 where that axis's copy is given, else 0.0
         shape: wp.vec3i,  # (nx, ny, nz)
-        voxel_mm: wp.vec3,
-        source: wp.array(dtype=wp.vec3),
-        pixel0: wp.array(dtype=wp.vec3),
-        u: wp.array(dtype=wp.vec3),
-        v: wp.array(dtype=wp.vec3),
+        rays: RayGeometry,
         n_steps: int,
         view_offset: int,
         out_offset: int,
@@ -331,8 +327,8 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         given (``present``; ties go to the lower axis)."""
         k, j, i = wp.tid()
         view = view_offset + k
-        s = source[view]
-        d = _ray(source, pixel0, u, v, view, j, i)
+        s = rays.source[view]
+        d = _ray(rays, view, j, i)
         support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
         acc = float(0.0)
         if support[0] < support[1]:
@@ -345,8 +341,10 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
                     acc = march(copy_y, walk)
                 else:
                     acc = march(copy_z, walk)
-        out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+        out[out_offset + k, j, i] = acc * _mm_length(d, rays.voxel_mm)
 
+    # a kernel of its own (not a flag of joseph_forward): Warp kernels take typed arguments, and
+    # this one takes the texture too; the entry lines (ray, support, plane axis) are the same
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def joseph_forward_mixed(
         volume: wp.Texture3D,  # (nz, ny, nx), LINEAR, BORDER, unnormalised coordinates
@@ -355,11 +353,7 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         copy_z: wp.array3d(dtype=copy_type),
         present: wp.vec3,
         shape: wp.vec3i,
-        voxel_mm: wp.vec3,
-        source: wp.array(dtype=wp.vec3),
-        pixel0: wp.array(dtype=wp.vec3),
-        u: wp.array(dtype=wp.vec3),
-        v: wp.array(dtype=wp.vec3),
+        rays: RayGeometry,
         n_steps: int,
         view_offset: int,
         out_offset: int,
@@ -368,8 +362,8 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
         """:func:`joseph_forward` with every other sample from the texture ``volume``."""
         k, j, i = wp.tid()
         view = view_offset + k
-        s = source[view]
-        d = _ray(source, pixel0, u, v, view, j, i)
+        s = rays.source[view]
+        d = _ray(rays, view, j, i)
         support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
         acc = float(0.0)
         if support[0] < support[1]:
@@ -382,7 +376,7 @@ def joseph_kernels(half: bool = False, quads: bool = False, texture: bool = Fals
                     acc = march_mixed(volume, copy_y, walk)
                 else:
                     acc = march_mixed(volume, copy_z, walk)
-        out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+        out[out_offset + k, j, i] = acc * _mm_length(d, rays.voxel_mm)
 
     return pad_planes, joseph_forward_mixed if texture else joseph_forward
 
@@ -500,11 +494,7 @@ def joseph_adjoint(
     projections: wp.array3d(dtype=float),  # (views of this launch, nv, nu)
     present: wp.vec3,
     shape: wp.vec3i,  # (nx, ny, nz)
-    voxel_mm: wp.vec3,
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
+    rays: RayGeometry,
     n_steps: int,
     view_offset: int,
     z_lo: int,  # this launch writes the volume's z-slices [z_lo, z_hi) of the copies
@@ -521,11 +511,11 @@ def joseph_adjoint(
     borders, which :func:`unpad_planes` discards, are never written)."""
     k, j, i = wp.tid()
     view = view_offset + k
-    s = source[view]
-    d = _ray(source, pixel0, u, v, view, j, i)
+    s = rays.source[view]
+    d = _ray(rays, view, j, i)
     support = _support_interval(s, d, wp.vec3(float(shape[0]), float(shape[1]), float(shape[2])))
     if support[0] < support[1]:
-        value = projections[k, j, i] * _mm_length(d, voxel_mm)
+        value = projections[k, j, i] * _mm_length(d, rays.voxel_mm)
         axis = plane_axis(d, present)
         if axis >= 0:
             walk = axis_walk(s, d, axis, shape, support, n_steps)

@@ -80,19 +80,24 @@ def _ray_interval(s: wp.vec3, d: wp.vec3, n: wp.vec3, z_lo: int, z_hi: int) -> w
     return wp.vec2(a_min, a_max)
 
 
+@wp.struct
+class RayGeometry:
+    """The rays of every view, as all the ray-driven kernels take them: per view (arrays of
+    ``n_views`` vec3, edge-index units) the source, the centre of pixel (0, 0) and the column and
+    row steps ``u``, ``v``; and the voxel size (mm), which turns a parametric length into mm."""
+
+    voxel_mm: wp.vec3
+    source: wp.array(dtype=wp.vec3)
+    pixel0: wp.array(dtype=wp.vec3)
+    u: wp.array(dtype=wp.vec3)
+    v: wp.array(dtype=wp.vec3)
+
+
 @wp.func
-def _ray(
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    view: int,
-    j: int,
-    i: int,
-) -> wp.vec3:
+def _ray(rays: RayGeometry, view: int, j: int, i: int) -> wp.vec3:
     """Direction ``p - s`` from the source to the centre of pixel (row j, column i)."""
-    p = pixel0[view] + float(i) * u[view] + float(j) * v[view]
-    return p - source[view]
+    p = rays.pixel0[view] + float(i) * rays.u[view] + float(j) * rays.v[view]
+    return p - rays.source[view]
 
 
 @wp.func
@@ -135,11 +140,7 @@ def _wanted(dz: float, direction: int) -> bool:
 @wp.kernel
 def siddon_forward(
     volume: wp.array3d(dtype=float),
-    voxel_mm: wp.vec3,
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
+    rays: RayGeometry,
     view_offset: int,
     out_offset: int,
     nz: int,
@@ -168,8 +169,8 @@ def siddon_forward(
     """
     k, j, i = wp.tid()
     view = view_offset + k
-    s = source[view]
-    d = _ray(source, pixel0, u, v, view, j, i)
+    s = rays.source[view]
+    d = _ray(rays, view, j, i)
     if not _wanted(d[2], direction):
         return
     ny = volume.shape[1]
@@ -234,7 +235,7 @@ def siddon_forward(
                 if ix < 0 or ix >= nx or iy < 0 or iy >= ny or iz < z_lo or iz >= z_hi:
                     break
     if last != 0:
-        out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+        out[out_offset + k, j, i] = acc * _mm_length(d, rays.voxel_mm)
     else:
         accum[k, j, i] = acc
 
@@ -242,11 +243,7 @@ def siddon_forward(
 @wp.kernel
 def siddon_adjoint(
     projections: wp.array3d(dtype=float),
-    voxel_mm: wp.vec3,
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
+    rays: RayGeometry,
     view_offset: int,
     z_lo: int,
     z_hi: int,
@@ -264,8 +261,8 @@ def siddon_adjoint(
     if value == 0.0:
         return
     view = view_offset + k
-    s = source[view]
-    d = _ray(source, pixel0, u, v, view, j, i)
+    s = rays.source[view]
+    d = _ray(rays, view, j, i)
     ny = volume.shape[1]
     nx = volume.shape[2]
     n = wp.vec3(float(nx), float(ny), float(volume.shape[0]))
@@ -273,7 +270,7 @@ def siddon_adjoint(
     a = rng[0]
     a_max = rng[1]
     if a < a_max:
-        scale = value * _mm_length(d, voxel_mm)
+        scale = value * _mm_length(d, rays.voxel_mm)
         p = s + a * d
         ix = _start_index(p[0], d[0], 0, nx)
         iy = _start_index(p[1], d[1], 0, ny)
@@ -281,6 +278,9 @@ def siddon_adjoint(
         sx = int(wp.sign(d[0]))
         sy = int(wp.sign(d[1]))
         sz = int(wp.sign(d[2]))
+        # the same walk as siddon_forward's, written out on purpose: it is the hottest loop of
+        # both kernels and a shared wp.func would carry the walk's state (indices, crossings) in and
+        # out of every step; the adjointness tests keep the two walks identical
         ax = _next_crossing(ix, s[0], d[0])
         ay = _next_crossing(iy, s[1], d[1])
         az = _next_crossing(iz, s[2], d[2])
@@ -365,11 +365,7 @@ def _ray_steps(n_steps: int, step_mm: float, chord_mm: float) -> int:
 @wp.kernel
 def raymarch_forward(
     volume: wp.array3d(dtype=float),
-    voxel_mm: wp.vec3,
-    source: wp.array(dtype=wp.vec3),
-    pixel0: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
+    rays: RayGeometry,
     n_steps: int,
     step_mm: float,
     view_offset: int,
@@ -400,8 +396,8 @@ def raymarch_forward(
     """
     k, j, i = wp.tid()
     view = view_offset + k
-    s = source[view]
-    d = _ray(source, pixel0, u, v, view, j, i)
+    s = rays.source[view]
+    d = _ray(rays, view, j, i)
     if not _wanted(d[2], direction):
         return
     # the whole grid's support (nz planes), whichever slab this launch holds
@@ -413,7 +409,7 @@ def raymarch_forward(
         acc = accum[k, j, i]
     step = float(0.0)
     if a_min < a_max:
-        n_steps = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, voxel_mm))
+        n_steps = _ray_steps(n_steps, step_mm, (a_max - a_min) * _mm_length(d, rays.voxel_mm))
         step = (a_max - a_min) / float(n_steps)
         m_first = int(0)
         m_stop = n_steps
@@ -447,7 +443,7 @@ def raymarch_forward(
     if last != 0:
         if a_min < a_max:
             acc = acc * step
-        out[out_offset + k, j, i] = acc * _mm_length(d, voxel_mm)
+        out[out_offset + k, j, i] = acc * _mm_length(d, rays.voxel_mm)
     else:
         accum[k, j, i] = acc
 

@@ -307,6 +307,9 @@ def _best_sub_move(costs: wp.array2d(dtype=wp.float64), neigh: wp.array2d(dtype=
                             lk_log[c, scratch + 1] = 1
                             return gain
                 else:
+                    # the other orientation of the 3-opt sub-move: the same gain test and log
+                    # writes as above, kept inline (a wp.func would need the log row and the
+                    # early return threaded through it)
                     if not _between(pos, c, t2, t5, t3, fwd, n):
                         continue
                     for s6 in range(2):

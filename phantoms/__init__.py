@@ -19,24 +19,7 @@ from .shepp_logan import (
 from .markers import PMMA_DENSITY_PER_MM, STEEL_DENSITY_PER_MM, MarkerPhantom, marker_phantom
 from .sine import DEFAULT_MTF_FREQUENCIES, SineLayout, SinePhantom, sine_phantom
 
-__all__ = [
-    "Ellipsoid",
-    "Cylinder",
-    "EllipsoidPhantom",
-    "Phantom",
-    "euler_zxz",
-    "ball",
-    "cylinder",
-    "shepp_logan_3d",
-    "SHEPP_LOGAN_3D_TABLE",
-    "SHEPP_LOGAN_DENSITIES",
-    "MODIFIED_SHEPP_LOGAN_DENSITIES",
-    "sine_phantom",
-    "SinePhantom",
-    "SineLayout",
-    "DEFAULT_MTF_FREQUENCIES",
-    "MarkerPhantom",
-    "marker_phantom",
-    "STEEL_DENSITY_PER_MM",
-    "PMMA_DENSITY_PER_MM",
-]
+from . import analytic, markers, shepp_logan, sine  # noqa: E402  (their __all__ lists, once)
+
+# each module lists its public names once; the package exports them all
+__all__ = [*analytic.__all__, *shepp_logan.__all__, *sine.__all__, *markers.__all__]

@@ -15,6 +15,7 @@ Units: mm, rad, s.
 
 from cbct.lazy import lazy_exports  # the foundation's loader (imports nothing of the CT layer)
 
+# (a table of names, as robots/__init__.py and cbct/__init__.py have theirs; the loader is cbct.lazy)
 # public name -> module (imported on first access, so `import planning` stays light)
 _LAZY = {
     "UTR_LIMITS": "planning.costs",

@@ -73,6 +73,8 @@ class PlanResult:
     info : dict
     """
 
+    # TourResult's fields plus the branches: a record of its own (its order indexes views and
+    # branches), not a subclass, so that each result's fields read in one place
     order: np.ndarray
     branches: np.ndarray
     cost: float

@@ -30,7 +30,7 @@ import numpy as np
 from cbct.device import cpu_parallel_map, cpu_workers, resolve_device
 
 from .branch_cut import merge_union
-from .held_karp import held_karp_tour
+from .tours import held_karp_tour, nearest_neighbour_tour
 
 __all__ = ["local_search_tour", "merge_tours", "neighbour_lists", "alpha_neighbour_lists", "fast_tsp_available"]
 
@@ -143,19 +143,6 @@ def _alpha_values(costs: np.ndarray, pi: np.ndarray) -> np.ndarray:
     return alpha
 
 
-def _nearest_neighbour(costs: np.ndarray, first: int) -> np.ndarray:
-    n = costs.shape[0]
-    visited = np.zeros(n, dtype=bool)
-    tour = np.empty(n, dtype=np.int64)
-    cur = first
-    for k in range(n):
-        tour[k] = cur
-        visited[cur] = True
-        if k < n - 1:
-            cur = int(np.argmin(np.where(visited, np.inf, costs[cur])))
-    return tour
-
-
 def _fast_tsp_tour(costs: np.ndarray, seconds: float):
     import fast_tsp
 
@@ -246,7 +233,7 @@ def local_search_tour(costs: np.ndarray, time_limit: float | None = 1.0, initial
         info["seeded_by"] = "fast-tsp"
         info["fast_tsp_cost"] = _cost(costs, start)
     if start is None:
-        start = _nearest_neighbour(costs, 0)
+        start = nearest_neighbour_tour(costs, 0)
     if n < 8:
         # too small for the kernel's moves (and trivial for dynamic programming)
         info["seeded_by"] = "held_karp"
@@ -351,7 +338,7 @@ def _ils_chains(costs, start, time_limit, seed, kicks, chains, k_neighbours, rou
             tours[c] = np.roll(start, int(rng.integers(n)))
         else:
             # diverse tours (to merge): nearest neighbour from other first cities
-            tours[c] = _nearest_neighbour(costs, int(rng.integers(n)))
+            tours[c] = nearest_neighbour_tour(costs, int(rng.integers(n)))
     seg_max = max(1, min(int(kick_segment), n // 10))
     with wp.ScopedDevice(dev):
         d_costs = wp.array(costs, dtype=wp.float64)

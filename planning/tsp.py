@@ -46,7 +46,7 @@ import numpy as np
 # solver times exclude a first run's Warp kernel compilation (the local search is a Warp kernel)
 from cbct.device import seconds_since as _elapsed
 
-from .held_karp import held_karp_tour
+from .tours import held_karp_tour, nearest_neighbour_tour
 
 __all__ = [
     "TourResult",
@@ -536,28 +536,13 @@ def solve_branch_and_bound(costs, open_path: bool = False, start=None, to_the_ri
 # nearest neighbour
 
 
-def _nearest_neighbour_tour(m: np.ndarray, first: int) -> np.ndarray:
-    size = m.shape[0]
-    visited = np.zeros(size, dtype=bool)
-    tour = np.empty(size, dtype=np.int64)
-    cur = first
-    for k in range(size):
-        tour[k] = cur
-        visited[cur] = True
-        if k == size - 1:
-            break
-        row = np.where(visited, np.inf, m[cur])
-        cur = int(np.argmin(row))
-    return tour
-
-
 def solve_nearest_neighbour(costs, open_path: bool = False, start=None) -> TourResult:
     """Nearest-neighbour order: from ``start`` (default view 0) always go to the closest
     unvisited view. For a free-start open path the walk starts at the depot, i.e. at view 0."""
     t0 = time.perf_counter()
     prob = _Problem(costs, open_path, start)
     first = prob.size - 1 if prob.open_path else (prob.start or 0)
-    tour = _nearest_neighbour_tour(prob.tour_matrix, first)
+    tour = nearest_neighbour_tour(prob.tour_matrix, first)
     return prob.result(tour, 0.0, t0, "nearest")
 
 

@@ -9,6 +9,7 @@ solver, room placement), :mod:`robots.calibration` (chapter 2 calibration), :mod
 
 from cbct.lazy import lazy_exports  # the foundation's loader (imports nothing of the CT layer)
 
+# (a table of names, as planning/__init__.py and cbct/__init__.py have theirs; the loader is cbct.lazy)
 # public name -> module (imported on first access, so `import robots` stays light)
 _LAZY = {
     "DHChain": "robots.chain",

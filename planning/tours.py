@@ -1,14 +1,15 @@
-"""Held–Karp dynamic programming: the optimal closed tour of a small cost matrix.
+"""Small tours every solver uses: Held–Karp dynamic programming (the optimal closed tour of a
+small cost matrix) and the nearest-neighbour tour.
 
-Used by :func:`planning.tsp.solve_held_karp` and, for tiny instances, by the local search and
-the exact solver; it imports no other solver module (so they depend on it in one direction).
+Used by :mod:`planning.tsp` and :mod:`planning.local_search`; it imports no other solver module,
+so they depend on it in one direction.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["held_karp_tour"]
+__all__ = ["held_karp_tour", "nearest_neighbour_tour"]
 
 
 def held_karp_tour(m: np.ndarray):
@@ -49,3 +50,18 @@ def held_karp_tour(m: np.ndarray):
         tour.append(last)
     tour = np.array([0] + [t + 1 for t in reversed(tour)])
     return tour, cost
+
+
+def nearest_neighbour_tour(costs: np.ndarray, first: int) -> np.ndarray:
+    """Greedy closed tour from ``first``: always on to the cheapest unvisited city (ties: the
+    lowest index); int64 ``(n,)``."""
+    n = costs.shape[0]
+    visited = np.zeros(n, dtype=bool)
+    tour = np.empty(n, dtype=np.int64)
+    cur = first
+    for k in range(n):
+        tour[k] = cur
+        visited[cur] = True
+        if k < n - 1:
+            cur = int(np.argmin(np.where(visited, np.inf, costs[cur])))
+    return tour
