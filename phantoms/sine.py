@@ -145,6 +145,8 @@ class SinePhantom:
         yz = (fz[:, None] * fy[None, :]).astype(np.float32)
         return np.multiply(yz[:, :, None], px.astype(np.float32)[None, None, :])
 
+    # the same signature as EllipsoidPhantom.line_integrals on purpose: both answer the Phantom
+    # protocol the study and the CLI call
     def line_integrals(
         self,
         geometry: Geometry,

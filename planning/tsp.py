@@ -89,6 +89,8 @@ class TourResult:
         Solver-specific extras (node counts, rounds, ...).
     """
 
+    # (planning.gtsp.PlanResult and planning.imaging's plan repeat some of these fields: records
+    # of their own, each readable in one place)
     order: np.ndarray
     cost: float
     lower_bound: float
