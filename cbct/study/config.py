@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["StudyCase", "StudyConfig", "default_cases", "load_study_config", "config_fingerprint", "METRIC_NAMES",
+__all__ = ["StudyCase", "StudyConfig", "default_cases", "correction_cases", "load_study_config", "config_fingerprint", "METRIC_NAMES",
            "REFERENCE_SOURCE_TO_ISOCENTRE_MM", "REFERENCE_ISOCENTRE_TO_DETECTOR_MM", "REFERENCE_PIXEL_PITCH_MM",
            "REFERENCE_DETECTOR", "REFERENCE_SIZE", "REFERENCE_VIEWS", "REFERENCE_RAY_STEPS"]
 
@@ -54,6 +54,10 @@ class StudyCase:
     (:func:`cbct.study.errors.error_levers`).
     ``kind="robot"``: robot-derived errors (``robots.errors.robot_derived_geometry``) with the
     options in ``robot`` (e.g. ``{"dh_residual_mm": 0.05, "encoder": True}``).
+    ``correction``: how the reconstruction learns the actual poses (:mod:`cbct.pose_correction`):
+    ``"none"`` (default: it uses the nominal ones), ``"markers"`` (a marker-phantom calibration
+    scan along the same poses, :func:`cbct.calibrate_from_markers`) or ``"refine"``
+    (marker-free, from the scan itself, :func:`cbct.refine_poses`).
     """
 
     number: int
@@ -65,8 +69,14 @@ class StudyCase:
     source_lever_mm: float = 0.0
     detector_lever_mm: float = 0.0
     pivots: str = "robots"
+    correction: str = "none"
 
     def __post_init__(self):
+        from ..pose_correction import CORRECTIONS
+
+        if self.correction not in CORRECTIONS:
+            raise ValueError(f"case {self.number}: correction: expected one of {', '.join(CORRECTIONS)}, "
+                             f"got {self.correction!r}")
         if self.pivots not in ("robots", "self"):
             raise ValueError(f"case {self.number}: pivots: expected 'robots' or 'self', got {self.pivots!r}")
         if self.kind not in ("uniform", "robot"):
@@ -85,6 +95,10 @@ class StudyCase:
         return self.kind == "uniform" and self.position_mm == 0 and self.orientation_rad == 0
 
     def describe(self) -> str:
+        suffix = {"none": "", "markers": " + marker calibration", "refine": " + refinement"}[self.correction]
+        return self._describe_errors() + suffix
+
+    def _describe_errors(self) -> str:
         if self.kind == "robot":
             opts = ", ".join(f"{k}={v}" for k, v in sorted(self.robot.items()))
             return f"robot-derived errors ({opts})" if opts else "robot-derived errors"
@@ -140,13 +154,23 @@ def default_cases() -> list[StudyCase]:
     return [StudyCase(c.number, c.description, "uniform", c.position_mm, c.orientation_rad) for c in table_5_1_cases()]
 
 
+def correction_cases() -> list[StudyCase]:
+    """Case 6 corrected: 7 "6 + marker calibration" and 8 "6 + refinement" (the same errors as
+    case 6 at every seed).  They are in the default case table but run only when named in
+    ``cases`` (each costs a calibration scan or a refinement)."""
+    six = {c.number: c for c in default_cases()}[6]
+    return [dataclasses.replace(six, number=7, name="6 + marker calibration", correction="markers"),
+            dataclasses.replace(six, number=8, name="6 + refinement", correction="refine")]
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """Everything a study run depends on (sizes in voxels/pixels, lengths in mm).
 
     ``detector=None`` crops the reference pitch's detector to just cover the volume's field of
     view (plus ``detector_margin_px``).  ``cases`` lists case numbers to run from ``case_table``
-    (default: Table 5-1).  Seeds are ``seed, seed + 1, ...``.
+    (default: Table 5-1's six; the table also holds :func:`correction_cases` 7 and 8, which run
+    when named).  Seeds are ``seed, seed + 1, ...``.
 
     ``noise_i0`` (photons per pixel without attenuation) adds transmission noise
     (:func:`cbct.noise.transmission_noise`, with ``noise_electronic_sigma`` counts of Gaussian
@@ -267,7 +291,7 @@ class StudyConfig:
         if self.cases is not None and not (isinstance(self.cases, (tuple, list))
                                            and all(_positive_int(c) for c in self.cases)):
             raise ValueError(f"cases: expected case numbers, got {self.cases!r}")
-        table = self.case_table if self.case_table is not None else tuple(default_cases())
+        table = self.case_table if self.case_table is not None else tuple(default_cases() + correction_cases())
         numbers = [c.number for c in table]
         if len(set(numbers)) != len(numbers):
             raise ValueError(f"cases: case numbers must be unique, got {numbers}")
@@ -291,8 +315,9 @@ class StudyConfig:
         return cls(**base)
 
     def selected_cases(self) -> list[StudyCase]:
-        if self.cases is None:
-            return list(self.case_table)
+        if self.cases is None:  # every case but the built-in correction cases, which run when named
+            builtin = correction_cases()
+            return [c for c in self.case_table if c not in builtin]
         by_number = {c.number: c for c in self.case_table}
         return [by_number[n] for n in self.cases]
 
@@ -342,7 +367,7 @@ def load_study_config(path: str, **overrides) -> StudyConfig:
     for key in ("detector", "pixel_pitch_mm", "cases", "mtf_frequencies"):
         if key in study and isinstance(study[key], list):
             study[key] = tuple(study[key])
-    table = {c.number: c for c in default_cases()}
+    table = {c.number: c for c in default_cases() + correction_cases()}
     cases = data.get("case", [])
     if not isinstance(cases, list):
         raise ValueError(f"{path}: 'case' must be an array of tables ([[case]])")
@@ -371,6 +396,7 @@ def _case_from_toml(path: str, k: int, entry: dict) -> StudyCase:
         raise ValueError(f"{where}: number: expected a positive integer, got {number!r}")
     kind = entry.pop("kind", "uniform")
     name = str(entry.pop("name", f"case {number}"))
+    correction = {"correction": entry.pop("correction")} if "correction" in entry else {}
     if kind == "uniform":
         if "position_um" in entry and "position_mm" in entry:
             raise ValueError(f"{where}: give position_um or position_mm, not both")
@@ -381,10 +407,11 @@ def _case_from_toml(path: str, k: int, entry: dict) -> StudyCase:
             levers["pivots"] = entry.pop("pivots")
         if entry:
             raise ValueError(f"{where}: unknown key {sorted(entry)[0]!r} for a uniform case (expected number, name, "
-                             "kind, position_um/position_mm, orientation_deg, pivots, source_lever_mm, detector_lever_mm)")
-        return StudyCase(number, name, "uniform", position, orientation, **levers)
+                             "kind, position_um/position_mm, orientation_deg, pivots, source_lever_mm, detector_lever_mm, "
+                             "correction)")
+        return StudyCase(number, name, "uniform", position, orientation, **levers, **correction)
     if kind == "robot":
-        return StudyCase(number, name, "robot", robot=entry)
+        return StudyCase(number, name, "robot", robot=entry, **correction)
     raise ValueError(f"{where}: kind: expected 'uniform' or 'robot', got {kind!r}")
 
 
@@ -398,6 +425,12 @@ def config_fingerprint(config: StudyConfig) -> str:
     """A short hash of everything a result depends on; ``partial/`` files carry it, and
     ``resume`` reuses only those whose fingerprint matches."""
     d = config.to_dict()
+    # the correction cases and the correction field leave the fingerprints of runs without them
+    # as they were before (so those runs resume)
+    selected = {c.number for c in config.selected_cases()}
+    builtin = [dataclasses.asdict(c) for c in correction_cases()]
+    d["case_table"] = [{k: v for k, v in c.items() if not (k == "correction" and v == "none")}
+                       for c in d["case_table"] if not (c in builtin and c["number"] not in selected)]
     if config.noise_i0 is None:
         for key in NOISE_KEYS:
             d.pop(key)

@@ -121,7 +121,7 @@ def predicted_jitter_mtf(case: StudyCase, nominal: Geometry, frequencies_lp_per_
     in-plane turn (they move rays in proportion to the distance from the detector centre, which
     is small for the pattern near the isocentre).  None for robot-derived cases.
     """
-    if case.kind != "uniform":
+    if case.kind != "uniform" or case.correction != "none":  # a corrected case's errors are mostly gone
         return None
     sid = float(np.mean(nominal.source_to_isocentre_mm))
     sdd = float(np.mean(nominal.source_to_detector_mm))

@@ -11,13 +11,14 @@ __all__ = ["noise_seed", "study_noise", "noise_summary"]
 
 # (robots.errors.draw_unit_errors: default_rng(seed)) and the two scans from each other
 _NOISE_TAG = 0x6E6F697365  # "noise"
-_NOISE_SCANS = {"scan": 1, "mtf": 2}
+_NOISE_SCANS = {"scan": 1, "mtf": 2, "markers": 3}
 _NOISE_KEYS = ("noise_i0", "noise_electronic_sigma", "noise_density")
 
 
 def noise_seed(seed: int, scan: str = "scan") -> int:
     """The :func:`cbct.noise.transmission_noise` seed of study seed ``seed``, for the phantom's
-    scan (``"scan"``) or the sine phantom's MTF scan (``"mtf"``): a hash of both, independent of
+    scan (``"scan"``), the sine phantom's MTF scan (``"mtf"``) or the marker-calibration scan
+    (``"markers"``): a hash of both, independent of
     the positioning-error draws of the same seed and the same for every case."""
     return int(np.random.SeedSequence([_NOISE_TAG, _NOISE_SCANS[scan], int(seed)]).generate_state(1, np.uint64)[0])
 

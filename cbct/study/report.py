@@ -162,6 +162,15 @@ def _sentence(c: dict, results: dict) -> str:
         text += f"; the MTF is at most {drop.max():.3f} below the error-free one"
         if noise:
             text += " (noise included)"
+    residual = c.get("correction_residuals")
+    if residual:
+        how = {"markers": "the marker calibration", "refine": "the refinement"}.get(c.get("correction"), "the correction")
+        text += (f"; after {how} the poses are off by {residual['residual_source_mm_mean']['mean']:.3g} mm (source), "
+                 f"{residual['residual_detector_mm_mean']['mean']:.3g} mm (detector centre) and "
+                 f"{residual['residual_orientation_deg_mean']['mean']:.3g} deg on average "
+                 f"({residual['correction_seconds']['mean']:.3g} s); with the actual poses known exactly FDK would "
+                 f"reach e = {residual['known_poses_relative_error_percent']['mean']:.3f}% (a perturbed trajectory's "
+                 "sampling differs from the gold standard's circle)")
     return text + "."
 
 
@@ -195,7 +204,7 @@ def _comparison(results: dict) -> list[str]:
     verdict(3, 5, "Adding orientation error does not help (3 <= 5)", strict=False)
     verdict(4, 3, "Going from 500 to 1000 um costs more than adding 0.1 deg (4 < 3)")
     if 6 in e:
-        worst = max(e, key=e.get)
+        worst = max((n for n in e if by_case[n].get("correction", "none") == "none"), key=e.get)
         checks.append(f"- The uncalibrated case 6 is {'the worst' if worst == 6 else 'not the worst'} "
                       f"({e[6]:.3f}%; in Table 5-2 it is the worst at 5.41%).")
     calibrated = [n for n in (2, 3, 4, 5) if n in by_case]
@@ -205,6 +214,11 @@ def _comparison(results: dict) -> list[str]:
                       "(Table 5-2: >= 0.998).")
     if 6 in e and 2 in e and e[2] > 0:
         checks.append(f"- Case 6 over case 2 relative error: {e[6] / e[2]:.1f}x here, {5.412 / 0.392:.1f}x in Table 5-2.")
+    for n, c in sorted(by_case.items()):
+        if c.get("correction", "none") != "none" and 2 in e and e[2] > 0:
+            checks.append(f"- Case {n} ({c['description']}) over case 2: {e[n] / e[2]:.2f}x"
+                          + (f" (case 6 uncorrected: {e[6] / e[2]:.2f}x)" if 6 in e else "")
+                          + "; the dissertation has no corrected case.")
     notes = ["", "Why our errors are larger than Table 5-2's: each position error moves every ray of a view where it "
              "crosses the isocentre by a random amount of the order of the bound (for +-500 um about +-0.5 mm, more "
              "than a detector pixel), which blurs and streaks sharp edges. The modified Shepp-Logan phantom has "

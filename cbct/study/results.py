@@ -56,6 +56,10 @@ def summarise(config, cases, records, gold, grid, nominal, device, seconds) -> d
             # per seed (in the order of "seeds"), for paired comparisons between cases (common random numbers)
             "per_seed_vs_gold": {k: [r["vs_gold"][k] for r in mine] for k in METRIC_NAMES},
         }
+        entry["correction"] = case.correction
+        if case.correction != "none":
+            scalars = [k for k, v in mine[0]["correction"].items() if isinstance(v, (int, float))]
+            entry["correction_residuals"] = {k: stats([r["correction"][k] for r in mine]) for k in scalars}
         if case.kind == "robot":
             entry["robot"] = case.robot
             entry["errors"] = {k: stats([r["errors"][k] for r in mine]) for k in mine[0]["errors"]}

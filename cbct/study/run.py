@@ -92,7 +92,7 @@ class StudyScan:
                                               else self.sine.line_integrals(self.mtf_geometry, device=self.device))
         return self.nominal_projections[scan]
 
-    def mtf_of(self, actual_mtf_geometry, stage, noise_seed_of=None):
+    def mtf_of(self, actual_mtf_geometry, stage, noise_seed_of=None, recon_geometry=None):
         from .. import fdk
         from .. import metrics as m
         from .noise import study_noise
@@ -101,7 +101,7 @@ class StudyScan:
         projections = sine.line_integrals(actual_mtf_geometry, device=self.device, progress=stage)
         if noise_seed_of is not None:
             projections += study_noise(self.nominal_of("mtf"), self.config, noise_seed_of, "mtf")
-        rec = fdk(projections, self.mtf_geometry, slab, **self.recon_kwargs)
+        rec = fdk(projections, self.mtf_geometry if recon_geometry is None else recon_geometry, slab, **self.recon_kwargs)
         full = np.zeros(sine.grid.shape, dtype=np.float32)
         full[z0 : z0 + slab.nz, y0 : y0 + slab.ny, :] = rec
         return m.mtf(full, sine.layout, reference=sine.volume, half_band=self.config.mtf_half_band), rec
@@ -136,7 +136,13 @@ class StudyScan:
             raise RuntimeError(f"case {case.number}, seed {seed}: projections contain non-finite values")
         if self.noisy:
             projections += study_noise(self.nominal_of("scan"), self.config, seed)
-        volume = fdk(projections, self.nominal, grid, **self.recon_kwargs)
+        # the poses the reconstruction uses: nominal, or as a marker calibration / refinement finds them
+        from ..pose_correction import corrected_geometry, transfer_poses
+        from .noise import noise_seed
+
+        recon_geometry, correction = corrected_geometry(case.correction, projections, self.nominal, actual, grid,
+                                                        seed=noise_seed(seed, "markers"), device=self.device)
+        volume = fdk(projections, recon_geometry, grid, **self.recon_kwargs)
         record = {
             "case": case.number, "seed": seed,
             "vs_gold": _metrics(volume, gold_volume, self.mask_slice, self.mask,
@@ -145,9 +151,19 @@ class StudyScan:
                                    f"case {case.number}, seed {seed} vs the phantom"),
             "errors": info,
         }
+        if case.correction != "none":
+            # the best any correction can do: the actual poses known exactly (FDK of a perturbed
+            # trajectory still differs from the gold standard's circle at sharp edges)
+            known = fdk(projections, actual, grid, **self.recon_kwargs)
+            correction["known_poses_relative_error_percent"] = _metrics(known, gold_volume, self.mask_slice,
+                                                                        self.mask)["relative_error_percent"]
+            record["correction"] = correction
         if self.sine is not None:
             mtf_actual, _ = actual_geometry(case, self.mtf_geometry, seed)
-            result, _ = self.mtf_of(mtf_actual, None, seed if self.noisy else None)
+            # the MTF scan has the same poses on a cropped detector: the same corrections carry over
+            mtf_recon = None if case.correction == "none" else transfer_poses(recon_geometry, self.mtf_geometry,
+                                                                               self.nominal)
+            result, _ = self.mtf_of(mtf_actual, None, seed if self.noisy else None, recon_geometry=mtf_recon)
             record["mtf"] = [float(v) for v in result.mtf]
             record["mtf_raw"] = [float(v) for v in result.raw]
         record["seconds"] = seconds_since(t0)  # compute time: a first run's kernel compilation excluded
