@@ -35,6 +35,31 @@ from planning import gtsp, tsp
 DISSERTATION_TABLE_4_1 = {5: 0.049, 9: 0.855, 10: 8.35, 11: 90.958, 12: 18.191 * 60, 13: 3.94 * 3600,
                           14: 2.29 * 86400, 15: 34.48 * 86400}
 DISSERTATION_TABLE_4_2 = {30: 0.006, 50: 0.037, 80: 0.405, 100: 1.663, 150: 13.351, 200: 68.479}
+#: the dissertation's Figure 4-3 cost matrix (10 views, seconds; 99999 on the diagonal as printed)
+DISSERTATION_FIG_4_3 = np.array(
+    [
+        [99999, 1.941, 1.725, 1.288, 2.173, 1.983, 1.124, 1.508, 1.930, 2.813],
+        [1.941, 99999, 2.484, 1.774, 0.963, 1.068, 1.865, 1.773, 2.225, 2.041],
+        [1.725, 2.484, 99999, 2.668, 2.201, 3.219, 1.055, 1.044, 1.185, 4.192],
+        [1.288, 1.774, 2.668, 99999, 2.018, 1.819, 2.049, 1.957, 2.409, 1.858],
+        [2.173, 0.963, 2.201, 2.018, 99999, 1.352, 1.866, 1.556, 1.942, 2.325],
+        [1.983, 1.068, 3.219, 1.819, 1.352, 99999, 2.601, 2.508, 2.960, 2.036],
+        [1.124, 1.865, 1.055, 2.049, 1.866, 2.601, 99999, 1.031, 1.586, 3.574],
+        [1.508, 1.773, 1.044, 1.957, 1.556, 2.508, 1.031, 99999, 1.206, 3.481],
+        [1.930, 2.225, 1.185, 2.409, 1.942, 2.960, 1.586, 1.206, 99999, 3.933],
+        [2.813, 2.041, 4.192, 1.858, 2.325, 2.036, 3.574, 3.481, 3.933, 99999],
+    ]
+)
+
+
+def figure_4_3_row() -> dict:
+    """The optimum of the dissertation's Figure 4-3 matrix (brute force, proven) and what Little's
+    branch and bound with the to-the-right variation returns on it."""
+    exact = tsp.solve_brute_force(DISSERTATION_FIG_4_3)
+    ttr = tsp.solve_branch_and_bound(DISSERTATION_FIG_4_3, to_the_right=True)
+    return _row("fig-4-3", 10, exact.seconds, method="brute force (the dissertation's Figure 4-3 matrix)",
+                cost=exact.cost, optimal=True, order=[int(i) for i in exact.order],
+                to_the_right_seconds=ttr.cost, to_the_right_lower_bound=ttr.lower_bound)
 
 
 def _instance(n, seed):
@@ -251,7 +276,9 @@ def run(quick: bool = False, device=None) -> list[dict]:
         if quick:
             break
 
-    # Table 4-4: 20 random views
+    rows.append(figure_4_3_row())
+
+    # Table 4-4: 20 random views (synthetic: the dissertation's views are not available)
     for seed in range(1 if quick else 5):
         q = pc.random_configurations(20, rng=seed)
         c = pc.move_time_matrix(q)

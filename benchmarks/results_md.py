@@ -33,6 +33,9 @@ def _fmt(value) -> str:
 # row keys shown in the note column (planner rows carry their solution's quality), in this order
 DETAILS = [("method", "{}"), ("seed", "seed {}"), ("cost", "cost {:.6g} s"), ("lower_bound", "bound {:.6g} s"),
            ("gap_percent", "gap {:.3g}%"), ("optimal", None), ("nearest_branch_cost", "nearest-branch {:.5g} s"),
+           ("given_order_seconds", "random (given) order {:.4g} s"), ("optimised_seconds", "optimised {:.4g} s"),
+           ("to_the_right_seconds", "to-the-right {:.4g} s"),
+           ("dissertation_random", "Table 4-4: random {:.4g} s"), ("dissertation_optimised", "optimised {:.4g} s"),
            ("dissertation_seconds", "dissertation {:.4g} s")]
 
 
@@ -120,6 +123,25 @@ def section(payload: dict, source: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def planning_note() -> str:
+    """What the planner rows compare: the views' origin, and the optimum of the dissertation's
+    Figure 4-3 matrix (a property of the matrix, computed when this file is generated)."""
+    from benchmarks.bench_planning import figure_4_3_row
+
+    fig = figure_4_3_row()
+    order = " -> ".join(str(i + 1) for i in fig["order"])
+    return ("**Planner rows.** The dissertation's views are not available: every `table-4-1`, `table-4-2`, `table-4-4`, "
+            "`exact` and `heuristic` instance is synthetic, UTR joint configurations drawn uniformly over the joint "
+            "ranges of its chapter-2 calibration (`planning.costs.random_configurations`, seeded) with Table 4-3's "
+            "move-time limits, so times compare like with like (same sizes, same solver classes) but the tours are "
+            "not the dissertation's; `gtsp` rows use synthetic IK branch families (`planning.gtsp.synthetic_branches`). "
+            "`table-4-4` rows give the random (given) order's and the optimised order's imaging times beside Table "
+            "4-4's 56.18 s and 25.11 s. The dissertation's own Figure 4-3 cost matrix (10 views) has the proven "
+            f"optimum {fig['cost']:.3f} s (brute force, tour {order}); Little's branch and bound with the "
+            f"to-the-right variation returns {fig['to_the_right_seconds']:.3f} s on it (bound "
+            f"{fig['to_the_right_lower_bound']:.3f} s). Computed when this file was generated, not timed.\n")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.results_md", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="JSON files written by python -m benchmarks --json")
@@ -130,6 +152,7 @@ def main(argv=None) -> int:
     if args.preamble:
         with open(args.preamble, encoding="utf-8") as fh:
             parts.append(fh.read().rstrip() + "\n")
+    parts.append(planning_note())
     for path in args.runs:
         try:
             with open(path, encoding="utf-8") as fh:

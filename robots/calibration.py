@@ -74,6 +74,14 @@ UTR_TABLE_DEVIATIONS = {
 }
 _DATASET_NAMES = {"unloaded": "UTR 50 point unloaded", "5kg": "UTR 50 point 5kg load", "28kg": "UTR 50 point 28kg load"}
 
+#: the joints whose DH deviations chapter 2 fits for the UTR: 1-4 (16 deviations + 6 transform = 22)
+UTR_DISSERTATION_JOINTS = (1, 2, 3, 4)
+#: the payload of each UTR dataset (kg)
+UTR_PAYLOAD_KG = {"unloaded": 0.0, "5kg": 5.0, "28kg": 28.0}
+UTR_FULL_PAYLOAD_KG = 28.0
+#: the FEA's worst-case end-effector deflection (chapter 2: 250 um; 140 um in a typical loading), mm
+UTR_DEFLECTION_WORST_MM = 0.25
+
 # relative singular value below which a parameter combination counts as not identifiable
 IDENTIFIABILITY_RTOL = 1e-6
 _DEG = np.pi / 180.0
@@ -114,15 +122,19 @@ def _positions(chain: DHChain, q, probe_mm, delta_table=None, transform=None) ->
 
 
 def simulate_measurements(chain: DHChain, q, true_deviation, measurement_transform, noise_mm: float, rng,
-                          probe_mm=None) -> tuple[np.ndarray, np.ndarray]:
+                          probe_mm=None, deflection=None) -> tuple[np.ndarray, np.ndarray]:
     """Probe positions a measuring arm would report for the robot with ``true_deviation``.
 
-    Returns ``(measured, exact)`` (N, 3) in the measuring frame (mm): ``exact`` is noise-free,
-    ``measured`` adds isotropic Gaussian noise whose 3-D RMS is ``noise_mm`` (per-axis sigma
-    ``noise_mm / sqrt(3)``).
+    ``deflection(q)`` (optional) gives an effect the rigid DH model does not have, as a
+    displacement ``(N, 3)`` of the probe in the robot's base frame (mm), e.g.
+    :func:`utr_payload_deflection`.  Returns ``(measured, exact)`` (N, 3) in the measuring frame
+    (mm): ``exact`` is noise-free, ``measured`` adds isotropic Gaussian noise whose 3-D RMS is
+    ``noise_mm`` (per-axis sigma ``noise_mm / sqrt(3)``).
     """
     rng = np.random.default_rng(rng)
     exact = _positions(chain, q, probe_mm, true_deviation, measurement_transform)
+    if deflection is not None:
+        exact = exact + deflection(q) @ measurement_transform[:3, :3].T
     noise = rng.normal(scale=float(noise_mm) / np.sqrt(3.0), size=exact.shape)
     return exact + noise, exact
 
@@ -196,6 +208,12 @@ class CalibrationResult:
     regularisation: float
     nfev: int
     truth: dict | None = field(default=None)
+    fitted: np.ndarray | None = field(default=None)  # (n, 4) bool: the DH deviations that were fitted
+
+    @property
+    def n_parameters(self) -> int:
+        """Parameters fitted: the 6 of the measuring-frame transform plus the fitted DH deviations."""
+        return 6 + int(self.fitted.sum() if self.fitted is not None else self.dh_deviation.size)
 
     def summary(self) -> dict:
         """RMS (eq. 2.11) and peak (eq. 2.12) errors in mm, before/after, on the fit, validation and all poses."""
@@ -268,7 +286,8 @@ def _null_space_report(J: np.ndarray, names: list[str]):
 
 
 def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=None, probe_mm=None,
-              regularisation: float = 1.0, name: str = "calibration", truth: dict | None = None) -> CalibrationResult:
+              regularisation: float = 1.0, name: str = "calibration", truth: dict | None = None,
+              fit_joints=None) -> CalibrationResult:
     """Identify the measuring-frame transform and the DH deviations from measured probe positions.
 
     Parameters
@@ -290,6 +309,10 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
         Label used in reports.
     truth : dict, optional
         For simulated data (see :class:`CalibrationResult`).
+    fit_joints : sequence of int, optional
+        The joints (1-based) whose four DH deviations are fitted; the others stay nominal.
+        Default all: ``6 + 4 n`` parameters.  The dissertation fits the UTR's joints 1-4 with
+        the 6 transform parameters: 22 (:data:`UTR_DISSERTATION_JOINTS`).
 
     Returns
     -------
@@ -310,8 +333,15 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
     fit = np.arange(n_poses) if fit_index is None else np.asarray(fit_index, dtype=int)
     val = np.zeros(0, dtype=int) if validation_index is None else np.asarray(validation_index, dtype=int)
     probe = np.zeros(3) if probe_mm is None else np.asarray(probe_mm, dtype=np.float64)
+    joints = list(range(1, n + 1)) if fit_joints is None else sorted({int(j) for j in fit_joints})
+    if not joints or joints[0] < 1 or joints[-1] > n:
+        raise ValueError(f"fit_joints: expected joint numbers 1 to {n}, got {fit_joints!r}")
+    free = np.zeros((n, 4), dtype=bool)
+    free[np.asarray(joints) - 1] = True
+    free_flat = np.r_[np.ones(6, dtype=bool), free.ravel()]  # transform parameters always fitted
     n_params = 6 + 4 * n
-    if 3 * fit.size < n_params - 6:
+    n_free = int(free_flat.sum())
+    if 3 * fit.size < n_free - 6:
         raise ValueError(f"fit poses: {fit.size} poses give {3 * fit.size} equations, need at least {n_params - 6 + 1}")
 
     # initial measuring-frame transform: rigid fit of the nominal model to the measurements
@@ -320,14 +350,19 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
     scale = parameter_units(n)
     sqrt_lam = np.sqrt(regularisation)
 
+    def full(z_free):
+        z = np.zeros(n_params)
+        z[free_flat] = z_free
+        return z
+
     def model(z, idx):
         x = z * scale
         T = T0 @ small_transform(x[:6])
         return _positions(chain, q[idx], probe, x[6:].reshape(n, 4), T)
 
-    def residuals(z):
-        r = (model(z, fit) - meas[fit]).ravel()
-        return np.concatenate([r, sqrt_lam * z[6:]]) if regularisation > 0 else r
+    def residuals(z_free):
+        r = (model(full(z_free), fit) - meas[fit]).ravel()
+        return np.concatenate([r, sqrt_lam * z_free[6:]]) if regularisation > 0 else r
 
     # identification Jacobian of the data residuals at the nominal model (central differences)
     h = 1e-4
@@ -340,8 +375,9 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
     names = _parameter_names(chain)
     sv, combos, identifiable, invisible, null_vectors = _null_space_report(J, names)
 
-    sol = least_squares(residuals, z0, method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
-    x = sol.x * scale
+    sol = least_squares(residuals, np.zeros(n_free), method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=200)
+    x = full(sol.x) * scale
     T = T0 @ small_transform(x[:6])
     dh = x[6:].reshape(n, 4)
     errors_before = _errors(nominal @ T0[:3, :3].T + T0[:3, 3], meas)
@@ -352,19 +388,61 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
         rng = np.random.default_rng(12345)
         q_test = chain.random_configurations(1000, rng)
         exact = _positions(chain, q_test, probe, truth["dh_deviation"], truth["measurement_transform"])
+        deflect = truth.get("deflection")
+        if deflect is not None:  # the unmodelled payload deflection, in the measuring frame
+            exact = exact + deflect(q_test) @ truth["measurement_transform"][:3, :3].T
         truth["workspace_rms_mm"] = rms(_errors(_positions(chain, q_test, probe, dh, T), exact))
     return CalibrationResult(
         name=name, chain=chain, q=q, measured=meas, fit_index=fit, validation_index=val, probe_mm=probe,
         dh_deviation=dh, initial_transform=T0, measurement_transform=T, errors_before=errors_before,
         errors_after=errors_after, parameter_names=names, singular_values=sv, null_combinations=combos,
         identifiable=identifiable, invisible=invisible, null_vectors=null_vectors, regularisation=float(regularisation), nfev=int(sol.nfev), truth=truth,
+        fitted=free,
     )
+
+
+def utr_payload_deflection(load_kg: float, deflection_mm: float | None = None):
+    """The UTR's elastic deflection under a payload, as ``deflection(q) -> (N, 3)`` mm in its base
+    frame: the effect the rigid DH model leaves out.
+
+    The payload's weight, hung 75 mm off the vertical stage (the tilt axis's offset, Table 2-3's
+    d5), bends the stage's column like a cantilever of length ``L = 500 mm + S4`` (the home
+    offset plus the stage's travel): its top moves sideways, towards the payload, by
+    ``k (L / L_max)^2`` and, turned by the column's end slope, the payload drops by
+    ``0.5 k L / L_max`` (``L_max`` = 1300 mm, the top of the stage).  The scale ``k`` is linear
+    in the load and set so that 28 kg (the full payload) deflects by the FEA's worst case,
+    250 um, at the top of the stage (chapter 2's FEA: 140 um in a typical loading, 250 um worst);
+    ``deflection_mm`` overrides that worst case.  A constant part of it the calibration absorbs
+    into the DH parameters (the dissertation notes the loaded arm's longer joint-3 link); the
+    part that grows as ``L^2`` it cannot.
+    """
+    worst = UTR_DEFLECTION_WORST_MM if deflection_mm is None else float(deflection_mm)
+    if not (np.isfinite(load_kg) and load_kg >= 0 and np.isfinite(worst) and worst >= 0):
+        raise ValueError(f"load_kg, deflection_mm: expected non-negative numbers, got {load_kg!r}, {deflection_mm!r}")
+    chain = utr_chain()
+    L_max = 500.0 + float(chain.limits[3, 1])
+    k = worst * float(load_kg) / UTR_FULL_PAYLOAD_KG
+    along = np.array([1.0, 0.5])
+    along = k * along / np.linalg.norm(along)  # so |deflection| = k at the top of the stage
+
+    def deflection(q) -> np.ndarray:
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        frames = chain.frames(q)
+        offset = frames[:, 5, :3, 3] - frames[:, 4, :3, 3]  # tilt-axis offset, horizontal
+        offset[:, 1] = 0.0
+        side = offset / np.maximum(np.linalg.norm(offset, axis=1), 1e-12)[:, None]
+        s = (500.0 + q[:, 3]) / L_max
+        down = np.array([0.0, -1.0, 0.0])  # base y is up
+        return along[0] * s[:, None] ** 2 * side + along[1] * s[:, None] * down
+
+    return deflection
 
 
 def simulate_calibration(robot: str = "utr", *, seed: int = 0, load: str = "unloaded", n_poses: int = 50,
                          n_fit: int = 40, noise_mm: float = FAROARM_ACCURACY_MM, dh_deviation=None,
                          random_mm: float = 0.1, random_deg: float = 0.02, probe_mm=None,
-                         regularisation: float = 1.0, return_data: bool = False):
+                         regularisation: float = 1.0, return_data: bool = False, fit_joints="dissertation",
+                         deflection: bool = True):
     """Simulate the dissertation's calibration experiment and fit it.
 
     The simulated robot deviates from nominal by ``dh_deviation`` (n, 4; rad / mm) if given,
@@ -374,6 +452,15 @@ def simulate_calibration(robot: str = "utr", *, seed: int = 0, load: str = "unlo
     The measuring frame is a random rigid transform; ``n_poses`` poses are drawn uniformly over
     the joint ranges, ``n_fit`` of them (randomly chosen) fit and the rest validate; the
     measurement noise has 3-D RMS ``noise_mm`` (FaroArm: 0.127 mm).  Deterministic for a seed.
+
+    ``fit_joints``: the joints whose DH deviations are fitted -- ``"dissertation"`` (default):
+    the UTR's joints 1-4, 22 parameters with the transform, as chapter 2 fits them (all joints
+    of the PA-10); ``None``: every joint (26 for the UTR); or a list of joint numbers.
+    ``deflection`` (UTR, default on): the true robot also deflects under the load's payload
+    (:func:`utr_payload_deflection`, 0 / 5 / 28 kg), which the rigid model cannot fit, so the
+    errors after calibration grow with the load as Table 2-7's do.  This is a simulation of the
+    method: the truth is ours (Tables 2-4 to 2-6 plus random deviations, the deflection model),
+    not the dissertation's robot.
 
     Returns a :class:`CalibrationResult` (with ``truth``), or ``(result, q, measured)`` with
     ``return_data``.
@@ -405,12 +492,20 @@ def simulate_calibration(robot: str = "utr", *, seed: int = 0, load: str = "unlo
             raise ValueError(f"dh_deviation: expected ({n}, 4) finite values, got shape {true_dev.shape}")
     T_meas = random_rigid_transform(rng)
     q = chain.random_configurations(n_poses, rng)
-    measured, exact = simulate_measurements(chain, q, true_dev, T_meas, noise_mm, rng, probe_mm)
+    deflect = None
+    if key == "utr" and deflection:
+        deflect = utr_payload_deflection(UTR_PAYLOAD_KG.get(load, 0.0))
+    measured, exact = simulate_measurements(chain, q, true_dev, T_meas, noise_mm, rng, probe_mm, deflection=deflect)
+    if isinstance(fit_joints, str):
+        if fit_joints != "dissertation":
+            raise ValueError(f"fit_joints: expected 'dissertation', None or joint numbers, got {fit_joints!r}")
+        fit_joints = UTR_DISSERTATION_JOINTS if key == "utr" else None
     order = rng.permutation(n_poses)
     name = _DATASET_NAMES.get(load, f"UTR {n_poses} point {load}") if key == "utr" else f"PA-10 {n_poses} point unloaded"
     result = calibrate(chain, q, measured, fit_index=np.sort(order[:n_fit]), validation_index=np.sort(order[n_fit:]),
-                       probe_mm=probe_mm, regularisation=regularisation, name=name,
-                       truth={"dh_deviation": true_dev, "measurement_transform": T_meas, "exact": exact})
+                       probe_mm=probe_mm, regularisation=regularisation, name=name, fit_joints=fit_joints,
+                       truth={"dh_deviation": true_dev, "measurement_transform": T_meas, "exact": exact,
+                              "deflection": deflect})
     return (result, q, measured) if return_data else result
 
 
@@ -488,11 +583,11 @@ def read_measurements_csv(path, chain: DHChain) -> tuple[np.ndarray, np.ndarray]
 
 
 def calibrate_from_csv(path, robot: str = "utr", *, seed: int = 0, fit_fraction: float = 0.8, probe_mm=None,
-                       regularisation: float = 1.0) -> CalibrationResult:
+                       regularisation: float = 1.0, fit_joints=None) -> CalibrationResult:
     """Calibrate from a user's CSV of joint values and measured positions.
 
     A seeded random ``fit_fraction`` of the poses (40 of 50 as in the dissertation) is fitted,
-    the rest validates.
+    the rest validates; ``fit_joints`` as for :func:`calibrate` (default every joint).
     """
     chain = robot_chain(robot)
     q, meas = read_measurements_csv(path, chain)
@@ -501,22 +596,33 @@ def calibrate_from_csv(path, robot: str = "utr", *, seed: int = 0, fit_fraction:
     n_fit = max(1, int(round(fit_fraction * q.shape[0])))
     order = np.random.default_rng(seed).permutation(q.shape[0])
     return calibrate(chain, q, meas, fit_index=np.sort(order[:n_fit]), validation_index=np.sort(order[n_fit:]),
-                     probe_mm=probe_mm, regularisation=regularisation, name=os.path.basename(path))
+                     probe_mm=probe_mm, regularisation=regularisation, name=os.path.basename(path),
+                     fit_joints=fit_joints)
 
 
 # -- reports ------------------------------------------------------------------------------------
 
+#: Table 2-7 (RMS, peak error of the calibrated model, mm) by dataset name
+TABLE_2_7 = {"UTR 50 point unloaded": (0.160, 0.303), "UTR 50 point 5kg load": (0.174, 0.316),
+             "UTR 50 point 28kg load": (0.248, 0.507), "PA-10 50 point unloaded": (0.32, 0.66)}
+
+
 def format_error_table(results) -> str:
-    """Table 2-7-like text: RMS (eq. 2.11) and peak (eq. 2.12) errors before/after, in mm."""
-    head = ("Dataset", "RMS before", "Peak before", "RMS after", "Peak after", "Valid. RMS", "Valid. peak")
+    """RMS (eq. 2.11) and peak (eq. 2.12) errors before/after, in mm, with Table 2-7's beside the
+    datasets it has (its PA-10 RMS is a mean, as the dissertation gives it)."""
+    head = ("Dataset", "Params", "RMS before", "Peak before", "RMS after", "Peak after", "Valid. RMS", "Valid. peak",
+            "Table 2-7 RMS", "Table 2-7 peak")
     rows = []
     for r in results:
         s = r.summary()
-        rows.append((r.name, *(f"{s[k]:.3f}" for k in ("all_rms_before", "all_peak_before", "all_rms_after",
-                                                        "all_peak_after", "validation_rms_after", "validation_peak_after"))))
+        theirs = TABLE_2_7.get(r.name)
+        rows.append((r.name, str(r.n_parameters), *(f"{s[k]:.3f}" for k in (
+            "all_rms_before", "all_peak_before", "all_rms_after", "all_peak_after", "validation_rms_after",
+            "validation_peak_after")), *((f"{theirs[0]:.3f}", f"{theirs[1]:.3f}") if theirs else ("", ""))))
     widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
     line = lambda cells: "  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(cells))
-    out = ["Error of calibrated model (mm; all poses, and the validation poses after calibration)", line(head)]
+    out = ["Error of the calibrated model (mm; all poses, and the validation poses after calibration) -- a simulation "
+           "of the method, beside the dissertation's measured Table 2-7", line(head)]
     out.extend(line(row) for row in rows)
     return "\n".join(out)
 

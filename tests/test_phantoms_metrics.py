@@ -874,3 +874,33 @@ def test_project_noise_option_bad_input(tmp_path, capsys, extra, message):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("cbct project: error: ") and message in err, err
     assert (tmp_path / "p.raw").read_bytes() == b"previous"
+
+
+def test_head_phantom_line_integrals_match_quadrature():
+    """The life-size head's exact line integrals (ellipsoid and cylinder chords) against
+    numerical quadrature of its density along the same rays, including rays through the fine
+    resolution insert."""
+    from cbct.geometry import circular_geometry
+    from phantoms import head_phantom_3d
+
+    head = head_phantom_3d()
+    g = circular_geometry([0.0, 1.1], 647.7, 1168.4, (24.0, 9.0), (5, 9))  # 9 x 5 rays per view across the head
+    exact = head.line_integrals(g, device="cpu")
+    n = 10001  # samples along each ray, 0.05 mm apart
+    t = (np.arange(n) + 0.5) / n
+    for view in range(g.n_views):
+        s = g.source[view]
+        jj, ii = np.meshgrid(np.arange(5) - 2.0, np.arange(9) - 4.0, indexing="ij")
+        pixels = g.detector[view] + ii[..., None] * g.u[view] + jj[..., None] * g.v[view]  # (5, 9, 3)
+        length = np.linalg.norm(pixels - s, axis=-1)
+        # the head lies between 400 and 900 mm from the source: integrate there only
+        t0, t1 = 400.0 / length, 900.0 / length
+        tt = t0[..., None] + (t1 - t0)[..., None] * t
+        points = s + tt[..., None] * (pixels - s)[..., None, :]
+        quad = head.density_at(points).mean(axis=-1) * (t1 - t0) * length
+        np.testing.assert_allclose(exact[view], quad, rtol=2e-3, atol=0.05)
+    assert exact.max() > 150  # the rays cross the head (about 1 per mm of brain, 1.8 of bone)
+    # values relative to water: the insert's 2 mm bone cylinder (x = 6.45 mm) inside ellipsoid 5
+    # (1.06), just beyond the insert's end, the 3 mm low-contrast sphere in brain, the air cell
+    values = head.density_at(np.array([[6.45, 20.0, 0.0], [0.0, 20.0, 16.0], [5.0, -14.0, 0.0], [8.0, 8.0, 0.0]]))
+    np.testing.assert_allclose(values, [1.815, 1.06, 1.055, 0.0], atol=1e-9)

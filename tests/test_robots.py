@@ -483,3 +483,38 @@ def test_cli_calibrate(capsys, tmp_path):
     assert len(err) == 1 and "header" in err[0]
     assert main(["calibrate", "--measurements", str(tmp_path / "missing.csv")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_22_parameter_fit_recovers_known_deviations():
+    """The dissertation's 22 parameters (transform + joints 1-4): with known deviations on joints
+    1-4 only and noise-free measurements, the fit reproduces the true robot everywhere in its
+    workspace (positions, the identifiable part), not just at the fit poses."""
+    from robots.calibration import simulate_calibration
+
+    true = np.zeros((5, 4))
+    true[:4] = np.array([[0.0, 0.3, -0.2, np.deg2rad(0.1)], [np.deg2rad(-0.1), 0.2, 0.1, np.deg2rad(-0.05)],
+                         [np.deg2rad(0.05), -0.1, 0.07, np.deg2rad(0.02)], [np.deg2rad(0.02), 0.4, -0.3, 0.0]])
+    # a vanishing regulariser: its pull (lambda sum dp^2) would otherwise bias noise-free data by a few um
+    result = simulate_calibration("utr", seed=3, noise_mm=0.0, dh_deviation=true, deflection=False, regularisation=1e-8)
+    assert result.n_parameters == 22 and result.fitted[:4].all() and not result.fitted[4].any()
+    assert result.summary()["all_rms_before"] > 0.3  # the deviations are there to be found
+    assert result.summary()["all_rms_after"] < 1e-4 and result.truth["workspace_rms_mm"] < 1e-3
+    np.testing.assert_array_equal(result.dh_deviation[4], 0.0)  # joint 5 stays nominal
+    assert simulate_calibration("utr", seed=3, noise_mm=0.0, dh_deviation=true, deflection=False,
+                                fit_joints=None).n_parameters == 26
+
+
+def test_payload_deflection_is_unmodelled_and_grows_with_the_load():
+    """The UTR's payload deflection (250 um worst case at 28 kg, linear in the load) is what a rigid
+    DH model cannot fit: noise-free, the residual after calibration is zero unloaded and grows
+    with the load."""
+    from robots.calibration import simulate_calibration, utr_payload_deflection, UTR_DEFLECTION_WORST_MM
+
+    top = np.array([[0.0, 0.0, 0.3, 800.0, 0.2]])  # vertical stage at the top of its travel
+    np.testing.assert_allclose(np.linalg.norm(utr_payload_deflection(28.0)(top), axis=1), UTR_DEFLECTION_WORST_MM)
+    np.testing.assert_allclose(utr_payload_deflection(5.0)(top), 5.0 / 28.0 * utr_payload_deflection(28.0)(top))
+    after = {load: simulate_calibration("utr", seed=0, load=load, noise_mm=0.0, random_mm=0.0, random_deg=0.0,
+                                        regularisation=1e-8)
+             .summary()["all_rms_after"] for load in ("unloaded", "5kg", "28kg")}
+    assert after["unloaded"] < 1e-4 < after["5kg"] < after["28kg"] < UTR_DEFLECTION_WORST_MM, after
+    assert after["28kg"] > 0.01  # a measurable share of the 250 um survives the fit

@@ -192,34 +192,43 @@ def test_robot_pivots_move_focal_spot_and_detector_by_their_levers():
 
 @pytest.fixture(scope="module")
 def default_study(tmp_path_factory):
-    """The study at its default size with one seed (about a minute on two cores)."""
+    """A CI-sized study of the default physics (the life-size head band-limited by sigma 0.5 mm,
+    the robots' pivots, 360 views, the reference pitch) on a 64 x 64 x 16 grid, two seeds."""
     out = tmp_path_factory.mktemp("default-study")
-    return run_study(StudyConfig(seeds=1), str(out))
+    return run_study(StudyConfig(size=64, slices=16, seeds=2), str(out))
 
 
 def test_physics_at_the_default_size(default_study):
     cases = {c["case"]: c for c in default_study["cases"]}
     e = {n: c["vs_gold"]["relative_error_percent"]["mean"] for n, c in cases.items()}
     r = {n: c["vs_gold"]["r"]["mean"] for n, c in cases.items()}
-    assert default_study["scan"]["volume_shape"] == [128, 128, 128] and default_study["scan"]["views"] == 360
-    # more position error is worse
+    assert default_study["scan"]["volume_shape"] == [16, 64, 64] and default_study["scan"]["views"] == 360
+    assert default_study["scan"]["detector"][0] > 800  # the whole head across, not just the 32 mm grid
+    # more position error is worse, and adding orientation error never helps (paired draws)
     assert e[2] < e[3] and e[4] < e[5] and r[2] > r[3] and r[4] > r[5]
-    # adding orientation error never helps (the position draws are shared)
-    assert e[4] >= e[2] * (1 - 1e-4) and e[5] >= e[3] * (1 - 1e-4)
-    # the uncalibrated case is clearly the worst
-    assert e[6] > 1.2 * max(e[2], e[3], e[4], e[5]) and r[6] < min(r[2], r[3], r[4], r[5]) - 0.05
+    assert e[4] > e[2] and e[5] > e[3]
+    # the ratios of Table 5-2, direction and rough size: position doubled doubles e (linear regime),
+    # 0.1 deg about the robots' pivots adds a visible share, case 4 < case 3, case 6 far the worst
+    assert 1.7 < e[3] / e[2] < 2.5, e
+    assert 1.03 < e[4] / e[2] < 1.6, e
+    assert e[4] < e[3] and e[6] > 2.5 * e[5], e
     # every error case is worse than none, also against the phantom itself
     assert all(cases[n]["vs_phantom"]["rms"]["mean"] > cases[1]["vs_phantom"]["rms"]["mean"] for n in range(2, 7))
+    # the report puts the ratios beside Table 5-2's and decides orderings on paired differences
+    from cbct.study.report import ratio_table
+
+    rows = {row["ratio"]: row for row in ratio_table(default_study)}
+    assert rows["e(c3)/e(c2)"]["within"] and rows["e(c3)/e(c2)"]["n"] == 2
 
 
 def test_mtf_loss_matches_the_error_distribution(default_study):
     """Independent truth for the whole chain (errors -> projections -> FDK -> eq. 5.1): the MTF
-    loss of the position-error cases is the one their uniform ray jitter predicts."""
+    of the position-error cases is the error-free one times the loss their ray jitter predicts."""
     freqs = np.asarray(default_study["mtf_frequencies_lp_per_mm"])
     assert default_study["gold_mtf"] is not None
     np.testing.assert_allclose(default_study["gold_mtf"][:6], 1.0, atol=0.05)  # error-free: no loss
-    # one seed: the larger case's streaks add modulation noise, so it is held to the lower band
-    for n, f_max, tol in ((2, 0.6, 0.06), (3, 0.3, 0.08)):
+    # two seeds: the larger case's streaks add modulation noise, so it is held to the lower band
+    for n, f_max, tol in ((2, 0.6, 0.07), (3, 0.3, 0.08)):
         c = next(c for c in default_study["cases"] if c["case"] == n)
         band = freqs <= f_max
         measured = np.asarray(c["mtf"]["mean"])[band]
@@ -228,23 +237,93 @@ def test_mtf_loss_matches_the_error_distribution(default_study):
         assert predicted[-1] < 0.95  # the check has teeth: a real loss is predicted and measured
 
 
-def test_band_limited_head_keeps_calibrated_r_above_0_99(tmp_path, default_study):
+def test_band_limited_head_keeps_calibrated_r_above_0_99(tmp_path):
     """Table 5-2's r >= 0.998 came from a clinical head CT volume, band-limited by its scanner and
-    ray-marched through its voxels.  Band-limiting the phantom the same way (a Gaussian of
-    sigma 1 mm: a head CT's in-plane PSF with 2-5 mm slices) brings the calibrated cases 2-5 to
-    r >= 0.99, while the ideal step edges of the default study stay below it."""
-    results = run_study(StudyConfig(size=64, seeds=1, cases=(1, 2, 3, 4, 5), projector="raymarch",
-                                    phantom_blur_mm=1.0, mtf=False), str(tmp_path))
-    r = {c["case"]: c["vs_gold"]["r"]["mean"] for c in results["cases"]}
-    e = {c["case"]: c["vs_gold"]["relative_error_percent"]["mean"] for c in results["cases"]}
-    sharp = {c["case"]: c["vs_gold"]["r"]["mean"] for c in default_study["cases"]}
-    assert all(r[n] >= 0.99 for n in (2, 3, 4, 5)), r
-    assert all(r[n] > sharp[n] for n in (2, 3, 4, 5)) and sharp[3] < 0.99, (r, sharp)
-    assert e[2] < e[3] and e[4] < e[5] and 0 < e[2]
-    with pytest.raises(ValueError, match="phantom_blur_mm: .*raymarch"):
-        StudyConfig(phantom_blur_mm=0.5)
+    ray-marched through its voxels.  Band-limiting the Shepp-Logan phantom the same way (a
+    Gaussian of sigma 1 mm) brings the calibrated cases to r >= 0.99, while its ideal step edges
+    stay below it."""
+    blurred = run_study(StudyConfig(size=64, seeds=1, cases=(1, 2, 3), projector="raymarch", phantom="shepp-logan",
+                                    phantom_blur_mm=1.0, mtf=False), str(tmp_path / "blurred"))
+    sharp = run_study(StudyConfig(size=64, seeds=1, cases=(1, 3), phantom="shepp-logan", mtf=False),
+                      str(tmp_path / "sharp"))
+    r = {c["case"]: c["vs_gold"]["r"]["mean"] for c in blurred["cases"]}
+    e = {c["case"]: c["vs_gold"]["relative_error_percent"]["mean"] for c in blurred["cases"]}
+    r_sharp = {c["case"]: c["vs_gold"]["r"]["mean"] for c in sharp["cases"]}
+    assert all(r[n] >= 0.99 for n in (2, 3)), r
+    assert r[3] > r_sharp[3] and r_sharp[3] < 0.99, (r, r_sharp)
+    assert e[2] < e[3] and 0 < e[2]
+    assert StudyConfig(phantom="shepp-logan").phantom_blur_mm == 0.0 and StudyConfig().phantom_blur_mm == 0.5
     with pytest.raises(ValueError, match="phantom_blur_mm: expected a non-negative"):
-        StudyConfig(projector="raymarch", phantom_blur_mm=-1.0)
+        StudyConfig(projector="raymarch", phantom="shepp-logan", phantom_blur_mm=-1.0)
+    with pytest.raises(ValueError, match="phantom: expected one of head, shepp-logan"):
+        StudyConfig(phantom="forbild")
+
+
+def test_band_limit_adds_the_psf_variance_on_the_detector():
+    """Independent truth for the detector-side band limit: a small ball's projection, summed over
+    the rows, is its volume's marginal along u, proportional to r^2 - x^2 (magnified by M), of
+    variance M^2 r^2 / 5; blurring the object by a Gaussian of sigma adds M^2 sigma^2 (variances
+    of independent blurs add)."""
+    from cbct.geometry import circular_geometry
+    from cbct.study.scan import band_limit
+    from phantoms import ball
+
+    radius, sigma = 0.4, 1.0
+    g = circular_geometry([0.0], 647.7, 1168.4, (0.05, 0.5), (41, 401))  # 20 mm square: +-5.5 blurred sigmas
+    sharp = ball(radius).line_integrals(g, device="cpu")
+    blurred = band_limit(sharp.copy(), g, sigma)
+    m = 1168.4 / 647.7
+    u = (np.arange(401) - 200) * 0.05
+
+    def variance(p):
+        profile = p[0].sum(axis=0)
+        return float(np.sum(profile * u**2) / np.sum(profile))
+
+    assert variance(sharp) == pytest.approx(m**2 * radius**2 / 5, rel=0.06)  # pixel-centre sampling of 0.7 mm
+    assert variance(blurred) - variance(sharp) == pytest.approx(m**2 * sigma**2, rel=0.01)
+    assert blurred.sum() == pytest.approx(sharp.sum(), rel=1e-3)  # a blur keeps the integral
+
+
+def test_paired_verdicts_on_constructed_data():
+    """Orderings are decided on per-seed differences: a consistent small gain over seeds that
+    vary a lot between them holds (an unpaired test could not tell); a gain of no consistent
+    sign is within the spread; one seed decides by the sign."""
+    from cbct.study import ordering_verdict
+    from cbct.study.report import paired_verdict
+
+    a = np.array([1.0, 2.0, 3.0, 4.0])
+    b = a + np.array([0.10, 0.12, 0.11, 0.09])  # every seed worse by about 0.1
+    v = paired_verdict(a, b)
+    assert v["verdict"] == "holds" and v["n"] == 4 and v["mean"] == pytest.approx(0.105)
+    unpaired = ordering_verdict({"mean": a.mean(), "std": a.std(ddof=1), "n": 4},
+                                {"mean": b.mean(), "std": b.std(ddof=1), "n": 4})
+    assert unpaired.startswith("is within")  # what the pairing buys
+    assert paired_verdict(a, a + np.array([0.1, -0.1, 0.05, -0.06]))["verdict"] == "within the spread"
+    assert paired_verdict(b, a)["verdict"] == "does not hold"
+    assert paired_verdict([1.0], [1.5])["verdict"] == "holds" and paired_verdict([1.0], [1.0])["verdict"] == "does not hold"
+    assert paired_verdict(a, a, strict=False)["verdict"] == "holds"
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_verdict([1.0, 2.0], [1.0])
+
+
+def test_ratio_table_and_linear_predictions_on_constructed_results():
+    from cbct.study.report import TABLE_5_2_RATIOS, linear_ratio_predictions, ratio_table
+
+    def case(n, es, vp, vo):
+        return {"case": n, "per_seed_vs_gold": {"relative_error_percent": es},
+                "vs_gold": {"relative_error_percent": {"mean": float(np.mean(es))}},
+                "ray_shift_variance": {"position_mm2": vp, "orientation_mm2": vo}}
+
+    results = {"cases": [case(2, [1.0, 2.0], 1.0, 0.0), case(3, [2.0, 4.0], 4.0, 0.0), case(4, [1.5, 3.0], 1.0, 1.0),
+                         case(5, [2.2, 4.4], 4.0, 1.0), case(6, [11.0, 22.0], 12.96, 144.0)]}
+    rows = {r["ratio"]: r for r in ratio_table(results)}
+    assert rows["e(c3)/e(c2)"]["ours"] == pytest.approx(2.0) and rows["e(c3)/e(c2)"]["sd"] == 0.0
+    assert rows["e(c6)/e(c5)"]["ours"] == pytest.approx(5.0)
+    assert rows["e(c3)/e(c2)"]["within"] and rows["e(c4)/e(c2)"]["within"]  # 1.5 vs 1.41
+    assert rows["e(c5)/e(c3)"]["theirs"] == pytest.approx(TABLE_5_2_RATIOS[(5, 3)])
+    linear = linear_ratio_predictions(results)
+    assert linear[(3, 2)] == pytest.approx(2.0) and linear[(4, 2)] == pytest.approx(math.sqrt(2.0))
+    assert linear[(6, 5)] == pytest.approx(math.sqrt(156.96 / 5.0))
 
 
 def test_robot_derived_case_on_the_reachable_arc(tmp_path):
@@ -264,7 +343,9 @@ def test_robot_derived_case_on_the_reachable_arc(tmp_path):
 
 # -- photon noise (noise_i0) --------------------------------------------------------------------
 
-TINY = dict(size=24, views=40, seeds=2)
+# the noise tests keep the small Shepp-Logan phantom they were written for: its rays keep most of
+# the photons (a life-size head absorbs about 98 % at 0.02/mm of water), so i0 maps simply to counts
+TINY = dict(size=24, views=40, seeds=2, phantom="shepp-logan")
 
 
 @pytest.fixture(scope="module")
@@ -278,7 +359,8 @@ def tiny_runs(tmp_path_factory):
 
 
 def _case1_rms(tmp_path, name, **noise):
-    config = StudyConfig(size=24, views=40, seeds=1, cases=(1,), mtf=False, **noise)
+    # the small Shepp-Logan phantom: its rays keep about i0 counts (the test's premise); a head's do not
+    config = StudyConfig(size=24, views=40, seeds=1, cases=(1,), mtf=False, phantom="shepp-logan", **noise)
     return run_study(config, str(tmp_path / name))["cases"][0]["vs_gold"]["rms"]["mean"], config
 
 

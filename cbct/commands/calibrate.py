@@ -8,8 +8,9 @@ from ._common import run_with_option_names
 
 HELP = (
     "Kinematic calibration of the UTR or PA-10 (dissertation chapter 2): simulate the 50-pose "
-    "FaroArm experiment (40 poses fit, 10 validate) and print the errors before and after "
-    "calibration like Table 2-7, or fit your own CSV of joint values and measured positions."
+    "FaroArm experiment (40 poses fit, 10 validate; 22 parameters for the UTR as the dissertation fits, "
+    "the payload's deflection left unmodelled) and print the errors before and after calibration beside "
+    "Table 2-7 -- a simulation of the method -- or fit your own CSV of joint values and measured positions."
 )
 
 LOADS = ("unloaded", "5kg", "28kg")
@@ -30,6 +31,12 @@ def add_arguments(parser) -> None:
                         help="simulated 3-D RMS measurement noise in mm (default 0.127, the FaroArm's)")
     parser.add_argument("--regularisation", type=float, default=1.0,
                         help="weight of the sum of squared DH deviations (mm, deg) in the cost (default 1)")
+    parser.add_argument("--parameters", type=int, choices=(22, 26), default=None,
+                        help="UTR: fit 22 parameters (default: the transform and joints 1-4, as the dissertation) "
+                             "or 26 (joint 5 too)")
+    parser.add_argument("--no-deflection", action="store_true",
+                        help="UTR simulation: leave out the payload's deflection (default: 0 / 45 / 250 um worst "
+                             "case at 0 / 5 / 28 kg, unmodelled by the fit)")
     parser.add_argument("--write-measurements", metavar="FILE.csv",
                         help="also write the simulated poses and measurements as CSV (needs a single --load for the UTR)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the error table")
@@ -79,8 +86,14 @@ def _run(args) -> int:
     from robots.calibration import (calibrate_from_csv, format_deviation_table, format_error_table,
                                     robot_chain, simulate_calibration, write_measurements_csv)
 
+    if args.robot != "utr" and (args.parameters is not None or args.no_deflection):
+        raise ValueError(f"--{'parameters' if args.parameters is not None else 'no-deflection'}: only for --robot utr")
+    if args.measurements and args.no_deflection:
+        raise ValueError("--no-deflection: only for the simulation, not with --measurements")
     if args.measurements:
-        results = [calibrate_from_csv(args.measurements, args.robot, seed=args.seed, regularisation=args.regularisation)]
+        joints = (1, 2, 3, 4) if (args.robot == "utr" and args.parameters == 22) else None
+        results = [calibrate_from_csv(args.measurements, args.robot, seed=args.seed, regularisation=args.regularisation,
+                                      fit_joints=joints)]
     else:
         loads = (LOADS if args.load == "all" else (args.load,)) if args.robot == "utr" else ("unloaded",)
         if args.write_measurements and len(loads) > 1:
@@ -89,7 +102,9 @@ def _run(args) -> int:
         for load in loads:
             res, q, meas = simulate_calibration(args.robot, seed=args.seed, load=load, n_poses=args.poses,
                                                 n_fit=args.fit_poses, noise_mm=args.noise_mm,
-                                                regularisation=args.regularisation, return_data=True)
+                                                regularisation=args.regularisation, return_data=True,
+                                                fit_joints=None if args.parameters == 26 else "dissertation",
+                                                deflection=not args.no_deflection)
             results.append(res)
         if args.write_measurements:
             write_measurements_csv(args.write_measurements, robot_chain(args.robot), q, meas)

@@ -29,7 +29,7 @@ STUDY_CPU_KERNELS = ("kernels.cpu_backprojection", "kernels.fast_backprojection"
 
 # StudyConfig field -> the option that sets it (errors about a value given on the command line name the option)
 OPTIONS = {
-    "size": "--size", "voxel_size_mm": "--voxel-size", "views": "--views", "detector": "--detector",
+    "size": "--size", "slices": "--slices", "phantom": "--phantom", "voxel_size_mm": "--voxel-size", "views": "--views", "detector": "--detector",
     "seeds": "--seeds", "seed": "--seed", "cases": "--cases", "projector": "--projector", "ray_steps": "--ray-steps",
     "phantom_blur_mm": "--phantom-blur", "filter": "--filter", "device": "--device", "trajectory": "--trajectory",
     "noise_i0": "--noise-i0", "noise_electronic_sigma": "--electronic-sigma", "noise_density": "--noise-density",
@@ -49,6 +49,10 @@ def _name_option(message: str, given) -> str:
 def add_arguments(p) -> None:
     p.add_argument("--config", metavar="STUDY.toml", help="study configuration ([study] keys, [[case]] tables)")
     p.add_argument("--size", type=int, help="volume size N (N^3 voxels; default 128, --full 512)")
+    p.add_argument("--slices", type=int, help="slices along the rotation axis (default 32: a 16 mm slab; --full: size)")
+    p.add_argument("--phantom", choices=["head", "shepp-logan"],
+                   help="head (default): the life-size analytic head with fine detail, band-limited by --phantom-blur; "
+                        "shepp-logan: Toft's phantom filling the grid, sharp")
     p.add_argument("--voxel-size", type=float, dest="voxel_size_mm", help="voxel size in mm (default 0.5)")
     p.add_argument("--views", type=int, help="number of views on the circle (default 360)")
     p.add_argument("--detector", type=int, nargs=2, metavar=("NU", "NV"),
@@ -60,8 +64,8 @@ def add_arguments(p) -> None:
     p.add_argument("--projector", choices=["analytic", "raymarch"], help="exact line integrals (default) or voxel ray-marching")
     p.add_argument("--ray-steps", type=int, dest="ray_steps", help="ray-marching steps per ray (--full: 2048)")
     p.add_argument("--phantom-blur", type=float, dest="phantom_blur_mm", metavar="MM",
-                   help="band-limit the phantom by a Gaussian of this sigma in mm, like a clinical CT volume "
-                        "(needs --projector raymarch)")
+                   help="band-limit the phantom by a Gaussian PSF of this sigma in mm, like a clinical CT volume "
+                        "(default 0.5 for the head, 0 for shepp-logan)")
     p.add_argument("--filter", choices=["ram-lak", "shepp-logan", "cosine", "hamming", "hann"], help="FDK window")
     p.add_argument("--no-mtf", action="store_true", help="skip the sine-phantom MTF measurement")
     p.add_argument("--noise-i0", type=float, dest="noise_i0", metavar="PHOTONS",
@@ -96,7 +100,7 @@ def run(args) -> int:
         cli_device(args.device)  # a GPU asked for but absent: a one-line error naming --device, before any work
 
     overrides = {
-        "size": args.size, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
+        "size": args.size, "slices": args.slices, "phantom": args.phantom, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
         "detector": tuple(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
         "cases": _cases(args.cases) if args.cases is not None else None, "projector": args.projector,
         "ray_steps": args.ray_steps, "phantom_blur_mm": args.phantom_blur_mm, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
@@ -110,6 +114,8 @@ def run(args) -> int:
         from ..study import REFERENCE_DETECTOR, REFERENCE_RAY_STEPS, REFERENCE_SIZE
 
         full = {"size": REFERENCE_SIZE, "detector": REFERENCE_DETECTOR, "ray_steps": REFERENCE_RAY_STEPS}
+        if args.slices is None:
+            full["slices"] = None
         overrides = {**full, **overrides}
     try:
         config = load_config(args.config, **overrides) if args.config else StudyConfig(**overrides)

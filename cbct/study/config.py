@@ -32,6 +32,15 @@ REFERENCE_RAY_STEPS = 2048
 
 METRIC_NAMES = ("r", "rms_eq53", "rms", "relative_error_percent")
 
+#: the analytic phantoms a study can project (``StudyConfig.phantom``)
+PHANTOMS = ("head", "shepp-logan")
+#: default band limit of the head (Gaussian sigma, mm): MTF 0.5 at 0.37 lp/mm and 0.1 at 0.68 lp/mm,
+#: the resolution of a clinical head CT reconstructed with a standard kernel on 0.5 mm pixels
+HEAD_BLUR_MM = 0.5
+#: slices of the default study's slab (16 mm at 0.5 mm): the centre-slice metrics and e over a
+#: head-sized slab, at a quarter of a cube's detector rows (``full`` reconstructs the whole cube)
+DEFAULT_SLICES = 32
+
 # the noise model's attenuation (1/mm) of phantom density 1 (the modified Shepp-Logan skull), as
 # in `cbct phantom/project --density 0.02` ("0.02 for attenuation in 1/mm")
 DEFAULT_NOISE_DENSITY = 0.02
@@ -182,6 +191,7 @@ class StudyConfig:
     """
 
     size: int = 128
+    slices: int | None = DEFAULT_SLICES  # voxels along z (the rotation axis); None: size (a cube)
     voxel_size_mm: float = 0.5
     views: int = REFERENCE_VIEWS
     detector: tuple[int, int] | None = None  # (nu, nv)
@@ -201,8 +211,11 @@ class StudyConfig:
     mtf_voxel_size_mm: float = 0.25
     mtf_frequencies: tuple[float, ...] | None = None
     mtf_half_band: int = 1
+    phantom: str = "head"  # "head": phantoms.head_phantom_3d, life size; "shepp-logan": Toft's, filling the grid
     phantom_volume: str | None = None  # a head volume file standing in for the gold-standard scan
-    phantom_blur_mm: float = 0.0  # Gaussian sigma (mm) band-limiting the phantom like a scanner's PSF
+    # Gaussian sigma (mm) band-limiting the phantom like a scanner's PSF (MTF exp(-2 pi^2 sigma^2 f^2));
+    # None: HEAD_BLUR_MM for the head, 0 (ideal step edges) otherwise
+    phantom_blur_mm: float | None = None
     device: str | None = None
     detector_margin_px: int = 4
     trajectory: str = "circle"  # or "arc": a short scan over arc_deg (Parker-weighted)
@@ -216,6 +229,8 @@ class StudyConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+        if self.slices is not None and not (_positive_int(self.slices) and self.slices >= MIN_SIZE):
+            raise ValueError(f"slices: expected at least {MIN_SIZE} slices or none (a cube), got {self.slices!r}")
         if self.size < MIN_SIZE:
             raise ValueError(f"size: expected at least {MIN_SIZE} voxels a side (the centre-slice metrics need "
                              f"them), got {self.size}")
@@ -238,13 +253,25 @@ class StudyConfig:
             raise ValueError(f"pixel_pitch_mm: expected two positive numbers (x, y) in mm, got {self.pixel_pitch_mm!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        if self.phantom not in PHANTOMS:
+            raise ValueError(f"phantom: expected one of {', '.join(PHANTOMS)}, got {self.phantom!r}")
+        if self.phantom == "head" and self.projector == "raymarch" and not self.phantom_volume:
+            from phantoms import head_phantom_3d
+
+            lo, hi = head_phantom_3d().bounds_mm
+            span = np.array([self.size, self.size, self.slices or self.size]) * self.voxel_size_mm
+            if np.any(hi - lo > span):
+                raise ValueError(f"projector: the life-size head ({' x '.join(str(int(round(v))) for v in hi - lo)} mm) "
+                                 f"does not fit the grid ({' x '.join(f'{v:g}' for v in span)} mm), so its voxels cannot "
+                                 "be ray-marched whole; use the analytic projector (exact line integrals), a grid of "
+                                 "at least 400 voxels of 0.5 mm a side, or phantom='shepp-logan'")
+        if self.phantom_blur_mm is None:
+            object.__setattr__(self, "phantom_blur_mm",
+                               HEAD_BLUR_MM if self.phantom == "head" and not self.phantom_volume else 0.0)
         if not (isinstance(self.phantom_blur_mm, (int, float)) and not isinstance(self.phantom_blur_mm, bool)
                 and math.isfinite(self.phantom_blur_mm) and self.phantom_blur_mm >= 0):
             raise ValueError(f"phantom_blur_mm: expected a non-negative number (Gaussian sigma in mm), "
                              f"got {self.phantom_blur_mm!r}")
-        if self.phantom_blur_mm > 0 and self.projector == "analytic":
-            raise ValueError("phantom_blur_mm: a blurred phantom has no analytic line integrals; "
-                             "use projector='raymarch'")
         if self.ray_steps is not None and not _positive_int(self.ray_steps):
             raise ValueError(f"ray_steps: expected a positive integer, got {self.ray_steps!r}")
         if self.ray_steps is not None:
@@ -309,7 +336,7 @@ class StudyConfig:
     @classmethod
     def full(cls, **overrides) -> "StudyConfig":
         """The dissertation's sizes: 512^3 of 0.5 mm, 360 views of 1014 x 374, 2048 ray steps."""
-        base = dict(size=REFERENCE_SIZE, views=REFERENCE_VIEWS, detector=REFERENCE_DETECTOR,
+        base = dict(size=REFERENCE_SIZE, slices=None, views=REFERENCE_VIEWS, detector=REFERENCE_DETECTOR,
                     ray_steps=REFERENCE_RAY_STEPS)
         base.update(overrides)
         return cls(**base)

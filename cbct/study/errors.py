@@ -142,3 +142,29 @@ def predicted_jitter_mtf(case: StudyCase, nominal: Geometry, frequencies_lp_per_
             reach = np.abs(np.cross(axis, lever)[:, 0])  # x shift per radian about world axis k
             factor = factor * np.sinc(2 * f * o * reach[None, :] * c)
     return factor.mean(axis=1)
+
+
+def ray_shift_variance(case: StudyCase, nominal: Geometry) -> dict | None:
+    """Variances (mm^2) of a ray's shift across itself at the isocentre that a uniform case's
+    errors cause, summed over the two transverse directions and averaged over the views:
+    ``position`` from the translations, ``orientation`` from the rotations about their pivots
+    (``c_s = (SDD - SID)/SDD`` of the focal spot's shift, ``c_d = SID/SDD`` of the detector's; a
+    uniform draw on ``[-a, a]`` has variance ``a^2/3``).  In the linear regime (shifts small
+    against the object's blur) e grows as the square root of their sum, which is how the report
+    predicts Table 5-2's ratios from the error model.  None for robot-derived cases."""
+    if case.kind != "uniform":
+        return None
+    sid = float(np.mean(nominal.source_to_isocentre_mm))
+    sdd = float(np.mean(nominal.source_to_detector_mm))
+    c_s, c_d = (sdd - sid) / sdd, sid / sdd
+    ray = nominal.detector - nominal.source
+    ray /= np.linalg.norm(ray, axis=1)[:, None]
+    across = np.eye(3)[None, :, :] - ray[:, :, None] * ray[:, None, :]  # projector onto the plane across the ray
+    position = 2 * (c_s**2 + c_d**2) * case.position_mm**2 / 3
+    source_lever, detector_lever = error_levers(nominal, case.pivots, case.source_lever_mm, case.detector_lever_mm)
+    orientation = 0.0
+    for lever, c in ((source_lever, c_s), (detector_lever, c_d)):
+        for k in range(3):
+            move = np.cross(np.eye(3)[k], lever)  # per radian about world axis k
+            orientation += c**2 * case.orientation_rad**2 / 3 * float(np.mean(np.sum(np.einsum("nij,nj->ni", across, move) ** 2, axis=1)))
+    return {"position_mm2": position, "orientation_mm2": orientation}

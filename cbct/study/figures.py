@@ -18,11 +18,11 @@ _MTF_OFFSET = 0.006
 _MARKERS = "osD^vP*Xh<>p"
 
 
-def _new_figure(width_in: float, height_in: float):
+def _new_figure(width_in: float, height_in: float, layout: str | None = "constrained"):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in))
+    fig = Figure(figsize=(width_in, height_in), layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -65,7 +65,7 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
     # centre slices, one panel per case, one grey scale
     lo = float(np.percentile(phantom_volume[centre], 1))
     hi = float(np.percentile(phantom_volume[centre], 99.5))
-    fig = _new_figure(2.3 * len(shown) + 1.0, 2.8)
+    fig = _new_figure(2.3 * len(shown) + 1.0, 3.2)
     axes = fig.subplots(1, len(shown), squeeze=False)[0]
     for ax, n in zip(axes, shown):
         image = ax.imshow(centre_slices[n], cmap="gray", vmin=lo, vmax=hi, origin="lower", extent=extent)
@@ -83,7 +83,7 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
     # error maps against the gold standard, one common span
     errors = {n: np.asarray(centre_slices[n], dtype=np.float64) - gold_volume[centre] for n in shown}
     span = error_map_span(errors)
-    fig = _new_figure(2.3 * len(shown) + 1.0, 2.8)
+    fig = _new_figure(2.3 * len(shown) + 1.0, 3.3)
     axes = fig.subplots(1, len(shown), squeeze=False)[0]
     for ax, n in zip(axes, shown):
         image = ax.imshow(errors[n], cmap="RdBu_r", vmin=-span, vmax=span, origin="lower", extent=extent)
@@ -94,7 +94,7 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
         ax.tick_params(labelsize=6)
     axes[0].set_ylabel("y (mm)", fontsize=7)
     bar = fig.colorbar(image, ax=list(axes), fraction=0.02, pad=0.01)
-    bar.set_label(f"reconstruction - gold standard ({units})", fontsize=7)
+    bar.set_label(f"error vs gold standard\n({units})", fontsize=7)
     bar.ax.tick_params(labelsize=6)
     fig.suptitle(f"Error maps, centre slice: one scale for all cases (+-{span:.3g}, set by cases 2-5)", fontsize=9)
     written["error_maps"] = _save(fig, out_dir, "error_maps.png")
@@ -103,7 +103,7 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
     # line profiles, one panel per case
     from .scan import profile_row_offset
 
-    row = grid.ny // 2 + profile_row_offset(grid)
+    row = grid.ny // 2 + profile_row_offset(grid, results["configuration"].get("phantom", "shepp-logan"))
     fig = _new_figure(7.0, 1.5 * len(shown) + 0.8)
     axes = fig.subplots(len(shown), 1, sharex=True, squeeze=False)[:, 0]
     for ax, n in zip(axes, shown):
@@ -115,14 +115,13 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
         ax.legend(loc="upper right", fontsize=6)
     axes[-1].set_xlabel("x (mm)", fontsize=8)
     fig.suptitle(f"Line profiles along x, centre slice, row y = {y_mm[row]:.1f} mm (cf. Fig. 5-3)", fontsize=9)
-    fig.tight_layout()
     written["profiles"] = _save(fig, out_dir, "profiles.png")
 
     freqs = results.get("mtf_frequencies_lp_per_mm")
     if freqs:
         freqs = np.asarray(freqs, dtype=np.float64)
         with_mtf = [c for c in results["cases"] if "mtf" in c]
-        fig = _new_figure(7.5, 4.6)
+        fig = _new_figure(9.0, 4.6)
         ax = fig.subplots()
         for k, c in enumerate(with_mtf):
             shift = (k - (len(with_mtf) - 1) / 2) * _MTF_OFFSET
@@ -131,16 +130,15 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
                         marker=_MARKERS[k % len(_MARKERS)], ms=4, lw=1, capsize=2,
                         label=f"case {c['case']}: {c['description']}")
             predicted = c["mtf"].get("predicted_from_errors")
-            if predicted and min(predicted) < 1:
+            if predicted and min(predicted) < 1 and (c["position_mm"] or c["orientation_deg"]):
                 ax.plot(freqs + shift, predicted, ls="--", lw=0.9, color=colour,
                         label=f"case {c['case']} predicted (error-free x jitter)")
         ax.set_xlabel("spatial frequency (lp/mm)")
         ax.set_ylabel("MTF (eq. 5.1, / phantom's own)")
         ax.set_ylim(0, 1.1)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, ncol=2, loc="lower left")
+        ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         ax.set_title(f"MTF per case (cf. Fig. 5-1); points offset by {_MTF_OFFSET:g} lp/mm per case to stay apart",
                      fontsize=8)
-        fig.tight_layout()
         written["mtf"] = _save(fig, out_dir, "mtf.png")
     return written

@@ -26,7 +26,7 @@ def stats(values: Sequence[float]) -> dict:
 
 def summarise(config, cases, records, gold, grid, nominal, device, seconds) -> dict:
     from .. import __version__
-    from .errors import predicted_jitter_mtf
+    from .errors import predicted_jitter_mtf, ray_shift_variance
     from .noise import noise_summary
 
     try:
@@ -50,6 +50,8 @@ def summarise(config, cases, records, gold, grid, nominal, device, seconds) -> d
             "orientation_deg": math.degrees(case.orientation_rad),
             "source_lever_mm": case.source_lever_mm,
             "detector_lever_mm": case.detector_lever_mm,
+            "pivots": case.pivots,
+            "ray_shift_variance": ray_shift_variance(case, nominal),
             "seeds": [r["seed"] for r in mine],
             "vs_gold": {k: stats([r["vs_gold"][k] for r in mine]) for k in METRIC_NAMES},
             "vs_phantom": {k: stats([r["vs_phantom"][k] for r in mine]) for k in METRIC_NAMES},
@@ -91,8 +93,27 @@ def summarise(config, cases, records, gold, grid, nominal, device, seconds) -> d
         "mtf_frequencies_lp_per_mm": freqs,
         "gold_mtf": [float(v) for v in gold["mtf"]] if "mtf" in gold else None,
         "noise": noise_summary(config),
+        "phantom": phantom_summary(config),
         "cases": out_cases,
     }
+
+
+def phantom_summary(config) -> dict:
+    """What the report and the figures say about the phantom: its name, units and band limit."""
+    if config.phantom_volume:
+        name = f"the volume {os.path.basename(config.phantom_volume)}"
+        units = "volume units"
+    elif config.phantom == "head":
+        name = "the life-size analytic head (phantoms.head_phantom_3d)"
+        units = "attenuation / water (bone 1.8, brain 1.045)"
+    else:
+        name = "Toft's modified Shepp-Logan phantom filling the grid"
+        units = "density (skull 1, brain 0.2)"
+    blur = float(config.phantom_blur_mm)
+    if blur > 0:
+        f50 = math.sqrt(math.log(2) / 2) / (math.pi * blur)
+        name += f", band-limited by a Gaussian PSF of sigma {blur:g} mm (MTF 0.5 at {f50:.2f} lp/mm)"
+    return {"name": name, "units": units, "blur_mm": blur, "kind": "volume" if config.phantom_volume else config.phantom}
 
 
 def write_results(out_dir: str, results: dict, records: list) -> None:

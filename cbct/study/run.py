@@ -81,7 +81,11 @@ class StudyScan:
 
         config, grid = self.config, self.grid
         if self.phantom is not None and config.projector == "analytic":
-            return self.phantom.line_integrals(geometry, device=self.device, progress=stage)
+            from .scan import band_limit
+
+            # exact line integrals of the sharp phantom, band-limited on the detector like the voxel reference
+            return band_limit(self.phantom.line_integrals(geometry, device=self.device, progress=stage), geometry,
+                              config.phantom_blur_mm)
         steps = config.ray_steps or 2 * max(grid.shape)
         return forward_project(self.phantom_volume, geometry, grid, method="raymarch", n_steps=steps,
                                device=self.device, progress=stage)
@@ -168,7 +172,7 @@ class StudyScan:
             record["mtf_raw"] = [float(v) for v in result.raw]
         record["seconds"] = seconds_since(t0)  # compute time: a first run's kernel compilation excluded
         return {"record": np.array(json.dumps(record)), "centre": volume[centre],
-                "profile_row": volume[centre, grid.ny // 2 + profile_row_offset(grid)]}
+                "profile_row": volume[centre, grid.ny // 2 + profile_row_offset(grid, self.config.phantom)]}
 
 
 def study_tasks(config: StudyConfig) -> list:
