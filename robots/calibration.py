@@ -438,6 +438,9 @@ def utr_payload_deflection(load_kg: float, deflection_mm: float | None = None):
     return deflection
 
 
+MAX_SIMULATED_POSES = 100_000
+
+
 def simulate_calibration(robot: str = "utr", *, seed: int = 0, load: str = "unloaded", n_poses: int = 50,
                          n_fit: int = 40, noise_mm: float = FAROARM_ACCURACY_MM, dh_deviation=None,
                          random_mm: float = 0.1, random_deg: float = 0.02, probe_mm=None,
@@ -470,6 +473,11 @@ def simulate_calibration(robot: str = "utr", *, seed: int = 0, load: str = "unlo
     for label, val in (("n_poses", n_poses), ("n_fit", n_fit)):
         if int(val) != val or val < 1:
             raise ValueError(f"{label}: expected a positive integer, got {val!r}")
+    if n_poses > MAX_SIMULATED_POSES:  # the fit's Jacobian is 3 n_poses x 26 doubles, refused before any allocation
+        raise ValueError(f"n_poses: expected at most {MAX_SIMULATED_POSES} simulated poses (the experiment has 50), "
+                         f"got {n_poses}")
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     if not n_fit <= n_poses:
         raise ValueError(f"n_fit: expected at most n_poses ({n_poses}), got {n_fit}")
     if not (np.isfinite(noise_mm) and noise_mm >= 0):

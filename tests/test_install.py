@@ -188,6 +188,8 @@ def test_seconds_since_subtracts_only_the_overlap_with_compiles(monkeypatch):
 # -- options that do not apply are refused ------------------------------------------------------------
 @pytest.mark.parametrize("argv, expected", [
     (["calibrate", "--robot", "pa10", "--load", "28kg"], "--load: only the UTR is simulated under loads"),
+    (["calibrate", "--seed", "-5"], "--seed: expected a non-negative integer, got -5"),
+    (["calibrate", "--poses", "100000000000"], "--poses: expected at most 100000 simulated poses"),
     (["plan", "--random-views", "5", "--degrees"], "--degrees: only used with --configs"),
     (["plan", "--random-views", "5", "--skip-unreachable"], "--skip-unreachable: only used with --views"),
     (["plan", "--random-views", "5", "--method", "nearest", "--time-limit", "2"],

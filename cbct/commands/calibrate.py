@@ -52,6 +52,8 @@ def run(args) -> int:
     robot = str(args.robot).lower().replace("-", "")
     if robot not in ("utr", "pa10"):
         raise ValueError(f"--robot: expected utr or pa10, got {args.robot!r}")
+    if args.seed < 0:
+        raise ValueError(f"--seed: expected a non-negative integer, got {args.seed}")
     if args.load is not None and args.load not in LOADS + ("all",):
         raise ValueError(f"--load: expected unloaded, 5kg, 28kg or all, got {args.load!r}")
     if args.measurements:
@@ -79,7 +81,7 @@ def run(args) -> int:
 
 
 # Python parameter names in the calibration's messages -> the options that set them
-_OPTION_OF = {"n_poses": "--poses", "n_fit": "--fit-poses", "noise_mm": "--noise-mm", "regularisation": "--regularisation"}
+_OPTION_OF = {"seed": "--seed", "n_poses": "--poses", "n_fit": "--fit-poses", "noise_mm": "--noise-mm", "regularisation": "--regularisation"}
 
 
 def _run(args) -> int:
