@@ -25,7 +25,7 @@ def test_correction_cases_are_case_6_corrected_and_run_only_when_named():
 
 
 def test_study_reports_what_each_correction_recovers(tmp_path):
-    config = StudyConfig(size=24, views=30, seeds=1, cases=(1, 2, 6, 7, 8), mtf=False)
+    config = StudyConfig(size=24, views=30, seeds=1, cases=(1, 2, 6, 7, 8), mtf=False, phantom="shepp-logan")
     results = run_study(config, str(tmp_path))
     cases = {c["case"]: c for c in results["cases"]}
     e = {n: c["vs_gold"]["relative_error_percent"]["mean"] for n, c in cases.items()}

@@ -110,10 +110,10 @@ def write_figures(out_dir: str, results: dict, centre_slices: dict, gold_volume,
         ax.plot(x_mm, phantom_volume[centre, row], color="0.6", lw=1, label="phantom")
         ax.plot(x_mm, gold_volume[centre, row], color="k", lw=0.8, ls=":", label="gold standard (case 1)")
         ax.plot(x_mm, centre_slices[n][row], color="C3", lw=1, label=f"case {n}: {cases[n]['description']}")
-        ax.set_ylabel(units, fontsize=7)
         ax.tick_params(labelsize=6)
         ax.legend(loc="upper right", fontsize=6)
     axes[-1].set_xlabel("x (mm)", fontsize=8)
+    fig.supylabel(units, fontsize=8)
     fig.suptitle(f"Line profiles along x, centre slice, row y = {y_mm[row]:.1f} mm (cf. Fig. 5-3)", fontsize=9)
     written["profiles"] = _save(fig, out_dir, "profiles.png")
 
