@@ -412,7 +412,7 @@ def test_study_option_errors_name_the_option_and_nothing_runs(tmp_path):
         ("--ray-steps", "64"): "--ray-steps: only used with --projector raymarch",
         ("--voxel-size", "0"): "--voxel-size: expected a positive number, got 0.0",
         ("--size", "-4"): "--size: expected a positive integer, got -4",
-        ("--cases", "2,9"): "--cases: unknown case number(s) [9]; defined: [1, 2, 3, 4, 5, 6]",
+        ("--cases", "2,9"): "--cases: unknown case number(s) [9]; defined: [1, 2, 3, 4, 5, 6, 7, 8]",
         ("--phantom-blur", "-1"): "--phantom-blur: expected a non-negative number (Gaussian sigma in mm), got -1.0",
         ("--projector", "raymarch"): "--projector: the life-size head",
         ("--config", str(tmp_path / "s.toml")): "s.toml: size: expected a positive integer, got 'abc'",  # the file's key
