@@ -40,7 +40,10 @@ import sys
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))  # run from a checkout without installing
+try:
+    import cbct  # noqa: F401  (installed, or already importable)
+except ImportError:  # run from a checkout without installing
+    sys.path.insert(0, os.path.dirname(HERE))
 
 
 def simulate(folder: str, views: int = 90, pixels: int = 96, size: int = 64, seed: int = 0) -> str:
