@@ -8,8 +8,6 @@ Sizes are tiny; nothing here asserts a timing.
 
 from __future__ import annotations
 
-import contextlib
-import io as _io
 import json
 import os
 import shutil
@@ -17,20 +15,9 @@ import shutil
 import numpy as np
 import pytest
 
-from cbct.cli import main
 
 
-def run_cli(argv):
-    """``cbct.cli.main(argv)`` in-process: (exit status, stdout, stderr)."""
-    out, err = _io.StringIO(), _io.StringIO()
-    env = os.environ.pop("CBCT_DEBUG", None)
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            status = main(list(argv))
-    finally:
-        if env is not None:
-            os.environ["CBCT_DEBUG"] = env
-    return status, out.getvalue(), err.getvalue()
+from _helpers import run_cli  # noqa: E402
 
 
 def one_error_line(result, command):

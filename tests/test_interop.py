@@ -5,7 +5,6 @@ ours through the conversion, and XML files cross both ways."""
 
 from __future__ import annotations
 
-from importlib import metadata
 
 import numpy as np
 import pytest
@@ -17,12 +16,7 @@ from cbct.interop import (astra_projections, astra_vol_geom, from_astra, from_as
                           write_projection_matrices, write_rtk_geometry)
 
 
-def _installed(distribution: str) -> bool:
-    try:
-        metadata.distribution(distribution)
-    except metadata.PackageNotFoundError:
-        return False
-    return True
+from _helpers import installed as _installed  # noqa: E402
 
 
 HAVE_RTK = _installed("itk-rtk")

@@ -14,8 +14,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io as _io
 import json
 import os
 import signal
@@ -30,7 +28,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cbct import io
-from cbct.cli import main
 from cbct.config import ALL_KEYS, load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -46,17 +43,7 @@ FUZZ = settings(
 )
 
 
-def run_cli(argv):
-    """``cbct.cli.main(argv)`` in-process: (exit status, stdout, stderr)."""
-    out, err = _io.StringIO(), _io.StringIO()
-    env = os.environ.pop("CBCT_DEBUG", None)
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            status = main(list(argv))
-    finally:
-        if env is not None:
-            os.environ["CBCT_DEBUG"] = env
-    return status, out.getvalue(), err.getvalue()
+from _helpers import run_cli  # noqa: E402
 
 
 def assert_clean(status, stderr, command, *, strict=True):

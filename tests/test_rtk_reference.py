@@ -7,19 +7,13 @@ skip.  Timings are reported by the benchmark, never asserted.
 
 from __future__ import annotations
 
-from importlib import metadata
 
 import pytest
 
 from benchmarks import bench_rtk
 
 
-def _installed(distribution: str) -> bool:
-    try:
-        metadata.distribution(distribution)
-    except metadata.PackageNotFoundError:
-        return False
-    return True
+from _helpers import installed as _installed  # noqa: E402
 
 
 HAVE_RTK = _installed("itk-rtk")
