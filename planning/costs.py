@@ -38,6 +38,7 @@ __all__ = [
     "UTR_IMAGING_HALF_WIDTHS",
     "PA10_JOINT_RANGES",
     "PROHIBITED",
+    "FIGURE_4_3_COSTS",
     "joint_move_time",
     "move_time",
     "move_time_matrix",
@@ -79,6 +80,24 @@ BOTH_LIMITS = np.vstack([UTR_LIMITS, PA10_LIMITS])
 #: 2.8 s per move of Table 4-4's random order. Move times depend only on joint differences, so
 #: the widths alone set these statistics; where the box sits is the robot's business (below).
 UTR_IMAGING_HALF_WIDTHS = np.array([150.0, 150.0, 90.0 * _DEG, 150.0, 45.0 * _DEG])
+
+#: The dissertation's Figure 4-3 cost matrix: move times (s) between 10 views, 99999 on the
+#: diagonal as printed there (the tests and benchmarks solve it; its entries average 2.05 s).
+FIGURE_4_3_COSTS = np.array(
+    [
+        [99999, 1.941, 1.725, 1.288, 2.173, 1.983, 1.124, 1.508, 1.930, 2.813],
+        [1.941, 99999, 2.484, 1.774, 0.963, 1.068, 1.865, 1.773, 2.225, 2.041],
+        [1.725, 2.484, 99999, 2.668, 2.201, 3.219, 1.055, 1.044, 1.185, 4.192],
+        [1.288, 1.774, 2.668, 99999, 2.018, 1.819, 2.049, 1.957, 2.409, 1.858],
+        [2.173, 0.963, 2.201, 2.018, 99999, 1.352, 1.866, 1.556, 1.942, 2.325],
+        [1.983, 1.068, 3.219, 1.819, 1.352, 99999, 2.601, 2.508, 2.960, 2.036],
+        [1.124, 1.865, 1.055, 2.049, 1.866, 2.601, 99999, 1.031, 1.586, 3.574],
+        [1.508, 1.773, 1.044, 1.957, 1.556, 2.508, 1.031, 99999, 1.206, 3.481],
+        [1.930, 2.225, 1.185, 2.409, 1.942, 2.960, 1.586, 1.206, 99999, 3.933],
+        [2.813, 2.041, 4.192, 1.858, 2.325, 2.036, 3.574, 3.481, 3.933, 99999],
+    ]
+)
+FIGURE_4_3_COSTS.setflags(write=False)
 
 
 def _imaging_ranges():
