@@ -6,20 +6,13 @@ import pytest
 import cbct
 from cbct.geometry import Geometry, VolumeGrid, circular_geometry, concatenate, rotation_matrix
 
+from _helpers import random_tilted_geometry
+
 
 def _random_geometry(rng, n=7, shape=(9, 13)):
-    """Arbitrary poses: source ~600 mm out in a random direction, detector ~400 mm beyond."""
-    dirs = rng.normal(size=(n, 3))
-    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
-    source = 600 * dirs + rng.normal(scale=20, size=(n, 3))
-    detector = -400 * dirs + rng.normal(scale=20, size=(n, 3))
-    a = np.cross(dirs, rng.normal(size=(n, 3)))
-    a /= np.linalg.norm(a, axis=1)[:, None]
-    b = np.cross(dirs, a)
-    # tilt the detector a little away from perpendicular, non-square pixels
-    u = 0.4 * (a + 0.1 * rng.normal(size=(n, 3)))
-    v = 0.7 * (b + 0.1 * rng.normal(size=(n, 3)))
-    return Geometry.from_vectors(source, detector, u, v, shape)
+    """Arbitrary poses: source ~600 mm out in a random direction, detector ~400 mm beyond, tilted
+    a little away from perpendicular, non-square pixels."""
+    return random_tilted_geometry(rng, n, shape, source_mm=600, detector_mm=400, jitter_mm=20, pitch_mm=(0.4, 0.7))
 
 
 def _project(P, points):

@@ -23,6 +23,8 @@ from cbct.device import cuda_available
 from cbct.geometry import Geometry, VolumeGrid, circular_geometry, rotation_matrix
 from phantoms import Cylinder, Ellipsoid, EllipsoidPhantom
 
+from _helpers import write_circular_scan
+
 DEVICES = ["cpu"] + (["cuda"] if cuda_available() else [])
 
 
@@ -788,16 +790,7 @@ def test_expected_variance_bad_input():
 
 
 def _noise_scan(folder, n_views=12, nv=48, nu=64, size=16):
-    angles = np.arange(n_views) * (360.0 / n_views)
-    (folder / "angles.txt").write_text("".join(f"{a!r}\n" for a in angles.tolist()))
-    cfg = folder / "scan.cfg"
-    cfg.write_text(
-        "input file volume: proj.raw\ninput file angles: angles.txt\noutput file: recon.raw\n"
-        f"number of projections: {n_views}\nvoxel size (isotropic): 1\nisocenter: {-(size - 1) / 2}\n"
-        "detector element size x (mm): 0.6\ndetector element size y (mm): 0.6\n"
-        f"number of detectors x: {nu}\nnumber of detectors y: {nv}\nsource to isocenter: 100\n"
-        f"isocenter to detector: 60\nvolume size: {size}\ndevice: cpu\n")
-    return cfg
+    return write_circular_scan(folder, n_views=n_views, nv=nv, nu=nu, size=size, pitch_mm=0.6)
 
 
 def test_project_noise_option_adds_the_expected_variance(tmp_path, capsys):

@@ -26,6 +26,8 @@ from cbct.fdk import (
 from cbct.geometry import Geometry, VolumeGrid, circular_geometry, rotation_matrix
 from cbct.projectors import backproject, forward_project
 
+from _helpers import random_tilted_geometry
+
 DEVICES = ["cpu"] + (["cuda"] if cuda_available() else [])
 
 
@@ -123,16 +125,8 @@ def box_chords(geometry: Geometry, lo, hi) -> np.ndarray:
 
 def random_geometry(rng, n=6, shape=(10, 12), distance=60.0):
     """Arbitrary poses: source ``distance`` mm out in random directions, tilted detectors."""
-    dirs = rng.normal(size=(n, 3))
-    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
-    source = distance * dirs + rng.normal(scale=3, size=(n, 3))
-    detector = -0.8 * distance * dirs + rng.normal(scale=3, size=(n, 3))
-    a = np.cross(dirs, rng.normal(size=(n, 3)))
-    a /= np.linalg.norm(a, axis=1)[:, None]
-    b = np.cross(dirs, a)
-    u = 3.0 * (a + 0.1 * rng.normal(size=(n, 3)))
-    v = 3.5 * (b + 0.1 * rng.normal(size=(n, 3)))
-    return Geometry.from_vectors(source, detector, u, v, shape)
+    return random_tilted_geometry(rng, n, shape, source_mm=distance, detector_mm=0.8 * distance, jitter_mm=3,
+                                  pitch_mm=(3.0, 3.5))
 
 
 def grid_points(grid: VolumeGrid) -> np.ndarray:
@@ -549,15 +543,21 @@ def _cpu_backprojection(filtered, g, grid, weights, cpu_tuned=True, device="cpu"
     return bp, bp.result(False)
 
 
-@pytest.mark.skipif(not cuda_available(), reason="no CUDA GPU")
-def test_long_column_kernel_on_cuda_matches_the_bilinear_reference():
-    rng = np.random.default_rng(23)
+def _circle_and_tilted_case(seed, n_tilted, grid):
+    """Four circular views and ``n_tilted`` tilted random poses (21 x 25 pixels) in one geometry,
+    random filtered views and view weights, and their float64 reference backprojection on ``grid``."""
+    rng = np.random.default_rng(seed)
     g = cbct.concatenate([circular_geometry(rng.uniform(0, 2 * np.pi, 4), 90.0, 150.0, (2.0, 1.6), (21, 25)),
-                          random_geometry(rng, n=3, shape=(21, 25), distance=90.0)])
-    grid = VolumeGrid((45, 14, 13), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -4.0))
+                          random_geometry(rng, n=n_tilted, shape=(21, 25), distance=90.0)])
     filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
     weights = rng.uniform(0.5, 1.5, g.n_views)
-    ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
+    return g, filtered, weights, _bilinear_backprojection_numpy(filtered, g, grid, weights)
+
+
+@pytest.mark.skipif(not cuda_available(), reason="no CUDA GPU")
+def test_long_column_kernel_on_cuda_matches_the_bilinear_reference():
+    grid = VolumeGrid((45, 14, 13), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -4.0))
+    g, filtered, weights, ref = _circle_and_tilted_case(23, 3, grid)
     bp, got = _cpu_backprojection(filtered, g, grid, weights, True, device="cuda")
     assert bp.cpu_columns
     assert np.abs(got - ref).max() <= 2e-5 * np.abs(ref).max()
@@ -609,14 +609,9 @@ def test_quad_stack_kernels_match_the_bilinear_reference_on_both_paths(device, m
     and whose x, y are not multiples of the 32 x 8 thread tiles, against the float64 reference."""
     from cbct.fdk import _QUAD_KERNELS, _Backprojector, _voxel_matrices
 
-    rng = np.random.default_rng(29)
-    g = cbct.concatenate([circular_geometry(rng.uniform(0, 2 * np.pi, 4), 90.0, 150.0, (2.0, 1.6), (21, 25)),
-                          random_geometry(rng, n=4, shape=(21, 25), distance=90.0)])
     grid = VolumeGrid((37, 11, 35), (0.9, 1.1, 0.8), origin_mm=(-3.0, 2.0, -14.0))
     # (the grid's planes project above the detector's first row and past its last one)
-    filtered = rng.standard_normal((g.n_views, *g.shape)).astype(np.float32)
-    weights = rng.uniform(0.5, 1.5, g.n_views)
-    ref = _bilinear_backprojection_numpy(filtered, g, grid, weights)
+    g, filtered, weights, ref = _circle_and_tilted_case(29, 4, grid)
     m = _voxel_matrices(g, grid)
     kernels = dict(_QUAD_KERNELS)  # the library's settings, and the benchmarks' where the tree has them
     try:

@@ -30,6 +30,8 @@ from cbct.streaming import (
     plan_fdk,
 )
 
+from _helpers import write_circular_scan
+
 
 def bits(a):
     a = np.ascontiguousarray(a, dtype=np.float32)
@@ -320,15 +322,7 @@ def test_allocation_failures_become_one_line_memory_errors():
 
 # -- the command line -----------------------------------------------------------------------------
 def _scan(folder, n_views=48, nu=40, nv=24, size=24, extra=""):
-    angles = np.arange(n_views) * (360.0 / n_views)
-    (folder / "angles.txt").write_text("".join(f"{a!r}\n" for a in angles.tolist()))
-    cfg = folder / "scan.cfg"
-    cfg.write_text(
-        "input file volume: proj.raw\ninput file angles: angles.txt\noutput file: recon.raw\n"
-        f"number of projections: {n_views}\nvoxel size (isotropic): 1\nisocenter: {-(size - 1) / 2}\n"
-        "detector element size x (mm): 1.2\ndetector element size y (mm): 1.2\n"
-        f"number of detectors x: {nu}\nnumber of detectors y: {nv}\nsource to isocenter: 100\n"
-        f"isocenter to detector: 60\nvolume size: {size}\ndevice: cpu\n" + extra)
+    cfg = write_circular_scan(folder, n_views=n_views, nv=nv, nu=nu, size=size, pitch_mm=1.2, extra=extra)
     rng = np.random.default_rng(3)
     rng.random((n_views, nv, nu), dtype=np.float32).astype("<f4").tofile(folder / "proj.raw")
     return cfg
