@@ -284,6 +284,21 @@ def _model_windows(geometry: Geometry, k: int, centres, radii, ci, cj, hi, hj):
     return 2.0 * np.sqrt(np.clip(radii[:, None, None] ** 2 - dist2, 0.0, None)), rows, cols
 
 
+def _detected_windows(detections: "MarkerDetections", n_views: int):
+    """For each view with a detected ball: the view ``k``, the balls ``b`` detected in it, their
+    windows' centre columns and rows ``ci, cj`` (pixels), the view's window half sizes ``hi, hj``
+    and the balls' shadow radii ``ri, rj`` (pixels, shaped ``(len(b), 1, 1)`` for the windows)."""
+    for k in range(n_views):
+        b = np.flatnonzero(detections.valid[k])
+        if b.size == 0:
+            continue
+        ci, cj = detections.window_centre[k, b, 0], detections.window_centre[k, b, 1]
+        hi, hj = (int(x) for x in detections.half_size[k])
+        ri = detections.radii_px[k, b, 0][:, None, None]
+        rj = detections.radii_px[k, b, 1][:, None, None]
+        yield k, b, ci, cj, hi, hj, ri, rj
+
+
 def centroid_bias(geometry: Geometry, markers, detections: "MarkerDetections") -> np.ndarray:
     """``(n_views, n_balls, 2)``: what :func:`detect_markers`' centroid gives minus the exact
     projection of the ball's centre, for shadows simulated exactly (chords at the pixel centres)
@@ -293,15 +308,8 @@ def centroid_bias(geometry: Geometry, markers, detections: "MarkerDetections") -
     centres, radii, _ = _ball_table(markers)
     bias = np.full(detections.centres_px.shape, np.nan)
     exact = project_points(geometry, centres)
-    for k in range(geometry.n_views):
-        b = np.flatnonzero(detections.valid[k])
-        if b.size == 0:
-            continue
-        ci, cj = detections.window_centre[k, b, 0], detections.window_centre[k, b, 1]
-        hi, hj = (int(x) for x in detections.half_size[k])
+    for k, b, ci, cj, hi, hj, ri, rj in _detected_windows(detections, geometry.n_views):
         model, wr, wc = _model_windows(geometry, k, centres[b], radii[b], ci, cj, hi, hj)
-        ri = detections.radii_px[k, b, 0][:, None, None]
-        rj = detections.radii_px[k, b, 1][:, None, None]
         found, _ = _window_centroid(model, wc, wr, exact[k, b], ri, rj)
         bias[k, b] = found - exact[k, b]
     return bias
@@ -329,15 +337,8 @@ def fit_centres(projections, geometry: Geometry, markers, detections: "MarkerDet
     per_px = depth / geometry.source_to_detector_mm[:, None]
     pitch = geometry.pixel_pitch_mm
     h = 0.05
-    for k in range(geometry.n_views):
-        b = np.flatnonzero(detections.valid[k])
-        if b.size == 0:
-            continue
-        ci, cj = detections.window_centre[k, b, 0], detections.window_centre[k, b, 1]
-        hi, hj = (int(x) for x in detections.half_size[k])
+    for k, b, ci, cj, hi, hj, ri, rj in _detected_windows(detections, geometry.n_views):
         win, wr, wc = _windows(np.asarray(proj[k], dtype=np.float64), ci, cj, hi, hj)
-        ri = detections.radii_px[k, b, 0][:, None, None]
-        rj = detections.radii_px[k, b, 1][:, None, None]
         step_u = (per_px[k, b] * pitch[k, 0])[:, None] * uh[k]
         step_v = (per_px[k, b] * pitch[k, 1])[:, None] * vh[k]
         ab = np.zeros((b.size, 2))
