@@ -303,6 +303,13 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
     astra_tag = f"astra {version}"
     timed = {}
 
+    def time_astra(op: str, section: str, call, host_args, device_args, rate_of, unit):
+        """ASTRA's ``op`` ("fp" or "bp") timed from host arrays and from device arrays."""
+        for where, label, args in (("h2h", "host->host", host_args), ("d2d", "device->device", device_args)):
+            timed[f"astra {op} {where}"] = add(f"{section}/ASTRA {op.upper()}3D_CUDA {label} ({astra_tag})",
+                                               time_call(lambda args=args: call(*args), device=device, repeat=repeat),
+                                               rate_of, unit)
+
     def failed(section: str, exc: Exception):
         import traceback
 
@@ -317,12 +324,7 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
         vol_dev = wp.array(vol_host, dtype=wp.float32, device=device)
         fp_host = np.zeros((nv, nviews, nu), dtype=np.float32)
         sino_dev = wp.zeros((nv, nviews, nu), dtype=wp.float32, device=device)
-        timed["astra fp h2h"] = add(f"forward/ASTRA FP3D_CUDA host->host ({astra_tag})",
-                                    time_call(lambda: ops.fp(vol_host, fp_host), device=device, repeat=repeat),
-                                    rays, "G rays/s")
-        timed["astra fp d2d"] = add(f"forward/ASTRA FP3D_CUDA device->device ({astra_tag})",
-                                    time_call(lambda: ops.fp(vol_dev, sino_dev), device=device, repeat=repeat),
-                                    rays, "G rays/s")
+        time_astra("fp", "forward", ops.fp, (vol_host, fp_host), (vol_dev, sino_dev), rays, "G rays/s")
         astra_fp = from_astra_projections(sino_dev.numpy())
         ours_fp = {}
         for planes in p["planes"]:
@@ -363,7 +365,7 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
             label = key if key.startswith("joseph") else f"joseph-texture-half-quads ({one} planes)"
             rows.append({"name": f"speed/ASTRA FP3D time over ours {label}, {what}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
-        del ours_fp, astra_fp, sino_dev, fp_host, vol_dev
+        ours_fp = astra_fp = sino_dev = fp_host = vol_dev = None  # free the device arrays
     except Exception as exc:
         failed("forward", exc)
     proj_dev = wp.array(proj_host, dtype=wp.float32, device=device)
@@ -372,12 +374,7 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
         sino_dev = wp.array(sino_host, dtype=wp.float32, device=device)
         bp_host = np.zeros(grid.shape, dtype=np.float32)
         bp_dev = wp.zeros(grid.shape, dtype=wp.float32, device=device)
-        timed["astra bp h2h"] = add(f"backprojection/ASTRA BP3D_CUDA host->host ({astra_tag})",
-                                    time_call(lambda: ops.bp(sino_host, bp_host), device=device, repeat=repeat),
-                                    updates, "GUPS")
-        timed["astra bp d2d"] = add(f"backprojection/ASTRA BP3D_CUDA device->device ({astra_tag})",
-                                    time_call(lambda: ops.bp(sino_dev, bp_dev), device=device, repeat=repeat),
-                                    updates, "GUPS")
+        time_astra("bp", "backprojection", ops.bp, (sino_host, bp_host), (sino_dev, bp_dev), updates, "GUPS")
         for kernel in ("half", "columns"):
             timed[f"bp {kernel}"] = add(
                 f"backprojection/ours fdk_backproject ({kernel}) device->device",
@@ -394,7 +391,7 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
                                 ("bp h2h", "astra bp h2h", "fdk_backproject (half), host->host")):
             rows.append({"name": f"speed/ASTRA BP3D time over ours {label}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
-        del bp_dev, bp_host, sino_dev
+        bp_dev = bp_host = sino_dev = None  # free the device arrays
     except Exception as exc:
         failed("backprojection", exc)
     try:
