@@ -504,25 +504,30 @@ def _replace_line(cfg, key, new_line):
     cfg.write_text("\n".join(line for line in lines if line is not None) + "\n")
 
 
-def _break_missing_key(d, cfg):
-    _replace_line(cfg, "source to isocenter", "# removed")
-    return "missing required key 'source to isocenter'"
+def _replacing(name, key, new_line, expected):
+    """A breaker that replaces the config line of ``key`` by ``new_line``; ``expected``: the message."""
+    def breaker(d, cfg):
+        _replace_line(cfg, key, new_line)
+        return expected
+
+    breaker.__name__ = f"_break_{name}"
+    return breaker
 
 
-def _break_misspelled_key(d, cfg):
-    # ('isocentre to detector' is an accepted spelling of the appendix's key, so misspell otherwise)
-    _replace_line(cfg, "isocenter to detector", "isocenter to detecter: 50")
-    return "unknown key 'isocenter to detecter' (did you mean 'isocenter to detector'?)"
-
-
-def _break_non_numeric(d, cfg):
-    _replace_line(cfg, "number of detectors x", "number of detectors x: five")
-    return "'number of detectors x': expected a positive integer, got 'five'"
-
-
-def _break_non_positive(d, cfg):
-    _replace_line(cfg, "voxel size (isotropic)", "voxel size (isotropic): -1")
-    return "'voxel size (isotropic)': expected a positive number, got '-1'"
+_break_missing_key = _replacing("missing_key", "source to isocenter", "# removed",
+                                "missing required key 'source to isocenter'")
+# ('isocentre to detector' is an accepted spelling of the appendix's key, so misspell otherwise)
+_break_misspelled_key = _replacing("misspelled_key", "isocenter to detector", "isocenter to detecter: 50",
+                                   "unknown key 'isocenter to detecter' (did you mean 'isocenter to detector'?)")
+_break_non_numeric = _replacing("non_numeric", "number of detectors x", "number of detectors x: five",
+                                "'number of detectors x': expected a positive integer, got 'five'")
+_break_non_positive = _replacing("non_positive", "voxel size (isotropic)", "voxel size (isotropic): -1",
+                                 "'voxel size (isotropic)': expected a positive number, got '-1'")
+_break_output_folder = _replacing("output_folder", "output file", "output file: no/such/folder/out.raw",
+                                  "output folder")
+_break_output_is_input = _replacing("output_is_input", "output file", "output file: ./proj.raw", "is also an input file")
+_break_output_is_config = _replacing("output_is_config", "output file", "output file: scan.cfg",
+                                     "unknown extension '.cfg'")
 
 
 def _break_projection_size(d, cfg):
@@ -565,21 +570,6 @@ def _break_pose_degenerate(d, cfg):
     lines[3] = " ".join(f[:9] + f[6:9])  # v := u
     (d / "poses.txt").write_text("\n".join(lines) + "\n")
     return "poses.txt line 4: degenerate pose, detector axes u and v are parallel or zero"
-
-
-def _break_output_folder(d, cfg):
-    _replace_line(cfg, "output file", "output file: no/such/folder/out.raw")
-    return "output folder"
-
-
-def _break_output_is_input(d, cfg):
-    _replace_line(cfg, "output file", "output file: ./proj.raw")
-    return "is also an input file"
-
-
-def _break_output_is_config(d, cfg):
-    _replace_line(cfg, "output file", "output file: scan.cfg")
-    return "unknown extension '.cfg'"
 
 
 def _break_device(d, cfg):
