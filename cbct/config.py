@@ -104,6 +104,7 @@ APPENDIX_KEYS = {
     "isocenter to detector": ("isocentre_to_detector_mm", "positive"),
     "volume size": ("volume_size", "count"),
 }
+# (a table like APPENDIX_KEYS, key -> (field, kind): data alike in shape, not code written twice)
 OPTIONAL_KEYS = {
     "input file geometry": ("geometry_path", "path"),
     "filter": ("filter", "filter"),

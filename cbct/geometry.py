@@ -17,7 +17,7 @@ Both types are small immutable values: every operation returns a new object.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
@@ -288,6 +288,7 @@ class Geometry:
     def __len__(self) -> int:
         return self.n_views
 
+    # the shape's axes by name (as VolumeGrid's nx, ny, nz): one-line properties, nothing to share
     @property
     def nv(self) -> int:
         return self.shape[0]

@@ -267,6 +267,8 @@ def rtk_matrices(parameters: dict) -> np.ndarray:
     return T @ M @ S @ R
 
 
+# (phantoms.analytic checks a density the same way; each message names its own source, an XML
+# element here, a dataclass field there, so the few lines stay in each)
 def _float(path, element, name) -> float:
     try:
         value = float(element.text)

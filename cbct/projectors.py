@@ -506,6 +506,7 @@ def forward_project(
     return result
 
 
+# the keyword list written out as forward_project's (not **kwargs): the signature help() shows
 @framework_arrays(0)
 def backproject(
     projections,

@@ -223,6 +223,8 @@ def sinc(h: float) -> float:
     return wp.sin(h) / h
 
 
+# the ray arrays of primitive_line_integrals (in mm, not RayGeometry's edge-index units): each
+# phantom kernel declares its typed arguments, as Warp needs
 @wp.kernel
 def sine_bar_line_integrals(
     sources: wp.array(dtype=wp.vec3),

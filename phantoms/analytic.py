@@ -102,6 +102,7 @@ class _Primitive:
             self, "semi_axes_mm", _vector3(f"{type(self).__name__}.semi_axes_mm", self.semi_axes_mm, positive=True)
         )
         object.__setattr__(self, "rotation", _rotation(f"{type(self).__name__}.rotation", self.rotation))
+        # (the number check cbct.interop._float makes too, kept here: the message names the field)
         try:
             density = float(self.density)
         except (TypeError, ValueError):

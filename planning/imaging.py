@@ -66,6 +66,7 @@ class ImagingPlan:
     unreachable: list
     n_requested: int
     given_order_s: float
+    # (the solver's fields as planning.tsp.TourResult names them: a record of its own, read in one place)
     random_order_s: float
     solver: str
     solve_seconds: float

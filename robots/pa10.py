@@ -60,6 +60,7 @@ PA10_ENCODER_STEP = np.full(6, np.deg2rad(0.0025))
 
 def pa10_chain(base=None, tool=None, limits=None) -> DHChain:
     """The PA-10-6CE chain; ``base`` world <- PA-10 base, ``tool`` flange <- tool (4x4, mm)."""
+    # the DHChain call as robots.utr.utr_chain's: each robot's chain names its own table and limits
     return DHChain(
         PA10_DH_TABLE,
         "RRRRRR",
