@@ -22,7 +22,6 @@ _LAZY = {
     "solve_poses": "robots.views",
     "solve_view_arrays": "robots.views",
     "realised_poses": "robots.views",
-    "realised_geometry": "robots.views",
     "simulate_calibration": "robots.calibration",
     "calibrate": "robots.calibration",
     "calibrate_from_csv": "robots.calibration",
@@ -35,4 +34,10 @@ _LAZY = {
 
 __all__ = list(_LAZY)
 
-__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
+#: names that are gone -> what to use instead (robots know no CT: they return 4x4 poses)
+_REMOVED = {
+    "realised_geometry": "robots return poses; build the views on the CT side with "
+                         "cbct.Geometry.from_poses(*robots.realised_poses(q_utr, q_pa10, ...), shape, pixel_pitch_mm)",
+}
+
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, removed=_REMOVED)

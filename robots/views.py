@@ -5,8 +5,9 @@ the detector frame (centre; x along ``u``, the columns; y along ``v``, the rows;
 towards the source), the convention of ``cbct.Geometry.from_poses`` / ``to_poses`` (a view is the source ``s``, the
 detector centre ``d`` and the detector axes ``u``, ``v``, as in :mod:`cbct.geometry`).
 :func:`solve_poses` (or :func:`solve_view_arrays` for ``s, d, u, v`` arrays) solves both robots'
-IK; :func:`realised_poses` is the forward kinematics back.  :func:`solve_views` and
-:func:`realised_geometry` keep the older ``cbct.Geometry`` interface as thin shims.
+IK; :func:`realised_poses` is the forward kinematics back (``cbct.Geometry.from_poses`` turns its
+poses into views, on the CT side).  :func:`solve_views` takes anything with ``source``,
+``detector``, ``u`` and ``v`` arrays, such as a ``cbct.Geometry``, without importing it.
 
 * The **UTR** puts its focal spot at ``s`` and points the central ray at the detector centre
   ``d`` (:meth:`robots.utr.UTR.ik`).
@@ -47,7 +48,7 @@ from .pa10 import PA10
 from .utr import UTR
 
 __all__ = ["RoomPlacement", "default_placement", "ViewSolutions", "solve_poses", "solve_view_arrays", "solve_views",
-           "realised_poses", "realised_geometry", "detector_pose"]
+           "realised_poses", "detector_pose"]
 
 
 @dataclass(frozen=True)
@@ -285,16 +286,10 @@ def realised_poses(q_utr, q_pa10, placement: RoomPlacement | None = None, utr_ch
     return uc.fk(qu), pc.fk(qp)
 
 
-def realised_geometry(q_utr, q_pa10, shape, pixel_pitch_mm, placement: RoomPlacement | None = None,
-                      utr_chain=None, pa10_chain=None):
-    """The views the two robots produce at the given configurations, as a ``cbct.Geometry``.
+def __getattr__(name):
+    # `robots.views.realised_geometry` (removed) says what replaces it
+    from . import _REMOVED
 
-    Kept for existing callers: it is ``cbct.Geometry.from_poses(*realised_poses(...), shape,
-    pixel_pitch_mm)`` (the CT side of the house builds views from the robots' 4x4 poses; new code
-    should call :func:`realised_poses` and ``Geometry.from_poses`` itself).  ``shape`` (nv, nu);
-    ``pixel_pitch_mm`` ``(du, dv)`` or ``(N, 2)`` (mm).
-    """
-    from cbct.geometry import Geometry  # deprecated path: the only CT import left in robots/
-
-    Ts, Td = realised_poses(q_utr, q_pa10, placement, utr_chain, pa10_chain)
-    return Geometry.from_poses(Ts, Td, shape, pixel_pitch_mm)
+    if name in _REMOVED:
+        raise AttributeError(f"robots.views.{name} was removed: {_REMOVED[name]}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

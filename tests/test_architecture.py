@@ -31,10 +31,7 @@ CT_FOUNDATION = {"cbct.geometry"}
 
 #: arrows against the rules that are known and owned elsewhere, each with its reason; an entry
 #: that no longer occurs fails test_known_exceptions_still_occur, so the list shrinks as they go.
-KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("robots.views", "cbct.geometry"): "realised_geometry, kept one release for existing callers, is "
-                                       "Geometry.from_poses(*realised_poses(...)); new code calls those two",
-}
+KNOWN_EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 
 def _module_name(path: pathlib.Path) -> str:

@@ -181,19 +181,17 @@ def test_from_poses_inverts_to_poses_and_z_points_back_along_the_beam():
 
 def test_from_poses_matches_the_robots_constructions():
     """The robots' 4x4 poses (robots.views.realised_poses, robots.errors.robot_derived_poses) turn
-    into the views they were solved for, as robots.views.realised_geometry and the study build them."""
+    into the views they were solved for, as the study builds them."""
     from cbct.study.errors import robot_derived_geometry
     from robots.errors import robot_derived_poses
-    from robots.views import detector_pose, realised_geometry, realised_poses, solve_poses
+    from robots.views import detector_pose, realised_poses, solve_poses
 
     g = circular_geometry(np.deg2rad(np.linspace(-190.0, 10.0, 5)), 647.7, 647.7 + 520.7, (0.388, 0.776), (374, 1014))
     S, D = g.to_poses()
     qu, qp = solve_poses(S, D).first_pairs()
     Ts, Td = realised_poses(qu, qp)
     h = Geometry.from_poses(Ts, Td, g.shape, (0.388, 0.776))
-    r = realised_geometry(qu, qp, g.shape, (0.388, 0.776))
     for key in ("source", "detector", "u", "v"):
-        np.testing.assert_allclose(getattr(h, key), getattr(r, key), atol=1e-9)
         np.testing.assert_allclose(getattr(h, key), getattr(g, key), atol=1e-6)
     np.testing.assert_allclose(D, detector_pose(g.detector, g.u, g.v), atol=1e-12)
     # error-free robots: the poses they report are the nominal views'

@@ -505,9 +505,10 @@ def _arc_geometry(degrees):
 
 def _assert_realises(g, view, q_both):
     """Forward kinematics of a [UTR, PA-10] row puts source and detector where view asks."""
-    from robots import realised_geometry
+    from cbct import Geometry
+    from robots import realised_poses
 
-    r = realised_geometry(q_both[None, :5], q_both[None, 5:], (4, 4), (0.388, 0.776))
+    r = Geometry.from_poses(*realised_poses(q_both[None, :5], q_both[None, 5:]), (4, 4), (0.388, 0.776))
     assert r.source[0] == pytest.approx(g.source[view], abs=1e-6)
     assert r.detector[0] == pytest.approx(g.detector[view], abs=1e-6)
     assert r.u[0] == pytest.approx(g.u[view], abs=1e-9) and r.v[0] == pytest.approx(g.v[view], abs=1e-9)

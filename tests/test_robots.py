@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.linalg import logm
 
-from cbct.geometry import circular_geometry
+from cbct.geometry import Geometry, circular_geometry
 from robots.calibration import (FAROARM_ACCURACY_MM, calibrate, calibrate_from_csv, parameter_units,
                                 read_measurements_csv, robot_chain, simulate_calibration, write_measurements_csv)
 from robots.chain import DHChain, homogeneous, pose_difference
@@ -14,7 +14,7 @@ from robots.errors import (draw_unit_errors, small_rotations,
                            table_5_1_cases)
 from robots.pa10 import PA10
 from robots.utr import UTR, UTR_ENCODER_STEP
-from robots.views import default_placement, realised_geometry, solve_views
+from robots.views import default_placement, realised_poses, solve_views
 
 SID, IDD = 647.7, 520.7  # the dissertation's reference circle: source-isocentre, isocentre-detector (mm)
 PITCH, SHAPE = (0.388, 0.776), (374, 1014)
@@ -271,7 +271,8 @@ def test_view_solver_reaches_a_short_scan_arc_and_reproduces_views():
     assert sol.reachable.all() and sol.n_pairs.min() >= 1 and not sol.unreachable
     for i in range(g.n_views):
         pairs = sol.pairs(i)
-        h = realised_geometry(np.array([a for a, _ in pairs]), np.array([b for _, b in pairs]), g.shape, PITCH)
+        h = Geometry.from_poses(*realised_poses(np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])),
+                                g.shape, PITCH)
         for key in ("source", "detector", "u", "v"):
             np.testing.assert_allclose(getattr(h, key), np.broadcast_to(getattr(g, key)[i], getattr(h, key).shape), atol=1e-6)
 
@@ -288,7 +289,24 @@ def test_view_solver_explains_unreachable_views():
     with pytest.raises(ValueError, match="q_utr"):
         qu, qp = solve_views(g[0]).first_pairs()
         qu[0, 3] = 5000.0  # S4 beyond its stage
-        realised_geometry(qu, qp, g.shape, PITCH)
+        realised_poses(qu, qp)
+
+
+def test_realised_geometry_is_gone_and_says_what_replaces_it():
+    """robots know no CT: the views are built on the CT side from the poses the robots return."""
+    import robots
+    import robots.views
+
+    for owner in (robots, robots.views):
+        with pytest.raises(AttributeError, match=r"realised_geometry was removed: .*cbct\.Geometry\.from_poses"):
+            owner.realised_geometry  # noqa: B018
+    with pytest.raises(ImportError, match="cannot import name 'realised_geometry'"):
+        from robots.views import realised_geometry
+
+        realised_geometry()
+    assert "realised_geometry" not in robots.__all__ and "realised_geometry" not in dir(robots)
+    with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
+        robots.views.no_such_name  # noqa: B018
 
 
 # -- calibration -----------------------------------------------------------------------------
