@@ -41,9 +41,11 @@ def _apply(operator, tensor, shape, what: str):
     if tensor.is_cuda:
         import warp as wp
 
-        data = wp.from_torch(tensor.detach().to(torch.float32).contiguous())
+        # DLPack both ways (not wp.from_torch/wp.to_torch): the same memory, and the streams are
+        # ordered, torch's work before Warp reads and Warp's before torch reads the result
+        data = wp.from_dlpack(tensor.detach().to(torch.float32).contiguous())
         out = operator(data, return_device=True)
-        result = wp.to_torch(out)
+        result = torch.from_dlpack(out)
     else:
         result = torch.from_numpy(np.asarray(operator(tensor.detach().to(torch.float32).contiguous().numpy())))
     return result.to(dtype=tensor.dtype, device=tensor.device)
