@@ -26,9 +26,9 @@ again on another worker.  The draws depend only on (case, seed), so the numbers 
 run's whichever worker runs a task.
 
 Large reconstructions (:func:`fdk_on_cluster`): the volume is cut into z-slabs, one task each;
-a worker reads only the detector rows its slab projects onto (of every view: the FDK weights
-come from the whole trajectory), reconstructs the slab with :func:`cbct.fdk` on the rows'
-geometry, and writes it to its own HDF5 file; the output is one HDF5 file whose ``volume`` is a
+a worker reads only the views its slab falls on and, of each, only the detector rows the slab
+projects onto in that view's pose (:func:`slab_plan`), reconstructs the slab from them with the
+whole trajectory's FDK weights, and writes it to its own HDF5 file; the output is one HDF5 file whose ``volume`` is a
 virtual dataset over the slab files (see :func:`fdk_on_cluster` for why HDF5 and not Zarr).
 """
 
@@ -47,7 +47,7 @@ import numpy as np
 from .geometry import Geometry, VolumeGrid
 
 __all__ = ["parse_cluster", "cluster_client", "local_worker_specs", "run_study_tasks", "fdk_on_cluster",
-           "slab_rows", "dashboard_line"]
+           "slab_rows", "view_rows", "slab_plan", "crop_view_rows", "read_view_rows", "dashboard_line"]
 
 INSTALL_HINT = "pip install 'robotic-cbct[cluster]' (dask[distributed])"
 
@@ -265,12 +265,15 @@ def run_study_tasks(client, config, fingerprint: str, scan_class, pending, gold,
 
 # -- large reconstructions -------------------------------------------------------------------------
 
-def slab_rows(geometry: Geometry, grid: VolumeGrid, margin: int = 2) -> tuple[int, int]:
-    """The detector rows ``[r0, r1)`` that the voxels of ``grid`` project onto in any view,
-    plus ``margin`` rows either side for the backprojector's interpolation.
+def view_rows(geometry: Geometry, grid: VolumeGrid, margin: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Per view, the detector rows ``[start, stop)`` that the voxels of ``grid`` project onto,
+    plus ``margin`` rows either side for the backprojector's interpolation; ``start == stop
+    == 0`` for a view in which the voxels fall off the detector (above or below it).
 
     A box seen through a pinhole projects into the convex hull of its corners' projections, so
-    the extreme rows are at the corners of the box of voxel centres widened by one voxel.
+    each view's extreme rows are at the corners of the box of voxel centres widened by one
+    voxel; any pose (tilted, shifted, per-view) is handled by the views' projection matrices.
+    A view with a corner behind its source gets all rows (no bound from the corners).
     """
     nv = geometry.nv
     P = geometry.to_matrices()  # (n, 3, 4): (x, y, z, 1) -> (i w, j w, w)
@@ -279,21 +282,57 @@ def slab_rows(geometry: Geometry, grid: VolumeGrid, margin: int = 2) -> tuple[in
                         for x in (axes[0][0] - grid.voxel_size_mm[0], axes[0][-1] + grid.voxel_size_mm[0])
                         for y in (axes[1][0] - grid.voxel_size_mm[1], axes[1][-1] + grid.voxel_size_mm[1])
                         for z in (axes[2][0] - grid.voxel_size_mm[2], axes[2][-1] + grid.voxel_size_mm[2])])
-    p = np.einsum("nij,kj->nki", P, corners)
-    if not np.all(p[..., 2] > 0):  # a corner behind a source: no bound from the corners (fdk refuses voxels there)
-        return 0, nv
-    j = p[..., 1] / p[..., 2]
-    r0 = max(0, int(math.floor(float(j.min()))) - margin)
-    r1 = min(nv, int(math.ceil(float(j.max()))) + margin + 1)
-    return (r0, r1) if r1 > r0 else (0, 0)
+    p = np.einsum("nij,kj->nki", P, corners)  # (n, 8, 3)
+    in_front = np.all(p[..., 2] > 0, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j = np.where(in_front[:, None], p[..., 1] / np.where(in_front[:, None], p[..., 2], 1.0), 0.0)
+    start = np.clip(np.floor(j.min(axis=1)).astype(np.int64) - margin, 0, nv)
+    stop = np.clip(np.ceil(j.max(axis=1)).astype(np.int64) + margin + 1, 0, nv)
+    start = np.where(in_front, start, 0)
+    stop = np.where(in_front, stop, nv)
+    empty = stop <= start
+    return np.where(empty, 0, start), np.where(empty, 0, stop)
+
+
+def slab_rows(geometry: Geometry, grid: VolumeGrid, margin: int = 2) -> tuple[int, int]:
+    """The detector rows ``[r0, r1)`` that the voxels of ``grid`` project onto in any view (the
+    union of :func:`view_rows`), ``(0, 0)`` when they project onto none."""
+    start, stop = view_rows(geometry, grid, margin)
+    seen = stop > start
+    if not seen.any():
+        return 0, 0
+    return int(start[seen].min()), int(stop[seen].max())
+
+
+def crop_view_rows(geometry: Geometry, starts, height: int) -> Geometry:
+    """The geometry of ``height`` detector rows per view starting at row ``starts`` (one per
+    view, or one for all): pixel ``(j, i)`` of view ``k`` of the result is pixel
+    ``(starts[k] + j, i)`` of view ``k`` of ``geometry`` -- the same physical pixels, so the FDK
+    weights (cosine, virtual-detector pitch, Parker's) computed on the result are the whole
+    detector's."""
+    nv, nu = geometry.shape
+    starts = np.broadcast_to(np.asarray(starts, dtype=np.float64), (geometry.n_views,))
+    shift = (starts + (height - 1) / 2.0) - (nv - 1) / 2.0
+    return Geometry(geometry.source, geometry.detector + shift[:, None] * geometry.v, geometry.u, geometry.v,
+                    (int(height), nu))
 
 
 def crop_rows(geometry: Geometry, r0: int, r1: int) -> Geometry:
-    """The geometry of detector rows ``[r0, r1)`` alone: pixel ``(j, i)`` of the result is pixel
-    ``(r0 + j, i)`` of ``geometry``."""
-    nv, nu = geometry.shape
-    shift = (r0 + (r1 - r0 - 1) / 2.0) - (nv - 1) / 2.0
-    return Geometry(geometry.source, geometry.detector + shift * geometry.v, geometry.u, geometry.v, (r1 - r0, nu))
+    """The geometry of detector rows ``[r0, r1)`` alone (of every view)."""
+    return crop_view_rows(geometry, r0, r1 - r0)
+
+
+def slab_plan(geometry: Geometry, grid: VolumeGrid, margin: int = 2) -> tuple[np.ndarray, np.ndarray, int]:
+    """What a slab's worker reads: ``(views, starts, height)`` -- the views in which the slab's
+    voxels fall on the detector (the others are skipped: they add nothing to the slab) and, per
+    such view, the first of ``height`` rows to read (:func:`view_rows`, every band grown to the
+    tallest one's height, kept on the detector, so that the rows form one array)."""
+    start, stop = view_rows(geometry, grid, margin)
+    views = np.flatnonzero(stop > start)
+    if views.size == 0:
+        return views, views.copy(), 0
+    height = int((stop - start)[views].max())
+    return views, np.minimum(start[views], geometry.nv - height), height
 
 
 def _slab_grid(grid: VolumeGrid, z0: int, z1: int) -> VolumeGrid:
@@ -301,51 +340,111 @@ def _slab_grid(grid: VolumeGrid, z0: int, z1: int) -> VolumeGrid:
     return VolumeGrid((z1 - z0, grid.ny, grid.nx), grid.voxel_size_mm, (ox, oy, oz + z0 * grid.voxel_size_mm[2]))
 
 
-_READ_VIEWS = 16  # views read at once from a file (bounds a worker's read buffer)
+def read_view_rows(source: str, shape, views, starts, height: int) -> np.ndarray:
+    """Rows ``[starts[i], starts[i] + height)`` of view ``views[i]`` of a projections file, as a
+    float32 array ``(len(views), height, nu)``; nothing else of the projections is read.
 
-
-def _read_rows(source, shape, r0: int, r1: int) -> np.ndarray:
-    """Rows ``[r0, r1)`` of every view of a projections file: a raw file is memory-mapped and
-    only those rows are read; HDF5 and TIFF are read a few views at a time and cropped."""
+    * raw float32 LE: one positioned read (``os.preadv``) per view of its rows, which are
+      contiguous in the file;
+    * HDF5 (dataset ``projections``): one hyperslab read per view (``read_direct``).  The HDF5
+      library itself reads whole chunks of a chunked dataset: this package writes chunks of
+      one view, so a gzip-compressed file still has each read view decompressed whole;
+    * TIFF: only the views read, but each page decoded whole (Pillow decodes whole pages) and
+      cropped.
+    """
     from . import io
 
-    n, nv, nu = shape
-    out = np.empty((n, r1 - r0, nu), dtype=np.float32)
-    with io.open_projections_reader(source, shape) as reader:  # checks the file (size, shape) first
-        if io.file_format(source) == "raw":
-            rows = np.memmap(source, dtype="<f4", mode="r", shape=tuple(shape))
-            for a in range(0, n, _READ_VIEWS):
-                out[a : a + _READ_VIEWS] = rows[a : a + _READ_VIEWS, r0:r1]
-            del rows
-        else:
-            for a in range(0, n, _READ_VIEWS):
-                b = min(n, a + _READ_VIEWS)
-                out[a:b] = reader.read(a, b)[:, r0:r1]
-    return out
+    n, nv, nu = (int(x) for x in shape)
+    views = np.asarray(views, dtype=np.int64)
+    starts = np.asarray(starts, dtype=np.int64)
+    out = np.empty((len(views), int(height), nu), dtype="<f4")
+    if len(views) == 0:
+        return out.astype(np.float32, copy=False)
+    if not (np.all((0 <= views) & (views < n)) and np.all((0 <= starts) & (starts + height <= nv))):
+        raise ValueError(f"{source}: rows outside the projections' shape {(n, nv, nu)} requested")
+    fmt = io.file_format(source)
+    if fmt == "raw":
+        expected = n * nv * nu * 4
+        actual = os.stat(source).st_size
+        if actual != expected:
+            raise ValueError(f"{source}: file has {actual} bytes, expected {expected} ({n} x {nv} x {nu} samples of "
+                             "4 bytes)")
+        offsets = ((views * nv + starts) * nu * 4).tolist()
+        length = int(height) * nu * 4
+        with open(source, "rb", buffering=0) as f:
+            fd = f.fileno()
+            for i, offset in enumerate(offsets):  # views, not pixels: one read of a view's band each
+                got = _pread_into(f, fd, out[i], offset)
+                if got != length:
+                    raise ValueError(f"{source}: file ended at byte {offset + got}, expected {expected} "
+                                     "(truncated while reading?)")
+    elif fmt == "hdf5":
+        import h5py
+
+        with h5py.File(source, "r") as f:
+            d = f["projections"]
+            if d.shape != (n, nv, nu):
+                raise ValueError(f"{source}: projections have shape {d.shape}, expected {(n, nv, nu)} (n_views, nv, nu)")
+            for i, (k, s) in enumerate(zip(views.tolist(), starts.tolist())):  # views, not pixels
+                d.read_direct(out, np.s_[k, s : s + height, :], np.s_[i])
+    else:
+        with io.open_projections_reader(source, shape) as reader:
+            for i, (k, s) in enumerate(zip(views.tolist(), starts.tolist())):  # views (pages), not pixels
+                out[i] = reader.read(k, k + 1)[0, s : s + height]
+    return out.astype(np.float32, copy=False)
 
 
-def _fdk_slab_task(source, shape, geometry: Geometry, grid: VolumeGrid, z0: int, z1: int, rows, options: dict,
+def _pread_into(f, fd: int, out: np.ndarray, offset: int) -> int:
+    """Read ``out.nbytes`` bytes at ``offset`` into ``out``; the bytes read."""
+    buffer = memoryview(out).cast("B")
+    if hasattr(os, "preadv"):
+        got = 0
+        while got < len(buffer):
+            step = os.preadv(fd, [buffer[got:]], offset + got)
+            if step == 0:
+                break
+            got += step
+        return got
+    f.seek(offset)  # no preadv (Windows): seek and read into the buffer
+    return f.readinto(buffer) or 0
+
+
+def _fdk_slab_task(source, shape, geometry: Geometry, grid: VolumeGrid, z0: int, z1: int, plan, options: dict,
                    slab_path: str) -> dict:
-    """One slab on a worker: read its rows, reconstruct them, write the slab file (atomically)."""
-    from . import fdk, io
+    """One slab on a worker: read its views' rows (``plan``: :func:`slab_plan`), reconstruct
+    them with the whole scan's weights, write the slab file (atomically)."""
+    import dataclasses
+
+    from . import io
     from .device import resolve_device
+    from .fdk import _fdk_view_weights, _fdk_with_angles
     from .streaming import _apply_nan_policy
 
-    r0, r1 = rows
+    views, starts, height = plan
     slab = _slab_grid(grid, z0, z1)
-    if r1 <= r0:  # the slab sees no detector row: FDK gives zeros
+    replaced = 0
+    if len(views) == 0:  # the slab falls on the detector in no view: FDK gives zeros
         volume = np.zeros(slab.shape, dtype=np.float32)
-        replaced = 0
     else:
         projections = (np.array(source, dtype=np.float32) if isinstance(source, np.ndarray)  # writable: the NaN policy edits it
-                       else _read_rows(source, shape, r0, r1))
+                       else read_view_rows(source, shape, views, starts, height))
         name = source if isinstance(source, str) else "projections"
-        replaced = _apply_nan_policy(projections, 0, options["nan_policy"], name, options.get("nan_hint"))
-        volume = fdk(projections, crop_rows(geometry, r0, r1), slab, filter=options["filter"],
-                     cutoff=options["cutoff"], short_scan=options["short_scan"],
-                     device=resolve_device(options["device"]))
+        finite = np.isfinite(projections).reshape(len(views), -1).all(axis=1)
+        if not finite.all():
+            if options["nan_policy"] == "error":  # names the first bad view by its number in the scan
+                first = int(np.flatnonzero(~finite)[0])
+                _apply_nan_policy(projections[first : first + 1], int(views[first]), "error", name, options.get("nan_hint"))
+            replaced = _apply_nan_policy(projections, 0, options["nan_policy"], name, options.get("nan_hint"))
+        angles, short = options["angles"], options["short_scan"]
+        weights = _fdk_view_weights(angles, short, True, geometry.n_views)[views]
+        subset = dataclasses.replace(angles, azimuth_rad=angles.azimuth_rad[views], step_rad=angles.step_rad[views],
+                                     arc_step_rad=angles.arc_step_rad[views])
+        device = resolve_device(options["device"])
+        volume = _fdk_with_angles(projections, crop_view_rows(geometry[views], starts, height), slab, subset, short,
+                                  weights, options["filter"], options["cutoff"], device, on_device=device != "cpu")
     io.write_volume_h5(slab_path, volume, slab, compression=options["compression"])
-    return {"z": (z0, z1), "rows": (r0, r1), "path": slab_path, "non_finite_replaced": int(replaced)}
+    return {"z": (z0, z1), "views": int(len(views)), "rows": int(height), "path": slab_path,
+            "non_finite_replaced": int(replaced)}
 
 
 def _write_virtual_volume(path: str, grid: VolumeGrid, slabs: list[tuple[int, int, str]], attrs: dict | None):
@@ -416,26 +515,32 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
     nan_policy : ``"error"`` or ``"zero"`` (:func:`cbct.streaming.fdk_streaming`).
     progress : ``progress(done, total)`` over slabs.
 
-    Each worker holds one slab and the detector rows it projects onto (:func:`slab_rows`) of every
-    view -- the FDK weights (angular shares, Parker's) come from the whole trajectory, so no view
-    is left out -- and writes its slab to ``<output>.slabs/z<first>-<last>.h5`` atomically.  The
+    Each worker holds one slab and reads only the views it needs and, of each, only the detector
+    rows the slab projects onto (:func:`slab_plan`: per view, from that view's pose; views in
+    which the slab falls off the detector are skipped; :func:`read_view_rows` says how each
+    format is read).  The ramp filter acts along the rows only, so a band of rows filters as in
+    the whole detector; the cosine, pitch and Parker weights are computed at the rows' own
+    detector positions (:func:`crop_view_rows`) and the angular shares and Parker's arc come from
+    the whole trajectory, so the views read are weighted as in the whole scan.  The worker writes
+    its slab to ``<output>.slabs/z<first>-<last>.h5`` atomically.  The
     output is then written (atomically, last) as an HDF5 file whose dataset ``volume`` is a
     virtual dataset over the slab files; :func:`cbct.io.read_volume`, h5py and any HDF5 >= 1.10
     reader see one ``(nz, ny, nx)`` array.  HDF5 rather than Zarr: h5py is already a core
     dependency and every reader of this package reads HDF5; one file per slab gives each chunk
     exactly one writer without a parallel-HDF5 build; the slab files must stay beside the output.
 
-    Returns a summary: the slabs ``[(z0, z1, rows)]``, the slab folder and the NaN/Inf values
-    replaced.  Equal to :func:`cbct.fdk` of the whole volume up to float rounding (the rows'
-    geometry is the same detector re-centred).
+    Returns a summary: the slabs ``[(z0, z1, views_read, rows_per_view)]``, ``bytes_read`` (the
+    projection bytes all slabs read together, against ``bytes_whole`` for the whole stack once),
+    the slab folder and the NaN/Inf values replaced (in the rows read; a value read by two slabs
+    counts twice).  Equal to :func:`cbct.fdk` of the whole volume up to float rounding.
     """
     distributed = _distributed("client")
     from .fdk import _canonical_filter, _check_cutoff, _resolve_short_scan, trajectory_angles
     from .streaming import _check_nan_policy
 
     output = _check_output(output, "output")
-    _canonical_filter(filter)
-    _check_cutoff(cutoff)
+    filter_name = _canonical_filter(filter)
+    cutoff = _check_cutoff(cutoff)
     _check_nan_policy(nan_policy)
     n, (nv, nu) = geometry.n_views, geometry.shape
     if isinstance(projections, (str, os.PathLike)):
@@ -448,7 +553,8 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
         source = np.asarray(projections)
         if source.shape != (n, nv, nu):
             raise ValueError(f"projections: expected shape {(n, nv, nu)} (n_views, nv, nu), got {source.shape}")
-    short = _resolve_short_scan(trajectory_angles(geometry), short_scan)
+    angles = trajectory_angles(geometry)  # of the whole scan: every slab's views are weighted by it
+    short = _resolve_short_scan(angles, short_scan)
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     if slab_planes is None:
         slab_planes = min(256, max(1, math.ceil(grid.nz / (2 * n_workers))))
@@ -459,18 +565,20 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
     from .atomic import remove_leftover_temporaries
 
     remove_leftover_temporaries(folder, ".h5")
-    options = {"filter": filter, "cutoff": cutoff, "short_scan": short, "device": device,
+    options = {"filter": filter_name, "cutoff": cutoff, "angles": angles, "short_scan": short, "device": device,
                "compression": compression, "nan_policy": nan_policy, "nan_hint": nan_hint}
     futures = {}
     slabs = []
     for z0 in range(0, grid.nz, int(slab_planes)):
         z1 = min(grid.nz, z0 + int(slab_planes))
-        rows = slab_rows(geometry, _slab_grid(grid, z0, z1))
+        plan = slab_plan(geometry, _slab_grid(grid, z0, z1))
+        views, starts, height = plan
         path = os.path.join(folder, f"z{z0:05d}-{z1 - 1:05d}.h5")
         part = source
-        if isinstance(source, np.ndarray):
-            [part] = client.scatter([np.ascontiguousarray(source[:, rows[0]:rows[1]], dtype=np.float32)], hash=False)
-        future = client.submit(_fdk_slab_task, part, (n, nv, nu), geometry, grid, z0, z1, rows, options, path,
+        if isinstance(source, np.ndarray):  # the slab's rows of its views only, client to worker
+            band = source[views[:, None], starts[:, None] + np.arange(height)[None, :]]
+            [part] = client.scatter([np.ascontiguousarray(band, dtype=np.float32)], hash=False)
+        future = client.submit(_fdk_slab_task, part, (n, nv, nu), geometry, grid, z0, z1, plan, options, path,
                                key=f"cbct-fdk-{os.path.basename(output)}-{z0}-{z1}-{id(futures):x}", pure=False)
         futures[future] = (z0, z1, path)
         slabs.append((z0, z1, path))
@@ -489,5 +597,7 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
     for name in os.listdir(folder):  # slab files of an earlier, differently cut run
         if re.fullmatch(r"z\d{5}-\d{5}\.h5", name) and name not in keep:
             os.remove(os.path.join(folder, name))
-    return {"slabs": [(r["z"][0], r["z"][1], r["rows"]) for r in sorted(done, key=lambda r: r["z"])],
+    done.sort(key=lambda r: r["z"])
+    return {"slabs": [(r["z"][0], r["z"][1], r["views"], r["rows"]) for r in done],
+            "bytes_read": sum(4 * r["views"] * r["rows"] * nu for r in done), "bytes_whole": 4 * n * nv * nu,
             "slab_folder": folder, "non_finite_replaced": sum(r["non_finite_replaced"] for r in done)}

@@ -1152,6 +1152,19 @@ def fdk(
     angles = trajectory_angles(geometry, rotation_axis=rotation_axis)
     short = _resolve_short_scan(angles, short_scan)
     weights = _fdk_view_weights(angles, short, angular_weights, n_views)
+    return _fdk_with_angles(proj, geometry, grid, angles, short, weights, name, c, device, on_device=on_device,
+                            progress=progress, return_device=return_device, backprojector=backprojector)
+
+
+def _fdk_with_angles(proj, geometry: Geometry, grid: VolumeGrid, angles: TrajectoryAngles, short: bool,
+                     weights: np.ndarray, name: str, c: float, device: str, *, on_device: bool,
+                     progress: Progress = None, return_device: bool = False, backprojector: str = "columns"):
+    """The filtering and backprojection of :func:`fdk` with the trajectory's angles, the
+    short-scan choice and the per-view weights given, so that a subset of a scan's views (and of
+    their detector rows: :func:`cbct.distributed.fdk_on_cluster`) is weighted as in the whole
+    scan: ``angles`` then holds the whole scan's axis, centre, coverage and fan angle and the
+    subset's per-view entries (azimuths, shares)."""
+    n_views = geometry.n_views
     matrices = _voxel_matrices(geometry, grid)
     bp = _Backprojector(grid, device, backprojector)
     device_filter = _DeviceFilter(geometry, angles, name, c, device) if on_device else None

@@ -183,7 +183,8 @@ def test_fdk_on_cluster_equals_fdk(client, tmp_path):
     io.write_projections(tmp_path / "p.raw", projections, geometry)
     info = fdk_on_cluster(client, str(tmp_path / "p.raw"), geometry, grid, tmp_path / "v.h5", slab_planes=6, device="cpu")
     assert [s[:2] for s in info["slabs"]] == [(0, 6), (6, 12), (12, 18), (18, 20)]
-    assert all(r1 - r0 < geometry.nv for _, _, (r0, r1) in info["slabs"][:1])  # the first slab reads part of the rows
+    assert info["slabs"][0][3] < geometry.nv  # the first slab reads part of the rows
+    assert info["bytes_read"] == sum(4 * views * rows * geometry.nu for _, _, views, rows in info["slabs"])
     volume, vgrid = io.read_volume(tmp_path / "v.h5")  # one dataset: the virtual dataset over the slab files
     assert vgrid == grid
     np.testing.assert_allclose(volume, reference, rtol=0, atol=1e-5 * np.abs(reference).max())
@@ -243,3 +244,200 @@ def test_local_workers_get_one_gpu_each_round_robin_and_a_share_of_the_cores():
                for e, spec in zip(envs, specs.values()))
     cpu_only = local_worker_specs(2, gpus=[])
     assert all("CUDA_VISIBLE_DEVICES" not in spec["options"]["env"] for spec in cpu_only.values())
+
+
+def _robot_scan(coverage_deg=360.0, n_views=30):
+    """Per-view poses that are not a circle: each view tilted about x by its own angle and raised
+    or lowered by up to 14 mm (more than the 10.8 mm half-height of the detector at the
+    isocentre), so the rows a slab needs differ from view to view and some views miss the top
+    or bottom slab altogether."""
+    import phantoms
+
+    angles = np.radians(np.linspace(0, coverage_deg, n_views, endpoint=coverage_deg < 360))
+    base = circular_geometry(angles, 300.0, 500.0, (1.5, 1.5), (24, 24))
+    tilt = np.radians(4.0) * np.cos(3 * angles)
+    c, s = np.cos(tilt), np.sin(tilt)
+    R = np.zeros((n_views, 3, 3))
+    R[:, 0, 0] = 1
+    R[:, 1, 1], R[:, 1, 2], R[:, 2, 1], R[:, 2, 2] = c, -s, s, c
+    lift = np.zeros((n_views, 3))
+    lift[:, 2] = 14.0 * np.sin(2 * angles)
+
+    def turn(x):
+        return np.einsum("nij,nj->ni", R, x)
+
+    geometry = base.with_poses(source=turn(base.source) + lift, detector=turn(base.detector) + lift,
+                               u=turn(base.u), v=turn(base.v))
+    grid = VolumeGrid((20, 16, 16), 1.0)
+    projections = phantoms.shepp_logan_3d(fov_mm=16).line_integrals(geometry, device="cpu")
+    return projections, geometry, grid
+
+
+def _needed_rows(geometry, grid, z0, z1):
+    """Per view, the detector rows the backprojector's bilinear interpolation touches for the
+    voxel centres of planes z0:z1 (every voxel projected, not the corners): a boolean (n, nv)."""
+    x, y, z = grid.axes_mm()
+    Z, Y, X = np.meshgrid(z[z0:z1], y, x, indexing="ij")
+    points = np.stack([X.ravel(), Y.ravel(), Z.ravel(), np.ones(X.size)])
+    p = geometry.to_matrices() @ points  # (n, 3, voxels)
+    j = np.floor(p[:, 1] / p[:, 2]).astype(int)
+    needed = np.zeros((geometry.n_views, geometry.nv + 2), dtype=bool)
+    for lower in (j, j + 1):  # the two rows interpolated between, views x voxels at once
+        rows = np.clip(lower, -1, geometry.nv) + 1
+        np.put_along_axis(needed, rows, True, axis=1)
+    return needed[:, 1:-1]
+
+
+def _read_logger(log_dir):
+    """A worker plugin that logs every read of projections from a file, at the library calls
+    (os.preadv for raw files; h5py.Dataset.read_direct and __getitem__, with the selection's
+    bounds and size as HDF5 computes them), with the key of the task running (one thread)."""
+    from distributed import WorkerPlugin
+
+    class ReadLogger(WorkerPlugin):  # defined here so that it travels by value to the workers
+        name = "cbct-test-read-logger"
+
+        def setup(self, worker):
+            import json
+
+            import h5py
+            from h5py._hl.selections import select
+
+            self.key = None
+            self.saved = (os.preadv, h5py.Dataset.read_direct, h5py.Dataset.__getitem__)
+            real_preadv, real_read_direct, real_getitem = self.saved
+            log = os.path.join(log_dir, f"{os.getpid()}.jsonl")
+            plugin = self
+
+            def record(**entry):
+                with open(log, "a") as fh:
+                    fh.write(json.dumps({"key": str(plugin.key), **entry}) + "\n")
+
+            def preadv(fd, buffers, offset, *rest):
+                got = real_preadv(fd, buffers, offset, *rest)
+                record(file=os.readlink(f"/proc/self/fd/{fd}"), offset=int(offset), bytes=int(got))
+                return got
+
+            def h5_record(d, selection):
+                if not isinstance(selection, tuple):
+                    selection = (selection,)
+                sel = select(d.shape, selection, d)
+                lo, hi = sel.id.get_select_bounds()
+                record(file=d.file.filename, dataset=d.name, lo=list(lo), hi=list(hi),
+                       bytes=int(sel.nselect) * d.dtype.itemsize)
+
+            def read_direct(d, dest, source_sel=None, dest_sel=None):
+                h5_record(d, Ellipsis if source_sel is None else source_sel)
+                return real_read_direct(d, dest, source_sel, dest_sel)
+
+            def getitem(d, args, *rest):
+                h5_record(d, args)
+                return real_getitem(d, args, *rest)
+
+            os.preadv, h5py.Dataset.read_direct, h5py.Dataset.__getitem__ = preadv, read_direct, getitem
+
+        def transition(self, key, start, finish, **kwargs):
+            if finish == "executing":
+                self.key = key
+
+        def teardown(self, worker):
+            import h5py
+
+            os.preadv, h5py.Dataset.read_direct, h5py.Dataset.__getitem__ = self.saved
+
+    return ReadLogger()
+
+
+def _reads_by_slab(log_dir, path, shape):
+    """{(z0, z1): {view: set of rows}} and {(z0, z1): bytes} of the logged reads of ``path``."""
+    n, nv, nu = shape
+    rows, volume = {}, {}
+    for name in os.listdir(log_dir):
+        for line in open(os.path.join(log_dir, name)):
+            entry = json.loads(line)
+            if os.path.realpath(entry["file"]) != os.path.realpath(path) or entry.get("dataset", "/projections") != "/projections":
+                continue
+            z0, z1 = (int(x) for x in entry["key"].split("-")[-3:-1])
+            if "offset" in entry:  # raw: a byte range of the (n, nv, nu) float32 file
+                first, count = entry["offset"] // 4, entry["bytes"] // 4
+                assert first % nu == 0 and count % nu == 0  # whole rows
+                flat_rows = range(first // nu, (first + count) // nu)
+                views_rows = [(r // nv, r % nv) for r in flat_rows]
+            else:
+                (k0, j0, i0), (k1, j1, i1) = entry["lo"], entry["hi"]
+                assert (i0, i1) == (0, nu - 1) and entry["bytes"] == 4 * (k1 - k0 + 1) * (j1 - j0 + 1) * nu
+                views_rows = [(k, j) for k in range(k0, k1 + 1) for j in range(j0, j1 + 1)]
+            slab = rows.setdefault((z0, z1), {})
+            for k, j in views_rows:
+                assert j not in slab.setdefault(k, set()), f"slab {z0}:{z1} read row {j} of view {k} twice"
+                slab[k].add(j)
+            volume[(z0, z1)] = volume.get((z0, z1), 0) + entry["bytes"]
+    return rows, volume
+
+
+def test_fdk_on_cluster_reads_only_each_slabs_views_and_rows(client, tmp_path):
+    """Per-view poses (tilted, raised and lowered): the slab workers' reads, logged at os.preadv
+    (raw) and h5py (HDF5) on the workers, cover every row the slab's voxels interpolate from in
+    every view that sees them, skip views that do not, stay within a few rows of that need and
+    add up to less than the stack; the volume equals cbct.fdk's."""
+    projections, geometry, grid = _robot_scan()
+    reference = fdk(projections, geometry, grid, device="cpu")
+    shape = projections.shape
+    io.write_projections(tmp_path / "p.raw", projections, geometry)
+    io.write_projections(tmp_path / "p.h5", projections, geometry)
+    for name in ("p.raw", "p.h5"):
+        log_dir = tmp_path / f"log-{name}"
+        log_dir.mkdir()
+        client.register_plugin(_read_logger(str(log_dir)))
+        try:
+            info = fdk_on_cluster(client, str(tmp_path / name), geometry, grid, tmp_path / f"v-{name}.h5",
+                                  slab_planes=5, device="cpu")
+        finally:
+            client.unregister_worker_plugin("cbct-test-read-logger")
+        np.testing.assert_allclose(io.read_volume(tmp_path / f"v-{name}.h5")[0], reference, rtol=0,
+                                   atol=1e-5 * np.abs(reference).max(), err_msg=name)
+        rows, volume = _reads_by_slab(str(log_dir), str(tmp_path / name), shape)
+        assert sorted(rows) == [(0, 5), (5, 10), (10, 15), (15, 20)], name
+        whole = projections.nbytes
+        for (z0, z1), read in rows.items():
+            needed = _needed_rows(geometry, grid, z0, z1)
+            seeing = np.flatnonzero(needed.any(axis=1))
+            assert set(read) >= set(seeing.tolist()), f"{name} slab {z0}:{z1}: a view it needs was not read"
+            for k in seeing:
+                assert set(np.flatnonzero(needed[k])) <= read[k], f"{name} slab {z0}:{z1} view {k}: rows missing"
+            # every view read the same number of rows: the tallest need plus the margins (2 rows and one
+            # voxel, under 2 rows here, either side, and rounding)
+            heights = {len(r) for r in read.values()}
+            assert len(heights) == 1 and heights.pop() <= needed.sum(axis=1).max() + 9, (name, z0, heights)
+            assert volume[(z0, z1)] == sum(4 * len(r) * geometry.nu for r in read.values())
+            assert volume[(z0, z1)] < whole, (name, z0, volume[(z0, z1)], whole)
+        # the outer slabs skip the views raised or lowered away from them; bands move with the pose
+        assert len(rows[(0, 5)]) < geometry.n_views and len(rows[(15, 20)]) < geometry.n_views
+        assert len({min(r) for r in rows[(5, 10)].values()}) > 3
+        assert info["bytes_read"] == sum(volume.values()) < len(rows) * whole  # each slab reading the stack: 4x
+
+
+def test_fdk_on_cluster_short_scan_with_skipped_views_equals_fdk(client, tmp_path):
+    """A short scan (220 degrees) of the same per-view poses from an in-memory array: the slabs
+    get only their views' rows, Parker's weights and the angular shares stay the whole scan's."""
+    projections, geometry, grid = _robot_scan(coverage_deg=220.0, n_views=24)
+    reference = fdk(projections, geometry, grid, device="cpu")
+    info = fdk_on_cluster(client, projections, geometry, grid, tmp_path / "s.h5", slab_planes=5, device="cpu")
+    assert min(views for _, _, views, _ in info["slabs"]) < geometry.n_views  # some views skipped
+    np.testing.assert_allclose(io.read_volume(tmp_path / "s.h5")[0], reference, rtol=0,
+                               atol=1e-5 * np.abs(reference).max())
+
+
+def test_read_view_rows_reads_the_requested_rows_of_each_format(tmp_path):
+    from cbct.distributed import read_view_rows
+
+    projections, geometry, _ = _scan(n_views=7)
+    views, starts, height = np.array([6, 0, 3]), np.array([5, 0, 14]), 10
+    expected = projections[views[:, None], starts[:, None] + np.arange(height)]
+    for name in ("p.raw", "p.h5", "p.tif"):
+        io.write_projections(tmp_path / name, projections, geometry)
+        got = read_view_rows(str(tmp_path / name), projections.shape, views, starts, height)
+        assert got.dtype == np.float32 and got.shape == (3, height, geometry.nu)
+        np.testing.assert_array_equal(got, expected, err_msg=name)
+    with pytest.raises(ValueError, match="rows outside"):
+        read_view_rows(str(tmp_path / "p.raw"), projections.shape, views, starts + 1, 24)
