@@ -522,7 +522,9 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
     the whole detector; the cosine, pitch and Parker weights are computed at the rows' own
     detector positions (:func:`crop_view_rows`) and the angular shares and Parker's arc come from
     the whole trajectory, so the views read are weighted as in the whole scan.  The worker writes
-    its slab to ``<output>.slabs/z<first>-<last>.h5`` atomically.  The
+    its slab to ``<output>.slabs/z<first>-<last>.h5`` atomically (a temporary, then a rename):
+    should a worker die mid-slab, Dask runs the slab's task again on another worker, and the dead
+    worker's half-written temporary is removed once every slab is written.  The
     output is then written (atomically, last) as an HDF5 file whose dataset ``volume`` is a
     virtual dataset over the slab files; :func:`cbct.io.read_volume`, h5py and any HDF5 >= 1.10
     reader see one ``(nz, ny, nx)`` array.  HDF5 rather than Zarr: h5py is already a core
@@ -562,7 +564,7 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
         raise ValueError(f"slab_planes: expected a positive integer, got {slab_planes!r}")
     folder = slabs_folder(output)
     os.makedirs(folder, exist_ok=True)
-    from .atomic import remove_leftover_temporaries
+    from .atomic import TEMPORARY_MARK, remove_leftover_temporaries
 
     remove_leftover_temporaries(folder, ".h5")
     options = {"filter": filter_name, "cutoff": cutoff, "angles": angles, "short_scan": short, "device": device,
@@ -592,8 +594,14 @@ def fdk_on_cluster(client, projections, geometry: Geometry, grid: VolumeGrid, ou
     finally:
         if futures:
             client.cancel(list(futures))
-    _write_virtual_volume(output, grid, slabs, attrs)
     keep = {os.path.basename(p) for _, _, p in slabs}
+    # every slab is written: a temporary left beside a slab file is a killed (or lost) worker's
+    # half-written copy of a slab that another worker has since written whole
+    for name in os.listdir(folder):
+        if TEMPORARY_MARK in name and name.startswith(".") and name[1:].split(TEMPORARY_MARK)[0] in keep:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(folder, name))
+    _write_virtual_volume(output, grid, slabs, attrs)
     for name in os.listdir(folder):  # slab files of an earlier, differently cut run
         if re.fullmatch(r"z\d{5}-\d{5}\.h5", name) and name not in keep:
             os.remove(os.path.join(folder, name))

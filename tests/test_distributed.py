@@ -441,3 +441,66 @@ def test_read_view_rows_reads_the_requested_rows_of_each_format(tmp_path):
         np.testing.assert_array_equal(got, expected, err_msg=name)
     with pytest.raises(ValueError, match="rows outside"):
         read_view_rows(str(tmp_path / "p.raw"), projections.shape, views, starts + 1, 24)
+
+
+def test_worker_killed_while_writing_a_slab_loses_and_duplicates_nothing(client, tmp_path):
+    """A worker dies halfway through writing a slab's file (its data written into the
+    temporary, the file neither closed nor renamed): Dask runs that slab again on the other
+    worker, the output equals cbct.fdk, the slab folder holds each slab file once and no
+    temporary, and the progress counts each slab once."""
+    from distributed import WorkerPlugin
+
+    projections, geometry, grid = _scan()
+    reference = fdk(projections, geometry, grid, device="cpu")
+    io.write_projections(tmp_path / "p.h5", projections, geometry)
+    marker = str(tmp_path / "killed")
+    slab_folder = str(tmp_path / "v.h5.slabs")
+
+    def make_plugin():
+        class KillWhileWriting(WorkerPlugin):  # defined here so that it travels by value to the workers
+            name = "cbct-test-kill-while-writing"
+
+            def setup(self, worker):
+                import h5py
+
+                self.saved = real_setitem = h5py.Dataset.__setitem__
+
+                def setitem(d, key, value):
+                    real_setitem(d, key, value)
+                    name = os.path.basename(d.file.filename)
+                    if os.path.dirname(os.path.abspath(d.file.filename)) != slab_folder or ".cbct-tmp-" not in name:
+                        return
+                    try:
+                        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                    except FileExistsError:
+                        return
+                    with open(marker, "w") as fh:
+                        fh.write(name)
+                    d.file.flush()  # the slab's planes are in the temporary; then the process dies
+                    os.kill(os.getpid(), 9)
+
+                h5py.Dataset.__setitem__ = setitem
+
+            def teardown(self, worker):
+                import h5py
+
+                h5py.Dataset.__setitem__ = self.saved
+
+        return KillWhileWriting()
+
+    client.register_plugin(make_plugin())
+    seen = []
+    try:
+        info = fdk_on_cluster(client, str(tmp_path / "p.h5"), geometry, grid, tmp_path / "v.h5", slab_planes=6,
+                              device="cpu", progress=lambda done, total: seen.append((done, total)))
+    finally:
+        client.unregister_worker_plugin("cbct-test-kill-while-writing")
+    killed = open(marker).read()
+    assert killed.startswith(".z") and ".cbct-tmp-" in killed  # a worker did die writing a slab's temporary
+    assert [s[:2] for s in info["slabs"]] == [(0, 6), (6, 12), (12, 18), (18, 20)]
+    assert sorted(os.listdir(slab_folder)) == ["z00000-00005.h5", "z00006-00011.h5", "z00012-00017.h5",
+                                               "z00018-00019.h5"]  # once each, no temporary
+    assert seen[-1] == (4, 4) and [d for d, _ in seen] == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(io.read_volume(tmp_path / "v.h5")[0], reference, rtol=0,
+                               atol=1e-5 * np.abs(reference).max())
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
