@@ -24,6 +24,10 @@ little-endian ``(number of projections, detectors y, detectors x)``.
 
 Extensions, all optional:
 
+* ``input file angles:`` may name a DXchange HDF5 file (usually the projections file itself): the
+  angles are then its ``/exchange/theta`` (degrees).  With angles from another file, a DXchange
+  projections file's ``theta`` must agree with them (the same count, each within 0.01 degree,
+  :func:`cbct.scanner_files.check_dxchange_theta`), or the config is refused.
 * ``input file geometry: FILE`` -- per-view poses, one view per line with 12 numbers
   ``sx sy sz dx dy dz ux uy uz vx vy vz`` in mm (:func:`cbct.io.read_poses`), or an imaging
   plan ``FILE.json`` written by ``cbct plan`` (its views in visiting order, with the config's
@@ -526,7 +530,12 @@ def load_config(path=None, *, text: str | None = None, geometry: bool = True, ba
             geom = io.read_poses(values["geometry_path"], (nv, nu), expected_count=n_views)
             _check_pose_consistency(geom, pixel, sid, iso_det, where)
         else:
-            angles = io.read_angles(values["angles_path"], expected_count=n_views)
+            from .scanner_files import is_dxchange, read_dxchange_theta
+
+            if is_dxchange(values["angles_path"]):  # a DXchange file: its /exchange/theta (degrees)
+                angles = read_dxchange_theta(values["angles_path"], expected_count=n_views)
+            else:
+                angles = io.read_angles(values["angles_path"], expected_count=n_views)
             geom = circular_geometry(np.deg2rad(angles), sid, sid + iso_det, pixel, (nv, nu))
 
     return BackprojectorConfig(
@@ -642,6 +651,13 @@ def check_backproject_files(config: BackprojectorConfig) -> list[str]:
             raise ValueError(f"{config.where(key)}: {os.path.basename(p.rstrip(os.sep)) or p} holds {stored[0]} images of "
                              f"{stored[1]} x {stored[2]} (rows x columns), expected {shape[0]} of {nv} x {nu} "
                              "(number of projections, detectors y, detectors x)")
+        if is_dxchange(p) and config.angles_deg is not None and not _same_file(p, config.angles_path):
+            from .scanner_files import check_dxchange_theta
+
+            try:  # a circular geometry from an angles file: the file's own angles must agree
+                check_dxchange_theta(p, config.angles_deg, config.angles_path)
+            except ValueError as exc:
+                raise ValueError(f"{config.where('input file angles')}: {exc}") from None
         check_output_path(config.output_path, config.input_paths, config.where("output file"))
         return notes
     if not os.path.exists(p):

@@ -12,7 +12,12 @@ views asked for, so stacks larger than memory stream view by view.
 * **DXchange** (the NeXus-derived layout of tomography beamlines, read with h5py):
   ``/exchange/data`` ``(n_views, nv, nu)`` counts, ``/exchange/data_white`` and
   ``/exchange/data_dark`` ``(k, nv, nu)`` flat and dark frames, ``/exchange/theta`` the view
-  angles (degrees, as DXchange stores them).
+  angles (degrees, as DXchange stores them).  A back-projector config can take its circular
+  geometry's angles from ``theta`` (``input file angles:`` naming the DXchange file,
+  :func:`read_dxchange_theta`); a config whose angles come from another file is checked
+  against ``theta`` (:func:`check_dxchange_theta`: the same count, each angle within
+  :data:`THETA_TOLERANCE_DEG`), and a mismatch is refused.  ``theta`` is read in the config's
+  convention (the source at ``SID (cos theta, sin theta, 0)``, :func:`cbct.circular_geometry`).
 """
 
 from __future__ import annotations
@@ -26,10 +31,15 @@ import numpy as np
 from .io import BlockReader, _file_errors, _first_line, open_projections_reader
 
 __all__ = ["is_image_series", "series_files", "open_series_reader", "is_bigtiff", "open_bigtiff_reader",
-           "is_dxchange", "open_dxchange_reader", "read_dxchange_fields", "open_scan_reader", "scan_shape",
+           "is_dxchange", "open_dxchange_reader", "read_dxchange_fields", "read_dxchange_theta",
+           "check_dxchange_theta", "THETA_TOLERANCE_DEG", "open_scan_reader", "scan_shape",
            "read_image"]
 
 IMAGE_EXTENSIONS = (".tif", ".tiff", ".png")
+#: how far (degrees) an angle of a config's angles file may be from the DXchange file's
+#: ``/exchange/theta``: angles written with two decimals pass, a different scan does not
+#: (0.01 deg moves a point 100 mm from the axis by 17 um, far below a detector pixel)
+THETA_TOLERANCE_DEG = 0.01
 _GLOB_CHARS = re.compile(r"[*?\[]")
 
 
@@ -231,6 +241,51 @@ def read_dxchange_fields(path) -> dict:
             d = f.get(name)
             out[key] = None if d is None else np.asarray(d[()], dtype=np.float64)
     return out
+
+
+def read_dxchange_theta(path, expected_count: int | None = None) -> np.ndarray:
+    """``/exchange/theta`` of a DXchange file: one view angle per projection, float64 degrees.
+
+    A missing dataset, one that is not 1-D, non-finite angles or a count other than
+    ``expected_count`` (when given) are one-line ``ValueError``s naming the file and dataset."""
+    path = os.fspath(path)
+    theta = read_dxchange_fields(path)["theta_deg"]
+    where = f"{path}: /exchange/theta"
+    if theta is None:
+        raise ValueError(f"{path}: no dataset /exchange/theta (the view angles in degrees)")
+    if theta.ndim != 1 or theta.size == 0:
+        raise ValueError(f"{where}: expected one angle in degrees per projection (a 1-D dataset), got shape "
+                         f"{theta.shape}")
+    if not np.all(np.isfinite(theta)):
+        raise ValueError(f"{where}: angle {int(np.flatnonzero(~np.isfinite(theta))[0])} is not finite")
+    if expected_count is not None and theta.size != int(expected_count):
+        raise ValueError(f"{where} holds {theta.size} angles, expected {int(expected_count)} (one per projection)")
+    return theta
+
+
+def check_dxchange_theta(path, angles_deg, angles_source: str, tolerance_deg: float = THETA_TOLERANCE_DEG) -> None:
+    """Refuse a DXchange file whose ``/exchange/theta`` disagrees with the geometry's angles.
+
+    ``angles_deg``: the circular geometry's view angles (degrees, e.g. from ``angles_source``,
+    the angles file).  Nothing is checked when the file has no ``theta``.  Angles are compared
+    modulo 360; a different count or an angle more than ``tolerance_deg`` away is a one-line
+    ``ValueError`` naming the file, the dataset, the first differing view and the fix."""
+    path = os.fspath(path)
+    if read_dxchange_fields(path)["theta_deg"] is None:
+        return
+    theta = read_dxchange_theta(path)
+    angles = np.asarray(angles_deg, dtype=np.float64).ravel()
+    use = f"give 'input file angles: {os.path.basename(path)}' to take the file's angles"
+    if theta.size != angles.size:
+        raise ValueError(f"{path}: /exchange/theta holds {theta.size} angles, but {angles_source} gives {angles.size}; "
+                         f"{use}")
+    diff = np.abs((theta - angles + 180.0) % 360.0 - 180.0)
+    bad = np.flatnonzero(diff > tolerance_deg)
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(f"{path}: /exchange/theta differs from {angles_source} at {bad.size} of {theta.size} views, "
+                         f"first at view {k} ({theta[k]:.6g} vs {angles[k]:.6g} degrees, tolerance {tolerance_deg:g}); "
+                         f"{use}, or correct the angles file")
 
 
 def open_scan_reader(spec, shape=None) -> BlockReader:

@@ -199,3 +199,83 @@ def test_cbct_preprocess_writes_line_integrals_with_their_geometry(tmp_path, acq
     # a volume format is refused before anything is read
     assert main(["preprocess", cfg, "--output", str(tmp_path / "p.nrrd"), "--quiet"]) == 2
     assert "files hold volumes" in capsys.readouterr().err and not (tmp_path / "p.nrrd").exists()
+
+
+def _dxchange(path, counts, flat, dark, theta=None):
+    with h5py.File(path, "w") as f:
+        f["exchange/data"] = counts
+        f["exchange/data_white"] = flat[None]
+        f["exchange/data_dark"] = dark[None]
+        if theta is not None:
+            f["exchange/theta"] = theta
+
+
+def test_dxchange_theta_gives_the_circular_geometry(tmp_path, acquisition):
+    """``input file angles`` naming the DXchange file takes /exchange/theta: the same geometry
+    and the same volume as the angles written to a text file."""
+    from cbct.config import check_backproject_files, load_config
+
+    geometry, p, flat, dark, counts = acquisition
+    theta = ANGLES[::-1] + 0.25  # not the text file's angles: the geometry must come from theta
+    _dxchange(tmp_path / "scan.h5", counts, flat, dark, theta)
+    cfg_file = _config(tmp_path, "scan.h5")
+    text = (tmp_path / "scan.cfg").read_text().replace("input file angles: angles.txt", "input file angles: scan.h5")
+    (tmp_path / "scan.cfg").write_text(text)
+    cfg = load_config(cfg_file)
+    check_backproject_files(cfg)  # the same file: nothing to compare
+    np.testing.assert_array_equal(cfg.angles_deg, theta)
+    want = circular_geometry(np.deg2rad(theta), 100.0, 160.0, (1.0, 1.0), (NV, NU))
+    for field in ("source", "detector", "u", "v"):
+        np.testing.assert_array_equal(getattr(cfg.geometry, field), getattr(want, field))
+    np.savetxt(tmp_path / "theta.txt", theta)
+    (tmp_path / "text.cfg").write_text(text.replace("input file angles: scan.h5", "input file angles: theta.txt")
+                                           .replace("output file: out.h5", "output file: text.h5"))
+    assert main(["backproject", cfg_file, "--quiet"]) == 0
+    assert main(["backproject", str(tmp_path / "text.cfg"), "--quiet"]) == 0
+    with h5py.File(tmp_path / "out.h5") as a, h5py.File(tmp_path / "text.h5") as b:
+        np.testing.assert_array_equal(a["volume"][()], b["volume"][()])
+
+
+@pytest.mark.parametrize("theta, message", [
+    (ANGLES + 0.004, None),  # angles written with two decimals: within 0.01 degree
+    (ANGLES - 360.0, None),  # the same angles, another turn
+    (np.where(np.arange(N_VIEWS) == 5, ANGLES + 1.0, ANGLES), "scan.h5: /exchange/theta differs from "),
+    (ANGLES[:-1], "scan.h5: /exchange/theta holds 11 angles, but "),
+])
+def test_dxchange_theta_is_checked_against_the_angles_file(tmp_path, acquisition, theta, message):
+    from cbct.config import check_backproject_files, load_config
+
+    geometry, p, flat, dark, counts = acquisition
+    _dxchange(tmp_path / "scan.h5", counts, flat, dark, theta)
+    cfg = load_config(_config(tmp_path, "scan.h5"))
+    if message is None:
+        check_backproject_files(cfg)
+        return
+    with pytest.raises(ValueError) as info:
+        check_backproject_files(cfg)
+    text = str(info.value)
+    assert message in text and "\n" not in text
+    assert "line 2: 'input file angles'" in text and "angles.txt" in text
+    assert "give 'input file angles: scan.h5'" in text
+    if "differs" in message:
+        assert "1 of 12 views, first at view 5 (151 vs 150 degrees" in text
+
+
+def test_dxchange_theta_refusals_one_line_nothing_written(tmp_path, acquisition, capsys):
+    geometry, p, flat, dark, counts = acquisition
+    _dxchange(tmp_path / "scan.h5", counts, flat, dark, ANGLES + 2.0)
+    cfg = _config(tmp_path, "scan.h5")
+    assert main(["backproject", cfg, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "scan.h5: /exchange/theta differs from" in err and "12 of 12 views" in err and "\n" not in err
+    assert not (tmp_path / "out.h5").exists()
+    # angles taken from a file without theta, or with the wrong count
+    for theta, message in ((None, "scan.h5: no dataset /exchange/theta (the view angles in degrees)"),
+                           (ANGLES[:-1], "scan.h5: /exchange/theta holds 11 angles, expected 12 (one per projection)")):
+        _dxchange(tmp_path / "scan.h5", counts, flat, dark, theta)
+        text = (tmp_path / "scan.cfg").read_text().replace("input file angles: angles.txt", "input file angles: scan.h5")
+        (tmp_path / "scan.cfg").write_text(text)
+        assert main(["backproject", cfg, "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err
+        assert not (tmp_path / "out.h5").exists()
