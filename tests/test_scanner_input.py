@@ -279,3 +279,70 @@ def test_dxchange_theta_refusals_one_line_nothing_written(tmp_path, acquisition,
         err = capsys.readouterr().err.strip()
         assert message in err and "\n" not in err
         assert not (tmp_path / "out.h5").exists()
+
+
+def _makes_sparse_files(folder) -> bool:
+    """Whether a file with a 256 MiB hole takes (almost) no disk in ``folder``."""
+    probe = os.path.join(folder, "sparse-probe")
+    with open(probe, "wb") as f:
+        f.seek(256 * 2**20)
+        f.write(b"\0")
+    try:
+        return getattr(os.stat(probe), "st_blocks", None) is not None and os.stat(probe).st_blocks * 512 < 2**20
+    finally:
+        os.remove(probe)
+
+
+def test_bigtiff_beyond_4_gib_streams_view_by_view(tmp_path):
+    """A 4.02 GiB BigTIFF stack (514 pages of 2048 x 2048 uint16) whose last pages lie past the
+    4 GiB offset, one page straddling it.  Written sparse (tifffile's empty pages, three pages
+    filled through a memory map: ~25 MB on disk, ~1 s), so it runs wherever the temporary
+    folder makes sparse files; elsewhere it would write 4 GiB and runs only with
+    CBCT_LARGE_TESTS=1.  Views are read one block at a time: the reader's peak allocation is a
+    few views, not the file."""
+    import tracemalloc
+
+    if not _makes_sparse_files(tmp_path) and os.environ.get("CBCT_LARGE_TESTS") != "1":
+        pytest.skip("the temporary folder does not make sparse files, so this test would write 4 GiB; "
+                    "run it with CBCT_LARGE_TESTS=1")
+    n, nv, nu = 514, 2048, 2048
+    path = str(tmp_path / "big.tif")
+    tifffile.imwrite(path, shape=(n, nv, nu), dtype="uint16", bigtiff=True)  # pages with no data written
+    assert os.path.getsize(path) > 4 * 2**30
+    with tifffile.TiffFile(path) as tif:
+        extents = [(int(p.dataoffsets[0]), int(p.databytecounts[0])) for p in tif.pages]
+    straddling = [k for k, (o, c) in enumerate(extents) if o < 2**32 < o + c]
+    assert len(straddling) == 1 and extents[n - 2][0] > 2**32  # offsets only BigTIFF can hold
+    middle = straddling[0]
+    want = {}
+    for k in (0, middle, n - 1):
+        image = (np.arange(nv * nu, dtype=np.uint32).reshape(nv, nu) * (2 * k + 3) + k) % 65521
+        want[k] = image.astype(np.uint16)
+        page = np.memmap(path, mode="r+", dtype="<u2", offset=extents[k][0], shape=(nv, nu))
+        page[:] = want[k]
+        page.flush()
+        del page
+    peaks = []  # what each read allocates at its peak (the comparisons' temporaries excluded)
+
+    def read(reader, a, b):
+        tracemalloc.reset_peak()
+        base = tracemalloc.get_traced_memory()[0]
+        views = reader.read(a, b)
+        peaks.append((b - a, tracemalloc.get_traced_memory()[1] - base))
+        return views
+
+    tracemalloc.start()
+    try:
+        with open_scan_reader(path) as reader:
+            assert reader.shape == (n, nv, nu)
+            for k in (0, middle):
+                np.testing.assert_array_equal(read(reader, k, k + 1)[0], want[k])
+            block = read(reader, n - 2, n)
+            assert not block[0].any()  # an empty page (a hole in the file) reads as zeros
+            np.testing.assert_array_equal(block[1], want[n - 1])
+    finally:
+        tracemalloc.stop()
+    view_bytes = nv * nu * 4  # one float32 view as the reader returns it
+    # the block returned plus one page being decoded: views, never the 4 GiB file
+    for count, peak in peaks:
+        assert peak < (count + 1) * view_bytes, f"reading {count} view(s) allocated {peak / 2**20:.0f} MiB"
