@@ -42,7 +42,7 @@ def _scan(p):
     from cbct.study import detector_covering
 
     grid = cbct.VolumeGrid(p["size"], p["voxel_mm"])
-    nu, nv = detector_covering(grid, p["sid"], p["sdd"], (p["pitch_mm"],) * 2, 4)
+    nv, nu = detector_covering(grid, p["sid"], p["sdd"], (p["pitch_mm"],) * 2, 4)
     angles = np.linspace(0.0, 2 * np.pi, p["views"], endpoint=False)
     return cbct.circular_geometry(angles, p["sid"], p["sdd"], p["pitch_mm"], (nv, nu)), grid
 

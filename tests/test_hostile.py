@@ -46,7 +46,7 @@ def test_study_refuses_degenerate_sizes_repeated_cases_and_huge_requests_before_
     with pytest.raises(ValueError, match=r"^cases: case number\(s\) \[2\] given more than once"):
         StudyConfig(cases=(1, 2, 2))
     # the estimate is a lower bound made of the projections' float32 copies: check it by hand
-    config = StudyConfig(size=16, views=10, detector=(30, 20))
+    config = StudyConfig(size=16, views=10, detector=(20, 30))  # (nv, nu): 20 rows of 30 columns
     assert memory_estimate(config) >= 3 * 10 * 30 * 20 * 4 + 5 * 16**3 * 4
     check_memory(config, available=memory_estimate(config))  # fits exactly: accepted
     with pytest.raises(ValueError, match=r"^views: 10 views of 30 x 20 pixels, .* more than the 1\.0 KiB available; use fewer"):

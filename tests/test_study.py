@@ -96,6 +96,37 @@ def test_study_config_file_and_bad_input(tmp_path, capsys):
         StudyCase(9, "bad", detector_lever_mm=-5.0)
 
 
+def test_detector_shape_is_rows_then_columns_in_the_api_and_columns_first_in_files_and_options(tmp_path, capsys):
+    """StudyConfig.detector is the API's (nv, nu); a study TOML's detector = [nu, nv] and the
+    command line's --detector NU NV take columns first, as they say."""
+    from cbct.study import config_fingerprint, detector_covering, nominal_scan
+
+    geometry, grid = nominal_scan(StudyConfig(size=16, views=4, detector=(20, 30)))
+    assert geometry.shape == (20, 30) and (geometry.nv, geometry.nu) == (20, 30)
+    # the covering detector of a wide, flat grid is wider than tall: (nv, nu) with nv < nu
+    nv, nu = detector_covering(grid.__class__((4, 64, 64), 1.0), 600.0, 1000.0, (1.0, 1.0), 0)
+    assert nv < nu
+    toml = tmp_path / "study.toml"
+    toml.write_text("[study]\ndetector = [30, 20]\n")
+    assert load_config(str(toml)).detector == (20, 30)
+    assert config_fingerprint(load_config(str(toml))) == config_fingerprint(StudyConfig(detector=(20, 30)))
+    toml.write_text("[study]\ndetector = [30]\n")
+    with pytest.raises(ValueError, match=r"study\.toml: \[study\] detector: expected \[nu, nv\], two positive integers "
+                                         r"\(columns first\), got \(30,\)$"):
+        load_config(str(toml))
+    with pytest.raises(ValueError, match=r"^detector: expected two positive integers \(nv, nu\), got \(0, 5\)$"):
+        StudyConfig(detector=(0, 5))
+    assert main(["study", "--detector", "30", "0", "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err.strip().endswith(
+        "--detector: expected two positive integers NU NV (columns, then rows), got 30 0")
+    # columns first on the command line: the memory check names 3000000 columns of 20 rows
+    assert main(["study", "--detector", "3000000", "20", "--out", str(tmp_path / "o")]) == 2
+    assert "views of 3000000 x 20 pixels" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["study", "--help"])
+    assert "detector columns, then rows -- columns first" in " ".join(capsys.readouterr().out.split())
+
+
 def test_ordering_verdict_weighs_the_seed_spread():
     """The report's ordering checks: a difference beyond two standard errors of the difference
     of the means decides; within them the seeds cannot tell; one seed decides by the means;
@@ -203,7 +234,7 @@ def test_physics_at_the_default_size(default_study):
     e = {n: c["vs_gold"]["relative_error_percent"]["mean"] for n, c in cases.items()}
     r = {n: c["vs_gold"]["r"]["mean"] for n, c in cases.items()}
     assert default_study["scan"]["volume_shape"] == [16, 64, 64] and default_study["scan"]["views"] == 360
-    assert default_study["scan"]["detector"][0] > 800  # the whole head across, not just the 32 mm grid
+    assert default_study["scan"]["detector"][1] > 800  # (nv, nu): the whole head across, not just the 32 mm grid
     # more position error is worse, and adding orientation error never helps (paired draws)
     assert e[2] < e[3] and e[4] < e[5] and r[2] > r[3] and r[4] > r[5]
     assert e[4] > e[2] and e[5] > e[3]

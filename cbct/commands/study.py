@@ -36,6 +36,14 @@ OPTIONS = {
 }
 
 
+def _detector_shape(columns_rows) -> tuple[int, int]:
+    """``--detector NU NV`` (columns first) -> the API's ``(nv, nu)``."""
+    nu, nv = columns_rows
+    if nu <= 0 or nv <= 0:
+        raise ValueError(f"--detector: expected two positive integers NU NV (columns, then rows), got {nu} {nv}")
+    return nv, nu
+
+
 def _name_option(message: str, given) -> str:
     """``[FILE: ]field: ...`` -> ``--option: ...`` when ``field`` was given on the command line."""
     match = re.match(r"(?:.*?: )?(\w+): ", message)
@@ -101,7 +109,7 @@ def run(args) -> int:
 
     overrides = {
         "size": args.size, "slices": args.slices, "phantom": args.phantom, "voxel_size_mm": args.voxel_size_mm, "views": args.views,
-        "detector": tuple(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
+        "detector": _detector_shape(args.detector) if args.detector else None, "seeds": args.seeds, "seed": args.seed,
         "cases": _cases(args.cases) if args.cases is not None else None, "projector": args.projector,
         "ray_steps": args.ray_steps, "phantom_blur_mm": args.phantom_blur_mm, "filter": args.filter, "device": args.device, "trajectory": args.trajectory,
         "noise_i0": args.noise_i0, "noise_electronic_sigma": args.noise_electronic_sigma, "noise_density": args.noise_density,

@@ -22,7 +22,7 @@ __all__ = ["StudyCase", "StudyConfig", "default_cases", "correction_cases", "loa
 REFERENCE_SOURCE_TO_ISOCENTRE_MM = 647.7
 REFERENCE_ISOCENTRE_TO_DETECTOR_MM = 520.7
 REFERENCE_PIXEL_PITCH_MM = (0.388, 0.776)
-REFERENCE_DETECTOR = (1014, 374)  # (nu, nv)
+REFERENCE_DETECTOR = (374, 1014)  # (nv, nu): 374 rows of 1014 columns
 REFERENCE_SIZE = 512
 REFERENCE_VIEWS = 360
 # Smallest study volume: the metrics correlate the centre slice inside the field of view, and a
@@ -176,8 +176,9 @@ def correction_cases() -> list[StudyCase]:
 class StudyConfig:
     """Everything a study run depends on (sizes in voxels/pixels, lengths in mm).
 
-    ``detector=None`` crops the reference pitch's detector to just cover the volume's field of
-    view (plus ``detector_margin_px``).  ``cases`` lists case numbers to run from ``case_table``
+    ``detector`` is the detector's shape ``(nv, nu)`` (rows, columns), as everywhere in the API;
+    ``None`` crops the reference pitch's detector to just cover the volume's field of view (plus
+    ``detector_margin_px``).  ``cases`` lists case numbers to run from ``case_table``
     (default: Table 5-1's six; the table also holds :func:`correction_cases` 7 and 8, which run
     when named).  Seeds are ``seed, seed + 1, ...``.
 
@@ -194,7 +195,7 @@ class StudyConfig:
     slices: int | None = DEFAULT_SLICES  # voxels along z (the rotation axis); None: size (a cube)
     voxel_size_mm: float = 0.5
     views: int = REFERENCE_VIEWS
-    detector: tuple[int, int] | None = None  # (nu, nv)
+    detector: tuple[int, int] | None = None  # (nv, nu): rows, columns
     pixel_pitch_mm: tuple[float, float] = REFERENCE_PIXEL_PITCH_MM
     source_to_isocentre_mm: float = REFERENCE_SOURCE_TO_ISOCENTRE_MM
     isocentre_to_detector_mm: float = REFERENCE_ISOCENTRE_TO_DETECTOR_MM
@@ -247,7 +248,7 @@ class StudyConfig:
         if self.detector is not None:
             if not (isinstance(self.detector, (tuple, list)) and len(self.detector) == 2
                     and all(_positive_int(n) for n in self.detector)):
-                raise ValueError(f"detector: expected two positive integers (nu, nv), got {self.detector!r}")
+                raise ValueError(f"detector: expected two positive integers (nv, nu), got {self.detector!r}")
         if not (isinstance(self.pixel_pitch_mm, (tuple, list)) and len(self.pixel_pitch_mm) == 2
                 and all(_positive_number(p) for p in self.pixel_pitch_mm)):
             raise ValueError(f"pixel_pitch_mm: expected two positive numbers (x, y) in mm, got {self.pixel_pitch_mm!r}")
@@ -362,9 +363,12 @@ _CONFIG_KEYS = {f.name for f in dataclasses.fields(StudyConfig)} - {"case_table"
 def load_study_config(path: str, **overrides) -> StudyConfig:
     """Read a study TOML file: a ``[study]`` table of :class:`StudyConfig` fields and optional
     ``[[case]]`` tables (``number``, ``name``, ``kind``, ``position_um`` or ``position_mm``,
-    ``orientation_deg``, and for ``kind = "robot"`` any ``robots.errors.robot_derived_geometry``
+    ``orientation_deg``, and for ``kind = "robot"`` any :func:`cbct.study.errors.robot_derived_geometry`
     options).  Cases given in the file are added to Table 5-1's (same number replaces).
     ``overrides`` (e.g. from the command line) win over the file.
+
+    One key differs from its field: ``detector = [nu, nv]`` takes columns first (as the command
+    line's ``--detector NU NV`` does, and as it always has), and becomes the field's ``(nv, nu)``.
     """
     try:
         with open(path, "rb") as fh:
@@ -394,6 +398,12 @@ def load_study_config(path: str, **overrides) -> StudyConfig:
     for key in ("detector", "pixel_pitch_mm", "cases", "mtf_frequencies"):
         if key in study and isinstance(study[key], list):
             study[key] = tuple(study[key])
+    if "detector" in study:
+        columns_rows = study["detector"]
+        if not (isinstance(columns_rows, tuple) and len(columns_rows) == 2 and all(_positive_int(n) for n in columns_rows)):
+            raise ValueError(f"{path}: [study] detector: expected [nu, nv], two positive integers (columns first), "
+                             f"got {columns_rows!r}")
+        study["detector"] = columns_rows[::-1]
     table = {c.number: c for c in default_cases() + correction_cases()}
     cases = data.get("case", [])
     if not isinstance(cases, list):
@@ -452,6 +462,8 @@ def config_fingerprint(config: StudyConfig) -> str:
     """A short hash of everything a result depends on; ``partial/`` files carry it, and
     ``resume`` reuses only those whose fingerprint matches."""
     d = config.to_dict()
+    if d["detector"] is not None:  # fingerprinted columns first, as before the field became (nv, nu)
+        d["detector"] = d["detector"][::-1]
     # the correction cases and the correction field leave the fingerprints of runs without them
     # as they were before (so those runs resume)
     selected = {c.number for c in config.selected_cases()}

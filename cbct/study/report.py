@@ -102,8 +102,8 @@ def report_markdown(results: dict, figures: dict) -> str:
         f"FDK ({cfg['filter']} filter) of {phantom['name']}, reconstructed on {shape[2]} x {shape[1]} x {shape[0]} "
         f"voxels of {scan['voxel_size_mm'][0]:g} mm ({shape[2] * scan['voxel_size_mm'][0]:g} mm across, "
         f"{shape[0] * scan['voxel_size_mm'][2]:g} mm along the rotation axis), from {scan['views']} views on a "
-        f"{'circle' if cfg.get('trajectory', 'circle') == 'circle' else 'short arc'}, detector {scan['detector'][0]} x "
-        f"{scan['detector'][1]} of {scan['pixel_pitch_mm'][0]:g} x {scan['pixel_pitch_mm'][1]:g} mm, SID "
+        f"{'circle' if cfg.get('trajectory', 'circle') == 'circle' else 'short arc'}, detector {scan['detector'][1]} x "
+        f"{scan['detector'][0]} of {scan['pixel_pitch_mm'][0]:g} x {scan['pixel_pitch_mm'][1]:g} mm, SID "
         f"{cfg['source_to_isocentre_mm']:g} mm, isocentre to detector {cfg['isocentre_to_detector_mm']:g} mm. Projections: "
         + ("exact analytic line integrals" + (" blurred on the detector by the PSF" if phantom.get("blur_mm") else "")
            if cfg["projector"] == "analytic" else "voxel ray-marching") +

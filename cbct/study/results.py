@@ -84,7 +84,7 @@ def summarise(config, cases, records, gold, grid, nominal, device, seconds) -> d
     return {
         "configuration": config.to_dict(),
         "scan": {"volume_shape": list(grid.shape), "voxel_size_mm": list(grid.voxel_size_mm),
-                 "views": nominal.n_views, "detector": [nominal.nu, nominal.nv],
+                 "views": nominal.n_views, "detector": [nominal.nv, nominal.nu],
                  "pixel_pitch_mm": list(config.pixel_pitch_mm)},
         "software": {"cbct": __version__, "warp": warp_version, "numpy": np.__version__,
                      "python": platform.python_version()},

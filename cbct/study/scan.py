@@ -15,7 +15,7 @@ __all__ = ["detector_covering", "nominal_scan", "mtf_scan", "study_phantom", "pr
 
 
 def detector_covering(grid: VolumeGrid, sid_mm: float, sdd_mm: float, pitch_mm, margin_px: int) -> tuple[int, int]:
-    """Smallest detector ``(nu, nv)`` of the given pitch that sees the whole grid from every
+    """Smallest detector shape ``(nv, nu)`` of the given pitch ``(du, dv)`` that sees the whole grid from every
     angle of a circular scan about z (flat detector centred on the central ray), plus a margin."""
     lo, hi = grid.bounds_mm
     radius = float(np.max(np.hypot(np.array([lo[0], hi[0]])[:, None], np.array([lo[1], hi[1]])[None, :])))
@@ -26,7 +26,7 @@ def detector_covering(grid: VolumeGrid, sid_mm: float, sdd_mm: float, pitch_mm, 
     half_v = sdd_mm * half_height / (sid_mm - radius)
     nu = 2 * math.ceil(half_u / pitch_mm[0]) + 2 * margin_px
     nv = 2 * math.ceil(half_v / pitch_mm[1]) + 2 * margin_px
-    return nu, nv
+    return nv, nu
 
 
 def study_grid(config: StudyConfig) -> VolumeGrid:
@@ -35,11 +35,11 @@ def study_grid(config: StudyConfig) -> VolumeGrid:
 
 
 def _detector_shape(config: StudyConfig, grid: VolumeGrid) -> tuple[int, int]:
-    """``(nu, nv)`` of the study's detector: given, or the smallest one covering the grid."""
+    """``(nv, nu)`` of the study's detector: given, or the smallest one covering the grid."""
     if config.detector is None:
         sid = config.source_to_isocentre_mm
         sdd = sid + config.isocentre_to_detector_mm
-        _, nv = detector_covering(grid, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
+        nv, _ = detector_covering(grid, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
         # columns: the whole phantom across (an analytic head beyond a small grid is not truncated);
         # rows: the grid's slices (FDK filters along rows only)
         radius = phantom_radius_mm(config)
@@ -47,7 +47,7 @@ def _detector_shape(config: StudyConfig, grid: VolumeGrid) -> tuple[int, int]:
             raise ValueError(f"size: the volume (radius {radius:.1f} mm) reaches the source (SID {sid} mm)")
         nu = 2 * math.ceil(sdd * radius / math.sqrt(sid**2 - radius**2) / config.pixel_pitch_mm[0]) \
             + 2 * config.detector_margin_px
-        return nu, nv
+        return nv, nu
     return tuple(int(n) for n in config.detector)
 
 
@@ -57,7 +57,7 @@ def memory_estimate(config: StudyConfig) -> int:
     the filtered views), the per-view geometry (about 0.5 KiB a view: poses, matrices,
     weights) and five volumes (phantom, gold standard, the case, mask, the FDK accumulator)."""
     grid = study_grid(config)
-    nu, nv = _detector_shape(config, grid)
+    nv, nu = _detector_shape(config, grid)
     views = int(config.views)
     # and per case x seed about 1 KiB (its record, metrics, task entry) besides its centre slice
     tasks = len(config.selected_cases()) * int(config.seeds)
@@ -71,7 +71,7 @@ def check_memory(config: StudyConfig, available: int | None = None) -> None:
     from ..limits import check_host_memory
 
     grid = study_grid(config)
-    nu, nv = _detector_shape(config, grid)
+    nv, nu = _detector_shape(config, grid)
     tasks = len(config.selected_cases()) * int(config.seeds)
     lead = "seeds" if tasks * 1024 > 3 * config.views * nu * nv * 4 else "views"
     check_host_memory(f"{lead}: {config.views} views of {nu} x {nv} pixels, a {config.size}^3 volume and "
@@ -84,7 +84,7 @@ def nominal_scan(config: StudyConfig) -> tuple[Geometry, VolumeGrid]:
     grid = study_grid(config)
     sid = config.source_to_isocentre_mm
     sdd = sid + config.isocentre_to_detector_mm
-    nu, nv = _detector_shape(config, grid)
+    nv, nu = _detector_shape(config, grid)
     if config.trajectory == "circle":
         angles = np.linspace(0.0, 2 * np.pi, config.views, endpoint=False)
     else:
@@ -110,7 +110,7 @@ def mtf_scan(config: StudyConfig, nominal: Geometry):
     slab = VolumeGrid((z1 - z0, y1 - y0, full.nx), full.voxel_size_mm, (ox, oy + y0 * dy, oz + z0 * dz))
     sid = float(nominal.source_to_isocentre_mm[0])
     sdd = float(nominal.source_to_detector_mm[0])
-    nu, _ = detector_covering(slab, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
+    _, nu = detector_covering(slab, sid, sdd, config.pixel_pitch_mm, config.detector_margin_px)
     # rows: the slab's height, plus room for the largest position error (1.8 mm) and tilt
     half_height = 0.5 * (z1 - z0) * dz + 4.0
     lo, hi = slab.bounds_mm
