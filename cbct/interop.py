@@ -1,7 +1,7 @@
 """Geometry to and from other toolkits: ASTRA, RTK, projection-matrix files.
 
-One table of conventions (SPEC §1 and §9; each row checked against the toolkit or its
-documented formula in ``tests/test_interop.py``):
+One table of conventions (ours as :mod:`cbct.geometry` states them, beside each toolkit's own;
+each row checked against the toolkit or its documented formula in ``tests/test_interop.py``):
 
 ==========================  ===============================================  ============================================
 toolkit                     its description                                  ours (``Geometry(s, d, u, v, (nv, nu))``)

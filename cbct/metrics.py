@@ -235,7 +235,7 @@ def mtf(volume, layout, reference=None, *, half_band: int = 0) -> MTFResult:
     with ``V(f)`` the measurement line across the region of frequency ``f`` and ``V(0)max``,
     ``V(0)min`` the mean of the line over the flat white and black regions.  With
     ``reference`` (the phantom's own voxel volume), the result is divided by the same quantity
-    measured on it, which removes the loss due to discretisation (dissertation §5 Methods).
+    measured on it, which removes the loss due to discretisation (the dissertation, chapter 5, Methods).
 
     Parameters
     ----------

@@ -296,7 +296,7 @@ def test_writers_refuse_complex_data_and_missing_grids(tmp_path, ext):
 
 
 def test_unknown_extension_names_the_file(tmp_path):
-    with pytest.raises(ValueError, match=r"out\.vtk: unknown extension '\.vtk'"):  # .nrrd is known since issue 24
+    with pytest.raises(ValueError, match=r"out\.vtk: unknown extension '\.vtk'"):  # .vtk: .nrrd is a known extension
         io.write_volume(tmp_path / "out.vtk", np.zeros((1, 1, 1)), VolumeGrid(1))
 
 

@@ -1,4 +1,4 @@
-"""The study's corrected cases: 7 "6 + marker calibration" and 8 "6 + refinement" (issue 26)."""
+"""The study's corrected cases: 7 "6 + marker calibration" and 8 "6 + refinement"."""
 
 import json
 

@@ -61,7 +61,7 @@ class StudyCase:
     centre themselves.  A non-zero ``source_lever_mm`` / ``detector_lever_mm`` instead puts that
     pivot that far behind the focal spot / the detector face on the central ray
     (:func:`cbct.study.errors.error_levers`).
-    ``kind="robot"``: robot-derived errors (``robots.errors.robot_derived_geometry``) with the
+    ``kind="robot"``: robot-derived errors (:func:`cbct.study.errors.robot_derived_geometry`) with the
     options in ``robot`` (e.g. ``{"dh_residual_mm": 0.05, "encoder": True}``).
     ``correction``: how the reconstruction learns the actual poses (:mod:`cbct.pose_correction`):
     ``"none"`` (default: it uses the nominal ones), ``"markers"`` (a marker-phantom calibration
@@ -120,7 +120,7 @@ class StudyCase:
         return text + (f" ({', '.join(levers)})" if levers else "")
 
 
-# robots.errors.robot_derived_geometry options a case may set, and what each must be
+# cbct.study.errors.robot_derived_geometry options a case may set, and what each must be
 _ROBOT_OPTIONS = {
     "encoder": "bool", "calibrated": "bool", "dh_residual_mm": "number", "dh_residual_deg": "number",
     "load_kg": "number", "source_load_kg": "number", "choose": ("first", "continuous"),
