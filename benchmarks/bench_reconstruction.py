@@ -109,7 +109,7 @@ def _backprojection_rows(geometry, grid, device, filtered_host, kernels, label, 
         t = time_call(once, device=device, warmup=1, repeat=repeat)
         if keep:
             volumes[name] = bp.volume
-        del bp
+        bp = None  # release the device arrays (not del: the closure above reads bp)
         rows.append({"name": f"backprojection/{name}", "size": label, "seconds": t["seconds"],
                      "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS", "runs": t["runs"]})
     return rows, volumes, matrices, weights
@@ -241,7 +241,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                                            backprojector=name), device=device, repeat=repeat)
             rows.append({"name": f"fdk device->device ({name})", "size": label, "seconds": t["seconds"],
                          "rate": updates / t["seconds"] / 1e9, "rate_unit": "GUPS"})
-    del proj_dev
+    proj_dev = None  # release (not del: closures above read it)
 
     # forward projection
     volume = rng.random(grid.shape, dtype=np.float32)
@@ -298,7 +298,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
                              "rate": float(np.abs(out.numpy() - b).max() / np.abs(b).max()),
                              "rate_unit": "max rel. error"})
         del a
-    del fwd
+    fwd = None  # release (not del: closures above read it)
     if "forward" in parts:
         t = time_call(lambda: cbct.forward_project(vol_dev, geometry, grid, method="siddon", device=device,
                                                    return_device=True), device=device, repeat=max(2, repeat // 2))
@@ -327,7 +327,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
             rows.append({"name": name, "size": label, "seconds": per,
                          "rate": 2 * updates / per / 1e9 if per > 0 else None, "rate_unit": "GUPS (A and A^T)"})
         del b_dev
-    del vol_dev
+    vol_dev = None  # release (not del: closures above read it)
     synchronize(device)
 
     # the size ladder: backprojection of the same views with the data on the device

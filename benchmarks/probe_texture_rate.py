@@ -82,7 +82,7 @@ def run(device: str = "cuda", quick: bool = False) -> list[dict]:
                                         device=device), device)
             rows.append({"name": f"texture 3-D {dtype}, z {'on texel centres' if centred else 'fractional'}",
                          "seconds": t, "rate": samples / t / 1e9, "rate_unit": "G fetches/s"})
-        del tex, data
+        tex = data = None  # release (not del: the lambdas above read tex)
     img = rng.random((image, image), dtype=np.float32)
     for dtype in ("float32", "float16"):
         data = wp.array(img if dtype == "float32" else img.astype(np.float16), device=device)
@@ -91,7 +91,7 @@ def run(device: str = "cuda", quick: bool = False) -> list[dict]:
                                     device=device), device)
         rows.append({"name": f"texture 2-D {dtype}", "seconds": t, "rate": samples / t / 1e9,
                      "rate_unit": "G fetches/s"})
-        del tex, data
+        tex = data = None  # release (not del: the lambdas above read tex)
     return rows
 
 

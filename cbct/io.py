@@ -85,6 +85,7 @@ from .volume_formats import ITK_EXTENSIONS, itk_extension, itk_volume_shape, rea
 __all__ = [
     "atomic_write",
     "atomic_path",
+    "remove_leftover_temporaries",
     "file_format",
     "read_raw",
     "write_raw",

@@ -34,15 +34,14 @@ does the final check as ITK.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import sys
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-try:
-    import cbct  # noqa: F401  (installed, or already importable)
-except ImportError:  # run from a checkout without installing
+if importlib.util.find_spec("cbct") is None:  # run from a checkout without installing
     sys.path.insert(0, os.path.dirname(HERE))
 
 

@@ -27,7 +27,6 @@ Solvers:
 
 from __future__ import annotations
 
-import heapq
 import time
 from dataclasses import dataclass, field
 
@@ -38,7 +37,7 @@ from cbct.device import seconds_since as _elapsed
 from scipy import sparse
 
 from .costs import UTR_LIMITS, move_time_matrix
-from .tsp import REL_TOL, _permutations, solve_exact, solve_local_search, tour_cost
+from .tsp import REL_TOL, _permutations, solve_exact, solve_local_search
 
 __all__ = [
     "PlanResult",
@@ -343,7 +342,6 @@ def _exact_program(d, closed, time_limit, upper, guess_fractions=(0.25, 0.5), fl
     from ._lp import RowLP
 
     t0 = time.perf_counter()
-    out_of_time = lambda: time_limit is not None and _elapsed(t0) > time_limit  # noqa: E731
     n0, k = d.shape[:2]
     dd, n = d, n0
     if not closed:
@@ -797,7 +795,6 @@ def solve_gtsp(costs, method: str = "heuristic", open_path: bool = False, time_l
     """
     t0 = time.perf_counter()
     d = _validate_tensor(costs)
-    n = d.shape[0]
     closed = not open_path
     tol = lambda c: REL_TOL * max(1.0, abs(c)) + 1e-9 * max(1.0, abs(c))  # noqa: E731
     full = d

@@ -664,11 +664,12 @@ def test_warm_started_lp_equals_the_linprog_lp_and_both_prove_the_same_optimum(m
             # the duals may differ (degenerate LPs) but each must be a valid certificate: forcing
             # a free edge into the LP raises its value by at least that edge's reduced cost
             free = np.flatnonzero((lo == 0) & (hi == 1))
-            for e in free[np.argsort(-rc_w[free])][:2]:
-                forced = lo.copy()
-                forced[e] = 1.0
-                s_f, _, obj_f, *_ = cold.solve(forced, hi)
-                assert s_f == 2 or obj_f >= obj_w + rc_w[e] - 1e-7 * obj_w
+            for rc, obj in ((rc_w, obj_w), (rc_c, obj_c)):
+                for e in free[np.argsort(-rc[free])][:2]:
+                    forced = lo.copy()
+                    forced[e] = 1.0
+                    s_f, _, obj_f, *_ = cold.solve(forced, hi)
+                    assert s_f == 2 or obj_f >= obj + rc[e] - 1e-7 * obj
     assert 0 in statuses
     ref = tsp.solve_exact(c)
     monkeypatch.setattr(_lp, "highs_core", lambda: None)

@@ -56,7 +56,6 @@ def test_poisson_counts_with_averaged_flats_and_darks(scan):
 
 def test_per_view_fields_and_air_region(scan):
     geometry, p = scan
-    rng = np.random.default_rng(3)
     n = geometry.n_views
     drift = 1.0 + 0.05 * np.arange(n)  # the tube output drifts view to view
     flat = 50.0 + 1.0e4 * drift[:, None, None] * np.ones((n, *geometry.shape))

@@ -693,7 +693,7 @@ def test_cpu_blocks_tile_the_volume_in_whole_columns():
 
 
 def test_threaded_bordered_host_filter_equals_the_plain_host_filter(monkeypatch):
-    from cbct.fdk import _filter_bordered, _filter_chunk, parker_weights
+    from cbct.fdk import _filter_bordered, _filter_chunk
 
     import sys
 

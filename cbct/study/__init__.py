@@ -50,4 +50,8 @@ _save_npz = run_module._save_npz
 
 __all__ = ["StudyCase", "StudyConfig", "default_cases", "load_study_config", "load_config", "run_study",
            "study_noise", "noise_seed", "METRIC_NAMES", "actual_geometry", "nominal_scan", "predicted_jitter_mtf",
-           "ordering_verdict", "report_markdown", "detector_covering", "TABLE_5_2", "StudyScan", "study_tasks"]
+           "ordering_verdict", "report_markdown", "detector_covering", "TABLE_5_2", "StudyScan", "study_tasks",
+           "config_fingerprint", "check_memory", "memory_estimate", "mtf_scan", "study_phantom", "DEFAULT_NOISE_DENSITY",
+           "MAX_NOISE_I0", "MIN_SIZE", "REFERENCE_DETECTOR", "REFERENCE_ISOCENTRE_TO_DETECTOR_MM",
+           "REFERENCE_PIXEL_PITCH_MM", "REFERENCE_RAY_STEPS", "REFERENCE_SIZE", "REFERENCE_SOURCE_TO_ISOCENTRE_MM",
+           "REFERENCE_VIEWS"]

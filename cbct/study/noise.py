@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import DEFAULT_NOISE_DENSITY, StudyConfig
+from .config import StudyConfig
 
 __all__ = ["noise_seed", "study_noise", "noise_summary"]
 
