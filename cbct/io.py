@@ -898,13 +898,15 @@ def write_volume(path, volume, grid: VolumeGrid, *, compression=None, attrs=None
 
     raw: float32 little-endian ``(nz, ny, nx)``, and, when ``attrs`` is given, the sidecar
     ``<path>.json`` with the grid and provenance (:func:`write_sidecar`); HDF5: with grid and
-    provenance ``attrs``; TIFF: one page per z slice, grid and provenance in the description.
+    provenance ``attrs``; TIFF: one page per z slice, grid and provenance in the description;
+    MetaImage/NRRD/NIfTI: the grid and the provenance in the header
+    (:func:`cbct.volume_formats.write_itk_volume`).
     ``compression`` (``"gzip"``/True for HDF5, deflate for TIFF) is ignored for raw files.
     """
     volume = _real("volume", volume)
     _check_grid(grid).check_volume(volume)
-    if file_format(path) == "itk":  # MetaImage / NRRD / NIfTI (the grid is in the header)
-        write_itk_volume(path, volume, grid, compression=bool(compression))
+    if file_format(path) == "itk":  # MetaImage / NRRD / NIfTI (the grid is in the header, provenance beside it)
+        write_itk_volume(path, volume, grid, compression=bool(compression), provenance=_json_provenance(attrs))
         return
     _write_whole(path, volume, _grid_metadata(grid), lambda: volume_writer(path, grid, compression=compression, attrs=attrs),
                  compression, attrs)
@@ -1078,7 +1080,7 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
                         "gzip" if compression else None, None, attrs) as out:
             yield out
     elif fmt == "itk":
-        with _itk_writer(path, grid, compression) as out:
+        with _itk_writer(path, grid, compression, attrs) as out:
             yield out
     else:
         meta = _grid_metadata(grid)
@@ -1089,9 +1091,10 @@ def volume_writer(path, grid: VolumeGrid, *, compression=None, attrs=None):
 
 
 @contextlib.contextmanager
-def _itk_writer(path, grid: VolumeGrid, compression):
+def _itk_writer(path, grid: VolumeGrid, compression, attrs=None):
     """Slabs staged in a hidden memory map beside ``path``, written as MetaImage/NRRD/NIfTI
-    (:func:`cbct.volume_formats.write_itk_volume`) when complete."""
+    (:func:`cbct.volume_formats.write_itk_volume`, with the provenance ``attrs`` in the header)
+    when complete."""
     path = _check_target(path)
     tmp = temporary_path(path, suffix=".stage.raw")
     stack = None
@@ -1104,7 +1107,7 @@ def _itk_writer(path, grid: VolumeGrid, compression):
         writer = BlockWriter(grid.shape, write, path)
         yield writer
         writer.check_complete()
-        write_itk_volume(path, stack, grid, compression=bool(compression))
+        write_itk_volume(path, stack, grid, compression=bool(compression), provenance=_json_provenance(attrs))
     finally:
         stack = None  # unmap before removing the staging file  # noqa: F841
         with contextlib.suppress(FileNotFoundError):

@@ -19,6 +19,22 @@ extension                 library (why)               stored as
                           own extra ``itk``)
 ========================  ==========================  ===========================================
 
+Provenance (what :mod:`cbct.io` writers pass: the package and Warp versions, the time, and from
+the command line the command, its arguments, the config text and file, the geometry as
+understood and the device) is one line of ASCII JSON under the key ``cbct_provenance``, stored
+where each format keeps text that ITK reads and otherwise leaves alone:
+
+* NRRD: the key/value pair ``cbct_provenance:=...`` (backslashes escaped as the NRRD spec asks,
+  so ITK's reader gives back the JSON), and the standard ``content`` field a one-line summary;
+* NIfTI: a header extension of code 6 (``NIFTI_ECODE_COMMENT``) holding the JSON, and the
+  80-byte ``descrip`` field the summary (truncated to 79 characters);
+* MetaImage: the extra header field ``cbct_provenance = ...``, which ITK's MetaImage reader keeps
+  in the image's metadata dictionary.  MetaIO cannot read header lines much past 32 KB, so the
+  longest entries (the config text first) are replaced by a note of their length until the line
+  fits 30 000 characters.
+
+:func:`read_itk_provenance` reads the record back (``dict`` or None).
+
 ITK reads our NIfTI files back with the same LPS coordinates (it converts RAS to LPS); nibabel
 shows x and y negated, as for any ITK-written NIfTI.  Reading accepts axis-aligned files whose
 direction flips axes (RAS-stored NRRD, NIfTI of other tools): the array is flipped so the
@@ -33,7 +49,9 @@ or read (the libraries take arrays); :func:`cbct.io.volume_writer` stages slabs 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import re
 import shutil
 import tempfile
 
@@ -42,11 +60,18 @@ import numpy as np
 from .atomic import _check_target, remove_stale_temporaries, temporary_path
 from .geometry import VolumeGrid
 
-__all__ = ["ITK_EXTENSIONS", "itk_extension", "write_itk_volume", "read_itk_volume", "itk_volume_shape"]
+__all__ = ["ITK_EXTENSIONS", "itk_extension", "write_itk_volume", "read_itk_volume", "itk_volume_shape",
+           "read_itk_provenance", "PROVENANCE_KEY"]
 
 ITK_EXTENSIONS = (".nii.gz", ".nrrd", ".nii", ".mha", ".mhd")
 _NEEDS = {"nrrd": ("nrrd", "pynrrd"), "nifti": ("nibabel", "nibabel"), "meta": ("SimpleITK", "SimpleITK")}
 _EXTRA = {"nrrd": "formats", "nifti": "formats", "meta": "itk"}
+#: the header key (NRRD key/value, MetaImage field) of the provenance record
+PROVENANCE_KEY = "cbct_provenance"
+_NIFTI_COMMENT = 6  # NIFTI_ECODE_COMMENT: free text, ignored by readers that do not know it
+# MetaIO (ITK's MetaImage library) fails on header lines past ~32 KB (a 40 000-character field
+# made SimpleITK 2.6 refuse the file); 30 000 leaves room for the key
+_META_FIELD_LIMIT = 30000
 
 
 def itk_extension(path) -> str | None:
@@ -91,11 +116,82 @@ def _library_errors(path):
         raise ValueError(f"{path}: damaged or inconsistent file ({type(exc).__name__}: {detail[:200]})") from None
 
 
+# -- provenance -----------------------------------------------------------------------------------
+
+def _provenance_json(provenance: dict, limit: int | None = None) -> str:
+    """The record as one line of ASCII JSON (sorted keys); beyond ``limit`` characters the
+    longest text entries are replaced, one at a time, by a note of their length."""
+    record = dict(provenance)
+    text = json.dumps(record, sort_keys=True, default=str)  # ASCII: other characters as \uXXXX
+    while limit is not None and len(text) > limit:
+        long = [k for k, v in record.items() if isinstance(v, str) and not v.startswith("(omitted:")]
+        if not long:
+            break
+        key = max(long, key=lambda k: len(record[k]))
+        record[key] = f"(omitted: {len(record[key])} characters, past the header's field limit)"
+        text = json.dumps(record, sort_keys=True, default=str)
+    return text
+
+
+def _provenance_summary(provenance: dict) -> str:
+    """One short ASCII line: ``cbct 0.1.0, cbct backproject scan.cfg, 2026-12-20T00:10:00``."""
+    parts = [f"cbct {provenance.get('cbct_version', '?')}"]
+    command = str(provenance.get("command", ""))
+    config = os.path.basename(str(provenance.get("config_file", "")))
+    if command:
+        parts.append(f"{command} {config}".strip())
+    if provenance.get("created_utc"):
+        parts.append(str(provenance["created_utc"])[:19])
+    return ", ".join(parts).encode("ascii", "replace").decode("ascii")
+
+
+def _nrrd_escape(text: str) -> str:
+    """NRRD key/value escaping: backslash and newline as ``\\\\`` and ``\\n``."""
+    return text.replace("\\", "\\\\").replace("\n", "\\n")
+
+
+def _nrrd_unescape(text: str) -> str:
+    return re.sub(r"\\(\\|n)", lambda m: "\\" if m.group(1) == "\\" else "\n", text)
+
+
+def read_itk_provenance(path) -> dict | None:
+    """The provenance record cbct wrote into a MetaImage/NRRD/NIfTI header, or None when the
+    file has none (``ValueError`` naming the file for a record that is not JSON)."""
+    path = os.fspath(path)
+    kind = _kind(path)
+    lib = _library(path, kind)
+    with _library_errors(path):
+        if kind == "nrrd":
+            text = lib.read_header(path).get(PROVENANCE_KEY)
+            text = None if text is None else _nrrd_unescape(str(text))
+        elif kind == "nifti":
+            comments = [e.get_content() for e in lib.load(path).header.extensions if e.get_code() == _NIFTI_COMMENT]
+            ours = [c for c in comments if c.lstrip().startswith(b"{") and b'"cbct_version"' in c]
+            text = ours[0].decode("ascii", "replace") if ours else None
+        else:
+            reader = lib.ImageFileReader()
+            reader.SetFileName(path)
+            reader.ReadImageInformation()
+            text = reader.GetMetaData(PROVENANCE_KEY) if reader.HasMetaDataKey(PROVENANCE_KEY) else None
+    if text is None:
+        return None
+    try:
+        record = json.loads(text)
+    except ValueError:
+        raise ValueError(f"{path}: the {PROVENANCE_KEY} header entry is not JSON") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: the {PROVENANCE_KEY} header entry is not a JSON object")
+    return record
+
+
 # -- writing --------------------------------------------------------------------------------------
 
-def write_itk_volume(path, volume, grid: VolumeGrid, *, compression: bool = False) -> None:
+def write_itk_volume(path, volume, grid: VolumeGrid, *, compression: bool = False,
+                     provenance: dict | None = None) -> None:
     """Write ``volume`` ``(nz, ny, nx)`` on ``grid`` as ``.mha``/``.mhd``/``.nrrd``/``.nii``/``.nii.gz``
-    (float32; ``compression``: gzip for NRRD and MetaImage; ``.nii.gz`` is always compressed)."""
+    (float32; ``compression``: gzip for NRRD and MetaImage; ``.nii.gz`` is always compressed).
+    ``provenance``: a flat record of JSON-able values (:func:`cbct.provenance.provenance_record`)
+    stored in the header as the module docstring says."""
     path = _check_target(path)
     kind = _kind(path)
     lib = _library(path, kind)
@@ -104,7 +200,7 @@ def write_itk_volume(path, volume, grid: VolumeGrid, *, compression: bool = Fals
     spacing = np.asarray(grid.voxel_size_mm, dtype=np.float64)
     origin = np.asarray(grid.origin_mm, dtype=np.float64)
     if kind == "meta" and path.lower().endswith(".mhd"):
-        _write_mhd(path, lib, volume, spacing, origin, compression)
+        _write_mhd(path, lib, volume, spacing, origin, compression, provenance)
         return
     ext = itk_extension(path)
     tmp = temporary_path(path, suffix=ext)
@@ -114,6 +210,9 @@ def write_itk_volume(path, volume, grid: VolumeGrid, *, compression: bool = Fals
                       "space directions": np.diag(spacing), "space origin": origin, "kinds": ["domain"] * 3,
                       "encoding": "gzip" if compression else "raw", "endian": "little",
                       "space units": ["mm", "mm", "mm"]}
+            if provenance is not None:
+                header["content"] = _provenance_summary(provenance)
+                header[PROVENANCE_KEY] = _nrrd_escape(_provenance_json(provenance))
             lib.write(tmp, volume, header, index_order="C")
         elif kind == "nifti":
             affine = np.diag([-spacing[0], -spacing[1], spacing[2], 1.0])  # LPS -> RAS, as ITK writes NIfTI
@@ -122,9 +221,13 @@ def write_itk_volume(path, volume, grid: VolumeGrid, *, compression: bool = Fals
             image.header.set_xyzt_units("mm")
             image.set_qform(affine, code=1)
             image.set_sform(affine, code=1)
+            if provenance is not None:
+                image.header["descrip"] = _provenance_summary(provenance)[:79].encode("ascii")
+                image.header.extensions.append(
+                    lib.nifti1.Nifti1Extension(_NIFTI_COMMENT, _provenance_json(provenance).encode("ascii")))
             lib.save(image, tmp)
         else:
-            lib.WriteImage(_sitk_image(lib, volume, spacing, origin), tmp, bool(compression))
+            lib.WriteImage(_sitk_image(lib, volume, spacing, origin, provenance), tmp, bool(compression))
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
@@ -139,15 +242,17 @@ def _umask() -> int:
     return mask
 
 
-def _sitk_image(sitk, volume, spacing, origin):
+def _sitk_image(sitk, volume, spacing, origin, provenance=None):
     image = sitk.GetImageFromArray(volume)  # (nz, ny, nx) -> an image of size (nx, ny, nz)
     image.SetSpacing(tuple(float(s) for s in spacing))
     image.SetOrigin(tuple(float(o) for o in origin))
     image.SetDirection((1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0))
+    if provenance is not None:  # written by ITK's MetaImage writer as an extra header field
+        image.SetMetaData(PROVENANCE_KEY, _provenance_json(provenance, _META_FIELD_LIMIT))
     return image
 
 
-def _write_mhd(path, sitk, volume, spacing, origin, compression) -> None:
+def _write_mhd(path, sitk, volume, spacing, origin, compression, provenance=None) -> None:
     """Header and data file written in a hidden folder beside ``path`` (so the header names the
     final data file), then moved: the data file first, the header last."""
     folder = os.path.dirname(os.path.abspath(path))
@@ -155,7 +260,7 @@ def _write_mhd(path, sitk, volume, spacing, origin, compression) -> None:
     work = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.cbct-tmp-{os.getpid()}-", dir=folder)
     try:
         target = os.path.join(work, os.path.basename(path))
-        sitk.WriteImage(_sitk_image(sitk, volume, spacing, origin), target, bool(compression))
+        sitk.WriteImage(_sitk_image(sitk, volume, spacing, origin, provenance), target, bool(compression))
         names = sorted(os.listdir(work), key=lambda n: n == os.path.basename(path))  # header last
         for name in names:
             os.replace(os.path.join(work, name), os.path.join(folder, name))

@@ -32,6 +32,15 @@ def test_lab_scan_to_nrrd(tmp_path):
     np.testing.assert_allclose(result["spacing"], [voxel] * 3, rtol=1e-5)
     np.testing.assert_allclose(result["origin"], [-(24 - 1) / 2 * voxel] * 3, rtol=1e-5)
     assert result["centre_value"] == pytest.approx(0.02, rel=0.05)  # the ball's attenuation, 1/mm
+    # the NRRD says what made it: the version, the command, the config and the geometry understood
+    import cbct
+    from cbct.volume_formats import read_itk_provenance
+
+    record = read_itk_provenance(tmp_path / "ball.nrrd")
+    assert record["cbct_version"] == cbct.__version__ and record["command"] == "cbct backproject"
+    with open(config) as f:
+        assert record["config_text"] == f.read()
+    assert record["geometry"].startswith("48 views from poses geometry.xml")
 
 
 def test_geometry_file_with_fewer_views_than_images(tmp_path, capsys):

@@ -140,3 +140,96 @@ def test_projections_refused_in_volume_formats(tmp_path):
     g = circular_geometry([0.0], 100, 150, 1.0, (2, 3))
     with pytest.raises(ValueError, match="files hold volumes"):
         io.write_projections(tmp_path / "p.nrrd", np.zeros((1, 2, 3), np.float32), g)
+
+
+# -- provenance in the headers ---------------------------------------------------------------------
+
+ATTRS = {
+    "command": "cbct backproject",
+    "config_file": "/lab/scans/scan.cfg",
+    # a config as users write them: several lines, a backslash (a Windows path), non-ASCII text
+    "config_text": "input file volume: C:\\scans\\views\noutput file: out.nrrd\n# detector 0.388 mm, 20 \u00b0C\n",
+    "geometry": "12 views on a circle, angles 0..330 deg, source-isocentre 100 mm; volume 16^3 of 1 mm",
+    "device": "cpu",
+}
+
+
+def _expected_record():
+    import cbct
+
+    return {"cbct_version": cbct.__version__, **ATTRS}
+
+
+def _check_record(record):
+    assert record is not None
+    for key, value in _expected_record().items():
+        assert record[key] == value, key
+    assert record["created_utc"].startswith("20") and record["warp_version"]
+
+
+@pytest.mark.parametrize("ext", FORMATS)
+@pytest.mark.parametrize("streamed", [False, True])
+def test_provenance_read_back_by_the_format_library_and_itk(tmp_path, ext, streamed):
+    """The record (versions, command, config text, geometry) in each header, read back by the
+    format's reference library, by ITK, and by cbct; ITK still reads the grid."""
+    from cbct.volume_formats import PROVENANCE_KEY, read_itk_provenance
+
+    path = tmp_path / f"v{ext}"
+    if streamed:
+        with io.volume_writer(path, GRID, attrs=ATTRS) as out:
+            out.write(0, _volume())
+    else:
+        io.write_volume(path, _volume(), GRID, attrs=ATTRS)
+    _check_record(read_itk_provenance(path))
+    summary = f"cbct {_expected_record()['cbct_version']}, cbct backproject scan.cfg, 20"
+    if ext == ".nrrd":
+        import nrrd
+
+        header = nrrd.read_header(str(path))
+        # the NRRD spec's key/value escaping (backslash, newline), undone here by hand
+        raw = header[PROVENANCE_KEY]
+        assert "\n" not in raw and "C:" + "\\" * 4 + "scans" in raw  # JSON's \\ escaped again: 4
+        import json
+
+        _check_record(json.loads(raw.replace("\\\\", "\0").replace("\\n", "\n").replace("\0", "\\")))
+        assert header["content"].startswith(summary)
+    elif ext.startswith(".nii"):
+        import json
+
+        import nibabel
+
+        image = nibabel.load(str(path))
+        assert bytes(image.header["descrip"]).decode().startswith(summary)
+        (comment,) = [e for e in image.header.extensions if e.get_code() == 6]  # NIFTI_ECODE_COMMENT
+        _check_record(json.loads(comment.get_content()))
+    sitk = pytest.importorskip("SimpleITK")
+    import json
+
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(str(path))
+    image = reader.Execute()
+    np.testing.assert_allclose(image.GetSpacing(), GRID.voxel_size_mm, rtol=1e-6)
+    np.testing.assert_allclose(image.GetOrigin(), GRID.origin_mm, atol=1e-5)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(image), _volume())
+    if ext.startswith(".nii"):
+        assert image.GetMetaData("descrip").startswith(summary)
+    else:  # NRRD key/value pairs and MetaImage fields land in ITK's metadata dictionary
+        _check_record(json.loads(image.GetMetaData(PROVENANCE_KEY)))
+
+
+def test_metaimage_provenance_fits_metaio_line_limit(tmp_path):
+    """A config text past MetaIO's ~32 KB header line would make the .mha unreadable by ITK:
+    it is replaced by a note of its length, the rest of the record kept."""
+    sitk = pytest.importorskip("SimpleITK")
+    from cbct.volume_formats import read_itk_provenance
+
+    attrs = dict(ATTRS, config_text="# a long comment\n" * 3000)  # 51 000 characters
+    io.write_volume(tmp_path / "v.mha", _volume(), GRID, attrs=attrs)
+    image = sitk.ReadImage(str(tmp_path / "v.mha"))
+    np.testing.assert_allclose(image.GetSpacing(), GRID.voxel_size_mm, rtol=1e-6)
+    record = read_itk_provenance(tmp_path / "v.mha")
+    assert record["config_text"] == "(omitted: 51000 characters, past the header's field limit)"
+    assert record["geometry"] == ATTRS["geometry"] and record["command"] == ATTRS["command"]
+    # NRRD and NIfTI have no such limit: the whole text is kept
+    io.write_volume(tmp_path / "v.nrrd", _volume(), GRID, attrs=attrs)
+    assert read_itk_provenance(tmp_path / "v.nrrd")["config_text"] == attrs["config_text"]

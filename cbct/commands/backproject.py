@@ -74,7 +74,7 @@ def _run(args) -> int:
         say(args, f"cbct backproject: note: {note}")
 
     shape = (cfg.n_projections, *cfg.detector_shape)
-    attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    attrs = _provenance(args, cfg, device)
     try:
         with _open_reader(cfg, shape, pre) as reader, \
                 io.volume_writer(cfg.output_path, cfg.grid, compression=args.compress, attrs=attrs) as writer, \
@@ -96,6 +96,13 @@ def _run(args) -> int:
                   + ("" if device == "cpu" else f", {format_bytes(result.peak_device_bytes)} device"))
     say(args, "cbct backproject: " + describe_output(cfg.output_path, cfg.grid.shape))
     return 0
+
+
+def _provenance(args, cfg, device) -> dict:
+    """What every output of ``cbct backproject`` records: the command, its arguments, the config
+    (file name and text), the geometry as understood, the device and the versions."""
+    return provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or "",
+                                                                        "geometry": cfg.geometry_summary()}
 
 
 def _open_reader(cfg, shape, pre):
@@ -145,7 +152,7 @@ def _run_cluster(args, cfg, notes, device, budget, pre) -> int:
     say(args, f"cbct backproject: {cfg.summary()}; device {device} on each worker")
     for note in cfg.notes + notes:
         say(args, f"cbct backproject: note: {note}")
-    attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    attrs = _provenance(args, cfg, device)
     with cluster_client(args.cluster, device=device, log=lambda line: say(args, f"cbct backproject: {line}")) as client, \
             ProgressBar("cbct backproject (slabs)", enabled=not args.quiet) as bar:
         info = fdk_on_cluster(client, cfg.projections_path, cfg.geometry, cfg.grid, cfg.output_path,
@@ -207,7 +214,7 @@ def _run_iterative(args, cfg, notes, device, budget, pre, geometry) -> int:
                                  "use --nan-policy zero to replace them with 0")
     if replaced:
         say(args, f"cbct backproject: note: replaced {replaced} NaN/Inf projection values with 0")
-    attrs = provenance("backproject", args, cfg.text, device=device) | {"config_file": cfg.path or ""}
+    attrs = _provenance(args, cfg, device)
     A = Projector(geometry, cfg.grid, method=cfg.projector, device=device)
     with ProgressBar(f"cbct backproject ({cfg.algorithm})", enabled=not args.quiet) as bar:
         if cfg.algorithm == "sirt":
