@@ -20,8 +20,11 @@ shared 2-core machine other processes' load changes every number.
 study-sized volume, fetch the result), one at a time on a warm ``local:1``.
 
 With 2 cores, serial runs Warp's CPU launches on both cores; ``local:2`` runs two tasks at once
-with one core each (``CBCT_CPU_THREADS=1``), ``local:1`` one task with both.  A GPU host's row
-(one worker per GPU) is not measured here.
+with one core each (``CBCT_CPU_THREADS=1``), ``local:1`` one task with both.  With
+``--device cuda`` each worker gets a GPU through ``CUDA_VISIBLE_DEVICES`` (round robin): on a
+single-GPU host ``local:2``'s two workers share the one card (each row's ``note`` says which),
+so that row measures the cluster's per-task overhead and two processes' contention for one GPU,
+not a gain.  Without Dask installed the area gives one skipped row saying so.
 """
 
 from __future__ import annotations
@@ -97,15 +100,27 @@ def _load() -> float | None:
 def run(quick: bool = False, device=None) -> list[dict]:
     try:
         import distributed  # noqa: F401
-    except ImportError:
-        return []  # the 'cluster' extra is not installed
+    except ImportError:  # the 'cluster' extra is not installed
+        return [{"name": "study on a Dask cluster", "skipped": True,
+                 "note": "dask.distributed is not installed: pip install 'robotic-cbct[cluster]' (on the GPU host: "
+                         "bash .device/dask/install.sh, then export PYTHONPATH=/tmp/site:$PYTHONPATH)"}]
     import dataclasses
 
-    from cbct.device import resolve_device
-    from cbct.distributed import cluster_client
+    from cbct.device import cpu_workers, resolve_device
+    from cbct.distributed import _visible_gpus, cluster_client
     from cbct.study import study_tasks
 
     device = resolve_device(device)
+    gpus = [] if device == "cpu" else _visible_gpus()
+
+    def placement(workers: int) -> str:
+        if not gpus:
+            return f"CPU, {max(1, cpu_workers() // workers)} Warp thread(s) per worker"
+        if workers > len(gpus):
+            return (f"{workers} workers share {len(gpus)} GPU(s) (CUDA_VISIBLE_DEVICES round robin): tasks of "
+                    "different workers run on the same card at once")
+        return f"one GPU per worker ({workers} of {len(gpus)})"
+
     config = _config(quick, device)
     n_tasks = len(study_tasks(config)) + 1  # + the gold standard
     size = f"{config.size}^3, {config.views} views, {n_tasks} tasks"
@@ -118,7 +133,7 @@ def run(quick: bool = False, device=None) -> list[dict]:
         rows.append({"name": "study serial", "size": size, "seconds": serial_seconds, "rate": n_tasks / serial_seconds,
                      "rate_unit": "tasks/s", "workers": 0, "tasks": n_tasks,
                      "task_compute_seconds": _task_compute_seconds(os.path.join(tmp, "serial")),
-                     "load_average_1min_before": load})
+                     "note": f"this process, device {device}", "load_average_1min_before": load})
         for workers in (1, 2):
             t0 = time.perf_counter()
             with cluster_client(f"local:{workers}", device=device) as client:
@@ -137,7 +152,8 @@ def run(quick: bool = False, device=None) -> list[dict]:
                                  "cluster_start_seconds": start,
                                  "overhead_per_task_seconds": (seconds - serial_seconds) / n_tasks,
                                  "speedup_vs_serial": serial_seconds / seconds,
-                                 "results_equal_serial": _same(results, serial), "load_average_1min_before": load})
+                                 "results_equal_serial": _same(results, serial), "note": placement(workers),
+                                 "gpus": len(gpus), "load_average_1min_before": load})
                     shutil.rmtree(out)
                 if workers == 1:
                     rows.append(_round_trip_row(client, config))

@@ -8,6 +8,7 @@
 #   bash benchmarks/gpu-check.sh texture            # the texture unit's 3-D / 2-D filtering rates
 #   bash benchmarks/gpu-check.sh study              # the sensitivity study at the dissertation's sizes
 #   bash benchmarks/gpu-check.sh astra              # ASTRA's FP3D/BP3D/FDK_CUDA beside ours (benchmarks/NOTES-astra.md)
+#   bash benchmarks/gpu-check.sh cluster            # study throughput: serial, local:1, local:2 (Dask)
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
 #   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
 # STEP_TIMEOUT (seconds, default 580) bounds each step, so one failure does not eat the call.
@@ -18,6 +19,13 @@
 #   call 1:    carry .device/warp1 and .device/warp-clang; cp both into $HOME/warp-stage/
 #   call 2:    bash .device/warp2/install.sh && xz -d -c $HOME/warp-stage/warp-clang.so.xz > /tmp/site/warp/bin/warp-clang.so
 # CBCT_BENCH_KERNELS / CBCT_BENCH_PARTS (benchmarks/bench_reconstruction.py) shorten the recon step.
+# The cluster step needs Dask, which the GPU image lacks: stage its wheels here with
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux_2_28_x86_64 --platform manylinux1_x86_64 -d .device/dask dask==2026.11.0 \
+#     distributed==2026.11.0 partd==1.4.2 locket==1.0.0 tblib==3.2.2 tornado==6.6.2 zict==3.0.0 \
+#     cloudpickle==3.1.3 toolz==1.2.0
+# (3 MB), carry .device/dask and first run: pip install --no-index --no-deps --target /tmp/site
+# .device/dask/*.whl; export PYTHONPATH=/tmp/site:$PYTHONPATH (exported: the workers inherit it).
 set -u
 out=${OUT:-.}
 limit=${STEP_TIMEOUT:-580}
@@ -39,10 +47,12 @@ for step in $steps; do
                    | tee "$out/probe-texture.log" | tail -10 ;;
         probe) timeout "$limit" python3 -m benchmarks.probe_tile_fft --json "$out/gpu-probe-tile-fft.json" 2>&1 \
                    | tee "$out/probe-tile-fft.log" | tail -40 ;;
+        cluster) timeout "$limit" python3 -m benchmarks --only cluster --device cuda --json "$out/gpu-cluster.json" \
+                   2>&1 | tee "$out/bench-cluster.log" | tail -30 ;;
         astra) timeout "$limit" python3 -m benchmarks --only astra --device cuda --json "$out/gpu-astra.json" 2>&1 \
                    | tee "$out/bench-astra.log" | tail -60 ;;
         phantoms|scale) timeout "$limit" python3 -m benchmarks --only "$step" --device cuda \
                    --json "$out/gpu-$step.json" 2>&1 | tee "$out/bench-$step.log" | tail -20 ;;
-        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, texture, study, astra)"; exit 2 ;;
+        *) echo "unknown step $step (expected tests, recon, ladder, phantoms, scale, probe, texture, study, astra, cluster)"; exit 2 ;;
     esac
 done

@@ -36,7 +36,8 @@ DETAILS = [("method", "{}"), ("seed", "seed {}"), ("cost", "cost {:.6g} s"), ("l
            ("given_order_seconds", "random (given) order {:.4g} s"), ("optimised_seconds", "optimised {:.4g} s"),
            ("to_the_right_seconds", "to-the-right {:.4g} s"),
            ("dissertation_random", "Table 4-4: random {:.4g} s"), ("dissertation_optimised", "optimised {:.4g} s"),
-           ("dissertation_seconds", "dissertation {:.4g} s")]
+           ("dissertation_seconds", "dissertation {:.4g} s"),
+           ("overhead_per_task_seconds", "{:+.3g} s per task vs serial"), ("results_equal_serial", None)]
 
 
 def _details(r: dict) -> str:
@@ -46,6 +47,8 @@ def _details(r: dict) -> str:
             continue
         if key == "optimal":
             out.append("proven optimal" if r[key] else "not proven")
+        elif key == "results_equal_serial":
+            out.append("results equal serial" if r[key] else "results DIFFER from serial")
         else:
             out.append(fmt.format(r[key]))
     return "; ".join(out)

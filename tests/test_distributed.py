@@ -504,3 +504,21 @@ def test_worker_killed_while_writing_a_slab_loses_and_duplicates_nothing(client,
     np.testing.assert_allclose(io.read_volume(tmp_path / "v.h5")[0], reference, rtol=0,
                                atol=1e-5 * np.abs(reference).max())
     client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
+
+
+def test_fdk_on_cluster_on_cuda_equals_fdk(tmp_path):
+    """The slab workers' device path (rows filtered on the GPU, views subset): one local worker
+    on the GPU against cbct.fdk on the GPU, per-view poses."""
+    from cbct.device import cuda_available
+
+    if not cuda_available():
+        pytest.skip("no CUDA GPU: the CPU path is tested above")
+    projections, geometry, grid = _robot_scan()
+    reference = fdk(projections, geometry, grid, device="cuda")
+    io.write_projections(tmp_path / "p.raw", projections, geometry)
+    with cluster_client("local:1", device="cuda") as cuda_client:
+        info = fdk_on_cluster(cuda_client, str(tmp_path / "p.raw"), geometry, grid, tmp_path / "v.h5", slab_planes=5,
+                              device="cuda")
+    assert min(views for _, _, views, _ in info["slabs"]) < geometry.n_views
+    np.testing.assert_allclose(io.read_volume(tmp_path / "v.h5")[0], reference, rtol=0,
+                               atol=1e-5 * np.abs(reference).max())
