@@ -64,10 +64,49 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
                                                                       sampler="texture-half-quads" if device != "cpu"
                                                                       else "exact", device=device),
     }
+    fdk_out = np.zeros(grid.shape, dtype=np.float32)
+    proj_out = np.zeros(proj.shape, dtype=np.float32)
+    sampler = "texture-half-quads" if device != "cpu" else "exact"
+    # ASTRA's host-to-host calls write into arrays the caller allocated once; these rows do the same
+    ops["fdk host->host into a preallocated out="] = lambda: cbct.fdk(proj, geometry, grid, device=device, out=fdk_out)
+    ops["forward joseph host->host into a preallocated out="] = lambda: cbct.forward_project(
+        vol, geometry, grid, method="joseph", n_steps=size, sampler=sampler, device=device, out=proj_out)
+    ops["fresh host volume: np.empty + first touch (page faults)"] = lambda: np.copyto(np.empty_like(vol), vol)
+    ops["host volume copy into a touched array"] = lambda: np.copyto(fdk_out, vol)
     for label, fn in ops.items():
         t = time_call(fn, device=device, repeat=3)
         rows.append({"name": label, "seconds": t["seconds"]})
     return rows
+
+
+def profile_host_paths(device: str = "cuda", size: int = 512, top: int = 25) -> None:
+    """cProfile of one warm host-to-host FDK and forward projection: where the excess goes."""
+    import cProfile
+    import pstats
+
+    import cbct
+    from cbct.device import resolve_device
+
+    device = resolve_device(device)
+    views, nv, nu = (360, 374, 1014) if size >= 512 else (max(8, size // 4), max(8, size // 2), size)
+    angles = np.linspace(0.0, 2 * np.pi, views, endpoint=False)
+    geometry = cbct.circular_geometry(angles, 647.7, 647.7 + 520.7, (0.388 * 512 / size, 0.776 * 512 / size), (nv, nu))
+    grid = cbct.VolumeGrid(size, 0.5 * 512 / size)
+    rng = np.random.default_rng(0)
+    proj = rng.random((views, nv, nu), dtype=np.float32)
+    vol = rng.random(grid.shape, dtype=np.float32)
+    sampler = "texture-half-quads" if device != "cpu" else "exact"
+    calls = {"fdk": lambda: cbct.fdk(proj, geometry, grid, device=device),
+             "forward": lambda: cbct.forward_project(vol, geometry, grid, method="joseph", n_steps=size,
+                                                     sampler=sampler, device=device)}
+    for name, fn in calls.items():
+        fn()  # warm: compiled, pools grown
+        prof = cProfile.Profile()
+        prof.enable()
+        fn()
+        prof.disable()
+        print(f"== profile of one warm {name} host->host on {device}")
+        pstats.Stats(prof).sort_stats("tottime").print_stats(top)
 
 
 def main(argv=None) -> int:
@@ -75,6 +114,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--size", type=int, default=512, help="volume size N (default 512: the dissertation's)")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--profile", action="store_true", help="also print a cProfile of one warm host-to-host call each")
     args = parser.parse_args(argv)
     rows = run(args.device, args.size)
     for r in rows:
@@ -83,6 +123,8 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"rows": rows}, fh, indent=2)
+    if args.profile:
+        profile_host_paths(args.device, args.size)
     return 0
 
 
