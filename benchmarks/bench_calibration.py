@@ -11,7 +11,12 @@ a small warm-up run of the same functions):
   rounds) on a case-6 scan of the modified Shepp-Logan phantom: full size is the dissertation's
   problem (512^3 voxels of 0.5 mm, 360 views of 1014 x 374); quick (CI, CPU) 48^3 voxels, 60
   views, the detector cropped to the volume, levels 2, 1 with 4, 2 rounds.  The row gives the
-  relative error against the gold standard (error-free FDK) before and after, and case 2's.
+  relative error against the gold standard (error-free FDK) before and after, and case 2's, the
+  cost per round and at the start of each level (it never rises within a level) and the number
+  of rounds whose step was rejected.
+
+``CBCT_BENCH_CALIBRATION=refine`` (or ``markers``; default both) runs only those rows, e.g. to
+fit the full-size refinement into a short device lease.
 """
 
 from __future__ import annotations
@@ -59,7 +64,7 @@ def _marker_row(quick: bool, device) -> dict:
 def _refine_row(quick: bool, device) -> dict:
     import cbct
     from cbct import metrics as m
-    from cbct.refine import refine_poses
+    from cbct.refine import DEFAULT_RECONSTRUCTION_ITERATIONS, refine_poses
     from cbct.study import StudyConfig, nominal_scan
     from cbct.study import actual_geometry
     from phantoms import shepp_logan_3d
@@ -86,18 +91,30 @@ def _refine_row(quick: bool, device) -> dict:
     seconds = time.perf_counter() - t0
     refined = m.relative_error_percent(cbct.fdk(projections, result.geometry, grid, device=device), gold, mask=mask)
     nv, nu = nominal.shape
-    return {"name": "refine_poses case 6", "size": f"{grid.nx}^3, {nominal.n_views}x{nv}x{nu}", "seconds": seconds,
+    return {"name": "refine_poses case 6", "size": f"{grid.nx}x{grid.ny}x{grid.nz}, {nominal.n_views}x{nv}x{nu}", "seconds": seconds,
             "rate": sum(iterations) / seconds, "rate_unit": "rounds/s", "levels": list(levels),
             "iterations": list(iterations), "relative_error_case6_percent": errors[6],
             "relative_error_refined_percent": refined, "relative_error_case2_percent": errors[2],
-            "cost": result.cost}
+            "cost": result.cost, "start_cost": result.start_cost, "rejected_rounds": result.rejected_rounds,
+            "reconstruction_iterations": DEFAULT_RECONSTRUCTION_ITERATIONS}
+
+
+ROWS = {"markers": _marker_row, "refine": _refine_row}
 
 
 def run(quick: bool = False, device=None) -> list[dict]:
+    import os
+
     from cbct.device import resolve_device
 
+    text = os.environ.get("CBCT_BENCH_CALIBRATION")
+    chosen = list(ROWS) if not text else [v.strip() for v in text.split(",") if v.strip()]
+    unknown = [v for v in chosen if v not in ROWS]
+    if unknown or not chosen:
+        raise ValueError(f"CBCT_BENCH_CALIBRATION: unknown {', '.join(unknown) or 'empty list'}; expected some of "
+                         f"{', '.join(ROWS)}")
     dev = resolve_device(device)
-    return [_marker_row(quick, dev), _refine_row(quick, dev)]
+    return [ROWS[name](quick, dev) for name in chosen]
 
 
 if __name__ == "__main__":

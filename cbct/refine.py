@@ -3,18 +3,22 @@
 Alternates reconstruction and 2D/3D registration (as Wicklein et al.'s online calibration, which
 the dissertation cites for correcting misalignment), coarse to fine:
 
-1. reconstruct (FDK) with the current poses;
+1. reconstruct with the current poses (FDK, then a few CGLS iterations with the matched
+   projector so that the volume agrees with projections truncated by a small detector);
 2. for every view at once, a damped Gauss-Newton step on that view's pose parameters that
    lowers ``|| A_v x - p_v ||^2``, the misfit between the measured projection ``p_v`` and the
    reprojection of the reconstruction ``x`` with the matched projector ``A`` (Joseph or
    Siddon, :class:`cbct.Projector`).  The Jacobian comes from forward differences: one
    reprojection of *all* views per parameter (each view's parameter moved at once; the views
-   are independent), so a step costs ``1 + n_parameters`` reprojections plus one to check it.
+   are independent), so a step costs ``n_parameters`` reprojections, one or more to check it per view, and a
+   reconstruction and reprojection to check the round.
    A view whose misfit does not fall keeps its pose and gets more damping;
 3. the mean correction over the views is taken off every step: a correction common to all
    views (the whole scanner moving) only moves the reconstruction, so the refined poses keep
    the nominal geometry's position and orientation on average (the gauge);
-4. repeat; then the same on a finer detector binning and voxel grid.
+4. the round is kept only if the misfit against the volume reconstructed from the moved poses
+   is lower than before (else half the step, else no move), so the cost never rises;
+5. repeat; then the same on a finer detector binning and voxel grid.
 
 Parameters per view (any subset, :data:`PARAMETERS`), in the view's current detector frame
 (unit ``u``, unit ``v``, normal ``n`` towards the detector):
@@ -63,6 +67,8 @@ PARAMETERS = {
 _FD_PIXELS = 0.25
 _MAX_STEP_PIXELS = 2.0
 DEFAULT_PARAMETERS = ("detector_u", "detector_v", "detector_roll", "detector_n")
+#: CGLS iterations after FDK in each intermediate reconstruction (see refine_poses)
+DEFAULT_RECONSTRUCTION_ITERATIONS = 5
 _ROTATIONS = {"detector_roll": 2, "detector_tilt_u": 0, "detector_tilt_v": 1}
 
 
@@ -78,6 +84,9 @@ class RefinementResult:
     levels : the binning factor of each entry of ``cost``.
     corrections : (n_views, n_parameters) total correction of each parameter (mm, rad).
     parameters : the names of the columns of ``corrections``.
+    start_cost : the cost of the poses entering each level, at that level's binning (one entry
+        per level); within a level ``cost`` never rises above it or above an earlier round's.
+    rejected_rounds : how many rounds kept their poses because the step raised the cost.
     """
 
     geometry: Geometry
@@ -85,6 +94,8 @@ class RefinementResult:
     levels: list = field(default_factory=list)
     corrections: np.ndarray | None = None
     parameters: tuple = ()
+    start_cost: list = field(default_factory=list)
+    rejected_rounds: int = 0
 
 
 def _rotate(vectors, axes, angles):
@@ -178,7 +189,8 @@ def _bin_volume(volume, factor: int, shape) -> np.ndarray:
 def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameters=DEFAULT_PARAMETERS,
                  levels=(4, 2, 1), iterations=(6, 4, 3), method: str = "joseph", filter: str = "hann",
                  reference_volume=None, smooth_px: float = 1.0, max_correction_mm: float = 10.0,
-                 max_correction_rad: float = 0.05, device=None, callback=None) -> RefinementResult:
+                 max_correction_rad: float = 0.05, reconstruction_iterations: int | None = None, device=None,
+                 callback=None) -> RefinementResult:
     """Correct each view's pose so that the projections agree with a reconstruction from them.
 
     Parameters
@@ -204,8 +216,28 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     max_correction_mm, max_correction_rad : bounds on each parameter's total correction per view
         (default 10 mm and 0.05 rad, several times case 6's errors): parameters the images hardly
         see (the magnification of a small object) cannot wander off.
+    reconstruction_iterations : CGLS iterations (:func:`cbct.cgls`, with the matched projector)
+        started from FDK for every intermediate reconstruction (0: FDK alone; None, the
+        default: 5, or 0 with ``reference_volume``, where nothing is reconstructed).  FDK's volume is
+        inconsistent with the projections where the object is wider or longer than the
+        detector's field of view (at the dissertation's size the Shepp-Logan phantom filling the
+        256 mm grid is 236 mm across against a 215 mm field of view, and 230 mm long against
+        about 160 mm): the truncation's misfit, not the poses, then drove the fit, and the
+        refined error got worse than the unrefined one.  A few least-squares iterations on the
+        whole grid make the volume agree with the projections.  Measured on case 6 at 64^3 of
+        4 mm with the dissertation's detector binned 8x (126 x 46, 90 views, levels 2, 1 with 3, 2
+        rounds; unrefined 28.9% against the gold standard, case 2 6.7%): refined 25.6% with 0
+        iterations (the cost check below rejecting most rounds; 43.7% before it), 21.1% with 2,
+        18.0% with 5, 16.1% with 10 (33, 52, 81 and 224 s on 2 shared CPU cores).  Masking instead the
+        pixels whose rays cross voxels outside the field of view did not help (21.3% with 5).
     device : None (CUDA if present, else CPU), ``"cpu"``, ``"cuda"``...
     callback : optional ``callback(level, iteration, cost)`` after each iteration.
+
+    The cost of a set of poses is the misfit of the projections against the reconstruction from
+    those poses.  A round's step (chosen against the round's reconstruction, per view) is kept
+    only if the cost, reconstructed anew from the moved poses, falls; else half the step is
+    tried, and failing that the round keeps its poses and the damping grows.  So within a level
+    the recorded cost never rises.
 
     Returns
     -------
@@ -215,6 +247,7 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
 
     from .device import resolve_device
     from .fdk import fdk
+    from .iterative import cgls
     from .operator import Projector
 
     geometry = _check_geometry(geometry)
@@ -250,16 +283,23 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
     if reference_volume is not None:
         reference_volume = np.asarray(reference_volume, dtype=np.float32)
         grid.check_volume(reference_volume, "reference_volume")
+    if reconstruction_iterations is None:
+        reconstruction_iterations = 0 if reference_volume is not None else DEFAULT_RECONSTRUCTION_ITERATIONS
+    if isinstance(reconstruction_iterations, bool) or not isinstance(reconstruction_iterations, (int, np.integer)) \
+            or reconstruction_iterations < 0:
+        raise ValueError(f"reconstruction_iterations: expected a non-negative integer, got {reconstruction_iterations!r}")
+    if reconstruction_iterations and reference_volume is not None:
+        raise ValueError("reconstruction_iterations: does not apply with reference_volume (nothing is reconstructed); "
+                         "pass 0")
     device = resolve_device(device)
     n_views, n_par = geometry.n_views, len(parameters)
     gauge = reference_volume is None  # a fixed volume fixes the frame itself
     total = np.zeros((n_views, n_par))
     current = geometry
-    cost_log, level_log = [], []
+    cost_log, level_log, start_log, rejected = [], [], [], 0
     for factor, n_iter in zip(levels, iterations):
         measured = bin_projections(proj, factor)
         sub_grid = _bin_grid(grid, factor)
-        norm = float(np.sum(measured.astype(np.float64) ** 2)) or 1.0
         binned = bin_geometry(current, factor)
         pitch = float(np.mean(binned.pixel_pitch_mm))
         sdd = float(np.mean(binned.source_to_detector_mm))
@@ -279,12 +319,23 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
                 r = gaussian_filter(r, (0.0, smooth_px, smooth_px), mode="constant").astype(np.float32)
             return r, np.einsum("vab,vab->v", r, r, dtype=np.float64)
 
-        for it in range(n_iter):
+        def reconstruct(g):
             if reference_volume is None:
-                volume = fdk(measured, bin_geometry(current, factor), sub_grid, filter=filter, device=device)
-            else:
-                volume = _bin_volume(reference_volume, factor, sub_grid.shape)
-            r0, c0 = misfit(current, volume)
+                binned_g = bin_geometry(g, factor)
+                volume = fdk(measured, binned_g, sub_grid, filter=filter, device=device)
+                if reconstruction_iterations:
+                    volume = cgls(Projector(binned_g, sub_grid, method, device=device), measured,
+                                  iterations=int(reconstruction_iterations), x0=volume).volume
+                return volume
+            return _bin_volume(reference_volume, factor, sub_grid.shape)
+
+        # the cost of a set of poses is the misfit of the projections against the reconstruction
+        # *from those poses*: a round is kept only if it lowers that cost (see the docstring)
+        volume = reconstruct(current)
+        norm = float(np.sum(measured.astype(np.float64) ** 2)) or 1.0
+        r0, c0 = misfit(current, volume)
+        start_log.append(float(np.sum(c0)) / norm)
+        for it in range(n_iter):
             n_pix = r0[0].size
             J = np.empty((n_views, n_par, n_pix), dtype=np.float32)
             for k in range(n_par):  # parameters: few; each moves every view at once
@@ -295,6 +346,7 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
             # per-view normal equations by batched matrix products (float64 for the solve)
             H = np.matmul(J, J.transpose(0, 2, 1)).astype(np.float64)
             g = np.matmul(J, r0.reshape(n_views, n_pix, 1))[..., 0].astype(np.float64)
+            del J
             # scale-free damping: Levenberg-Marquardt on the diagonal
             diag = np.einsum("vkk->vk", H)
             for _ in range(4):
@@ -303,8 +355,7 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
                 delta = np.clip(delta, -max_step, max_step)  # a trust region per parameter
                 if gauge:
                     delta -= delta.mean(axis=0)  # the gauge: no correction common to all views
-                trial = apply_pose_corrections(current, delta, parameters)
-                _, c1 = misfit(trial, volume)
+                _, c1 = misfit(apply_pose_corrections(current, delta, parameters), volume)
                 better = c1 < c0
                 if better.mean() > 0.5:
                     break
@@ -314,11 +365,27 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
                 delta -= delta.mean(axis=0)
             damping = np.where(better, np.maximum(damping / 3.0, 1e-6), damping * 10.0)
             delta = np.clip(total + delta, -bound, bound) - total  # no view moves beyond the bounds
-            current = apply_pose_corrections(current, delta, parameters)
-            total += delta
-            cost = float(np.sum(np.where(better, c1, c0))) / norm
+            # the round's check: reconstruct from the moved poses and keep them only if the
+            # misfit against that reconstruction is lower; else halve the step, then give up
+            # the round (poses and cost unchanged, more damping)
+            accepted = False
+            for scale in (1.0, 0.5):
+                if not np.any(delta):
+                    break
+                trial = apply_pose_corrections(current, scale * delta, parameters)
+                trial_volume = reconstruct(trial)
+                r1, c1 = misfit(trial, trial_volume)
+                if np.sum(c1) < np.sum(c0):
+                    current, volume, r0, c0 = trial, trial_volume, r1, c1
+                    total += scale * delta
+                    accepted = True
+                    break
+            if not accepted:
+                rejected += 1
+                damping *= 10.0
+            cost = float(np.sum(c0)) / norm
             cost_log.append(cost)
             level_log.append(int(factor))
             if callback is not None:
                 callback(int(factor), it, cost)
-    return RefinementResult(current, cost_log, level_log, total, parameters)
+    return RefinementResult(current, cost_log, level_log, total, parameters, start_log, rejected)

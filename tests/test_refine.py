@@ -85,7 +85,10 @@ def case_6():
         actual, _ = actual_geometry(cases[n], nominal, 0)
         projections = phantom.line_integrals(actual, device="cpu")
         error[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device="cpu"), gold, mask=mask)
-    result = refine_poses(projections, nominal, grid, levels=(2, 1), iterations=(4, 2), device="cpu")
+    # 2 CGLS iterations after FDK instead of the default 5: the same refined error here (68.5%
+    # vs 68.7%) in about two thirds of the time
+    result = refine_poses(projections, nominal, grid, levels=(2, 1), iterations=(4, 2), reconstruction_iterations=2,
+                          device="cpu")
     refined = cbct.fdk(projections, result.geometry, grid, device="cpu")
     error["refined"] = m.relative_error_percent(refined, gold, mask=mask)
     return nominal, actual, grid, result, error
@@ -95,7 +98,8 @@ def test_refinement_brings_case_6_to_case_2_quality(case_6):
     nominal, actual, grid, result, error = case_6
     assert error[6] > 1.4 * error[2]  # case 6 is much worse than case 2 before refinement
     assert error["refined"] <= 1.5 * error[2]
-    assert result.cost[-1] < 0.75 * result.cost[0] and result.levels == [2, 2, 2, 2, 1, 1]
+    assert result.levels == [2, 2, 2, 2, 1, 1] and result.cost[3] < 0.75 * result.start_cost[0]
+    _assert_cost_never_rises(result)
     # the views' projections of the object's points move about 3 pixels; after, under half that
     pts = np.random.default_rng(0).uniform(-5.0, 5.0, (200, 3))
     before = np.linalg.norm(project_points(nominal, pts) - project_points(actual, pts), axis=2).mean()
@@ -103,12 +107,74 @@ def test_refinement_brings_case_6_to_case_2_quality(case_6):
     assert after < 0.5 * before
 
 
-@pytest.mark.xfail(strict=True, reason="issue 26's target of recovered source/detector positions within 200 um on "
-                   "average is not met: the images of a 24 mm object hardly separate a source shift from a detector "
-                   "shift (measured with the robots' pivots: mean detector error 3.36 mm after refinement, 3.09 mm "
-                   "before; source 3.79 mm, not fitted; with the end effectors turning about themselves 1.79 vs 1.75 "
-                   "mm; fitting source_u/v too made both worse, and even registering against the exact volume sends "
-                   "them to several mm)")
+def _assert_cost_never_rises(result):
+    """Within each level the recorded cost starts at or below the level's start cost and never rises."""
+    levels = np.array(result.levels)
+    for k, factor in enumerate(dict.fromkeys(result.levels)):
+        costs = [result.start_cost[k]] + [c for c, f in zip(result.cost, levels) if f == factor]
+        assert np.all(np.diff(costs) <= 0), (factor, costs)
+
+
+@pytest.fixture(scope="module")
+def truncated_case_6():
+    """Case 6 on the dissertation's scan scaled down: the 256 mm grid at 48^3 (5.33 mm voxels),
+    the 374 x 1014 detector binned 12x (31 x 84 pixels of 4.66 x 9.31 mm), 40 views, the
+    modified Shepp-Logan phantom filling the grid.  As at full size the phantom is wider
+    (236 mm) than the field of view (215 mm) and longer (230 mm) than the detector's cone
+    (about 160 mm), so FDK from these projections is inconsistent with them."""
+    from cbct.study import StudyConfig, nominal_scan
+
+    nominal, grid = nominal_scan(StudyConfig(size=48, slices=None, voxel_size_mm=256 / 48, views=40,
+                                             detector=(374 // 12, 1014 // 12), pixel_pitch_mm=(0.388 * 12, 0.776 * 12),
+                                             seeds=1, mtf=False))
+    phantom = shepp_logan_3d(fov_mm=256.0)
+    mask = m.fov_mask(grid, nominal, margin_px=1.0)
+    gold = cbct.fdk(phantom.line_integrals(nominal, device="cpu"), nominal, grid, device="cpu")
+    actual, _ = actual_geometry({c.number: c for c in default_cases()}[6], nominal, 0)
+    projections = phantom.line_integrals(actual, device="cpu")
+    unrefined = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device="cpu"), gold, mask=mask)
+
+    def refined_error(geometry):
+        return m.relative_error_percent(cbct.fdk(projections, geometry, grid, device="cpu"), gold, mask=mask)
+
+    return nominal, grid, projections, unrefined, refined_error
+
+
+def test_refinement_of_a_truncated_scan_lowers_the_error(truncated_case_6):
+    """The full-size bug (benchmarks/RESULTS.md, NVIDIA H200: 33.6% -> 57.8%, the cost rising
+    round after round) reproduced small: before the fix this refinement took the error from
+    35.1% to 44.4% with the cost rising from 0.0500 to 0.0519; the CGLS iterations after FDK
+    make the reconstruction agree with the truncated projections (measured 23.5%)."""
+    nominal, grid, projections, unrefined, refined_error = truncated_case_6
+    result = refine_poses(projections, nominal, grid, levels=(2,), iterations=(4,), device="cpu")
+    _assert_cost_never_rises(result)
+    assert result.cost[-1] < 0.9 * result.start_cost[0]
+    assert unrefined > 30.0 and refined_error(result.geometry) < 0.8 * unrefined
+
+
+def test_a_round_that_raises_the_cost_is_rejected(truncated_case_6):
+    """With FDK alone the registration's steps (each lowering the misfit against the round's
+    volume) raise the misfit against the volume reconstructed from the moved poses: every
+    round is rejected and the poses and the error stay as they were (before the check, the
+    cost rose and the error went to 44.4%)."""
+    nominal, grid, projections, unrefined, refined_error = truncated_case_6
+    result = refine_poses(projections, nominal, grid, levels=(2,), iterations=(3,), reconstruction_iterations=0,
+                          device="cpu")
+    _assert_cost_never_rises(result)
+    assert result.rejected_rounds >= 1
+    assert refined_error(result.geometry) <= unrefined + 0.5
+    with pytest.raises(ValueError, match="reconstruction_iterations"):
+        refine_poses(projections, nominal, grid, reconstruction_iterations=-1)
+    with pytest.raises(ValueError, match="reconstruction_iterations"):
+        refine_poses(projections, nominal, grid, reference_volume=np.zeros(grid.shape, np.float32),
+                     reconstruction_iterations=2)
+
+
+@pytest.mark.xfail(strict=True, reason="the target of recovered source/detector positions within 200 um on average "
+                   "is not met by free per-view poses: the images of a 24 mm object hardly separate a source shift from "
+                   "a detector shift (measured with the robots' pivots: mean detector error 2.74 mm after refinement, "
+                   "3.09 mm before; source 3.79 mm, not fitted; fitting source_u/v too made both worse, and even "
+                   "registering against the exact volume sends them to several mm)")
 def test_refinement_recovers_positions_within_200_um(case_6):
     nominal, actual, grid, result, error = case_6
     err = pose_errors(result.geometry, actual)
@@ -132,7 +198,7 @@ def test_refine_cli(tmp_path):
                  "--levels", "1", "--iterations", "2", "--device", "cpu", "-q"]) == 0
     refined = io.read_poses(out, shape, expected_count=n_views)
     rec = json.loads(record.read_text())
-    assert rec["levels"] == [1, 1] and rec["cost"][1] <= rec["cost"][0]
+    assert rec["levels"] == [1, 1] and rec["cost"][1] <= rec["cost"][0] <= rec["start_cost"][0]
     assert not np.allclose(refined.detector, g.detector)
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--levels", "2,x"]) == 2
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--parameters", "detector_x"]) == 2

@@ -1,7 +1,7 @@
 """``cbct refine CONFIG --output POSES``: marker-free correction of each view's pose.
 
 Reads the back-projector config (its projections, its geometry -- angles or a pose file -- and
-its volume grid), runs :func:`cbct.refine_poses` (FDK reconstruction alternated with 2D/3D
+its volume grid), runs :func:`cbct.refine_poses` (FDK + CGLS reconstruction alternated with 2D/3D
 registration of every view, coarse to fine, with the matched projector on the device) and
 writes the refined poses as a pose file (``input file geometry:`` in a config reconstructs
 with them) and, with ``--record``, the convergence record as JSON.  Outputs are written
@@ -16,7 +16,7 @@ import os
 from ._common import add_common, choose_device, say
 
 HELP = ("marker-free pose refinement: correct each view's source/detector pose so that the projections agree with "
-        "their reconstruction (alternating FDK and 2D/3D registration, coarse to fine); writes a pose file")
+        "their reconstruction (alternating reconstruction and 2D/3D registration, coarse to fine); writes a pose file")
 
 
 def _ints(option):
@@ -89,7 +89,8 @@ def run(args) -> int:
                           iterations=iterations, method=args.method, device=device, callback=progress)
     io.write_poses(args.output, result.geometry)
     if args.record:
-        record = {"levels": result.levels, "cost": result.cost, "parameters": list(result.parameters),
+        record = {"levels": result.levels, "cost": result.cost, "start_cost": result.start_cost,
+                  "rejected_rounds": result.rejected_rounds, "parameters": list(result.parameters),
                   "corrections": result.corrections.tolist(), "config": os.path.abspath(args.config)}
         with io.atomic_write(args.record, "w") as f:
             json.dump(record, f, indent=1)
