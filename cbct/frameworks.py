@@ -181,7 +181,8 @@ def framework_arrays(arg_index: int = 0):
                 else:  # a method of an operator made for one device
                     fixed = _owner_device(args[0]) if args else None
                     if fixed is not None and wp.get_device(fixed) != device:
-                        raise ValueError(f"array: the {kind} array is on {device}, but {type(args[0]).__name__} runs "
+                        owner = type(getattr(args[0], "of", args[0])).__name__  # A.T is A's transpose
+                        raise ValueError(f"array: the {kind} array is on {device}, but {owner} runs "
                                          f"on {fixed}; make it with device={str(device)!r} or move the array")
                 streamed = kwargs.get("out") is not None or kwargs.get("memory") is not None
                 if not streamed and "return_device" in parameters:

@@ -297,8 +297,9 @@ def test_cuda_arrays_refuse_another_device(kind):
     x = fw.to_device(_input("forward_project", geometry, grid))
     with pytest.raises(ValueError, match="device: 'cpu', but the"):
         cbct.forward_project(x, geometry, grid, device="cpu")
-    with pytest.raises(ValueError, match="Projector runs on cpu"):
-        Projector(geometry, grid, device="cpu")(x)
+    for operator in (Projector(geometry, grid, device="cpu"), Projector(geometry, grid, device="cpu").T):
+        with pytest.raises(ValueError, match="but Projector runs on cpu; make it with device='cuda:0'"):
+            operator(x if operator.domain_shape == grid.shape else fw.to_device(_input("fdk", geometry, grid)))
 
 
 # -- the device branch of cbct.frameworks run on the CPU device -------------------------------------
