@@ -22,6 +22,19 @@ import numpy as np
 from .timing import time_call
 
 
+def _problem(size: int):
+    """The dissertation's scan (360 views of 374 x 1014 at size 512; scaled down below it), its
+    grid, and random projections and volume to move and reconstruct."""
+    import cbct
+
+    views, nv, nu = (360, 374, 1014) if size >= 512 else (max(8, size // 4), max(8, size // 2), size)
+    angles = np.linspace(0.0, 2 * np.pi, views, endpoint=False)
+    geometry = cbct.circular_geometry(angles, 647.7, 647.7 + 520.7, (0.388 * 512 / size, 0.776 * 512 / size), (nv, nu))
+    grid = cbct.VolumeGrid(size, 0.5 * 512 / size)
+    rng = np.random.default_rng(0)
+    return geometry, grid, rng.random((views, nv, nu), dtype=np.float32), rng.random(grid.shape, dtype=np.float32)
+
+
 def run(device: str = "cuda", size: int = 512) -> list[dict]:
     import warp as wp
 
@@ -30,13 +43,7 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
 
     init_warp()
     device = resolve_device(device)
-    views, nv, nu = (360, 374, 1014) if size >= 512 else (max(8, size // 4), max(8, size // 2), size)
-    angles = np.linspace(0.0, 2 * np.pi, views, endpoint=False)
-    geometry = cbct.circular_geometry(angles, 647.7, 647.7 + 520.7, (0.388 * 512 / size, 0.776 * 512 / size), (nv, nu))
-    grid = cbct.VolumeGrid(size, 0.5 * 512 / size)
-    rng = np.random.default_rng(0)
-    proj = rng.random((views, nv, nu), dtype=np.float32)
-    vol = rng.random(grid.shape, dtype=np.float32)
+    geometry, grid, proj, vol = _problem(size)
     rows = []
     for name, host in (("projections", proj), ("volume", vol)):
         gb = host.nbytes / 1e9
@@ -88,13 +95,7 @@ def profile_host_paths(device: str = "cuda", size: int = 512, top: int = 25) -> 
     from cbct.device import resolve_device
 
     device = resolve_device(device)
-    views, nv, nu = (360, 374, 1014) if size >= 512 else (max(8, size // 4), max(8, size // 2), size)
-    angles = np.linspace(0.0, 2 * np.pi, views, endpoint=False)
-    geometry = cbct.circular_geometry(angles, 647.7, 647.7 + 520.7, (0.388 * 512 / size, 0.776 * 512 / size), (nv, nu))
-    grid = cbct.VolumeGrid(size, 0.5 * 512 / size)
-    rng = np.random.default_rng(0)
-    proj = rng.random((views, nv, nu), dtype=np.float32)
-    vol = rng.random(grid.shape, dtype=np.float32)
+    geometry, grid, proj, vol = _problem(size)
     sampler = "texture-half-quads" if device != "cpu" else "exact"
     calls = {"fdk": lambda: cbct.fdk(proj, geometry, grid, device=device),
              "forward": lambda: cbct.forward_project(vol, geometry, grid, method="joseph", n_steps=size,
