@@ -201,6 +201,7 @@ def test_refine_cli(tmp_path):
     assert rec["levels"] == [1, 1] and rec["cost"][1] <= rec["cost"][0] <= rec["start_cost"][0]
     assert not np.allclose(refined.detector, g.detector)
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--levels", "2,x"]) == 2
+    assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--model", "robots"]) == 2
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(out), "--parameters", "detector_x"]) == 2
     assert main(["refine", str(tmp_path / "scan.cfg"), "--output", str(tmp_path / "no" / "p.txt")]) == 2
 
@@ -217,3 +218,121 @@ def test_corrected_geometry_choices():
         refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, levels=(1,), iterations=1, max_correction_mm=0)
     with pytest.raises(ValueError, match="levels: binning by 4"):
         refine_poses(np.zeros((4, 8, 8), np.float32), g, grid, levels=(4, 1))
+
+
+# -- model="robots": the robots' DH deviations instead of free per-view poses ------------------
+
+def _arc_scan(**overrides):
+    """The study's short scan (-190 to 10 deg, the arc the robots reach) at a small size."""
+    from cbct.study import StudyConfig, nominal_scan
+
+    options = dict(size=32, slices=None, views=20, seeds=1, mtf=False, trajectory="arc", phantom="shepp-logan",
+                   voxel_size_mm=3.0, pixel_pitch_mm=(0.388 * 6, 0.776 * 6))
+    options.update(overrides)
+    return nominal_scan(StudyConfig(**options))
+
+
+def _robot_truth(nominal, seed=1):
+    """Actual poses from DH deviations of an uncalibrated robot's magnitude (+-0.3 mm, +-0.05 deg
+    on every DH parameter of both robots, no encoder noise): the robots' own error model."""
+    from robots.errors import robot_derived_poses
+
+    Ts, Td, info = robot_derived_poses(nominal.source, nominal.detector, nominal.u, nominal.v, seed=seed,
+                                       encoder=False, dh_residual_mm=0.3, dh_residual_deg=0.05)
+    truth = np.concatenate([info["utr_dh_deviation"].ravel(), info["pa10_dh_deviation"].ravel(), np.zeros(6)])
+    return cbct.Geometry.from_poses(Ts, Td, nominal.shape, nominal.pixel_pitch_mm), info, truth
+
+
+def _aligned_errors(geometry, actual):
+    """pose_errors after the one rigid motion of the whole scan (Kabsch on every source and
+    detector centre) that best fits it to ``actual``: the part the images can fix."""
+    a = np.vstack([geometry.source, geometry.detector])
+    b = np.vstack([actual.source, actual.detector])
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    return pose_errors(geometry.transformed(R, cb - R @ ca), actual)
+
+
+def test_robot_kinematics_are_the_robots_error_model():
+    """RobotKinematics' views at the true deviations are robots.errors.robot_derived_poses'
+    actual views; its Jacobian and gauge match finite motions to first order."""
+    from cbct.refine import PARAMETERS, RobotKinematics, pose_differences
+
+    nominal, _ = _arc_scan(views=6)
+    actual, info, truth = _robot_truth(nominal)
+    kin = RobotKinematics((info["q_utr"], info["q_pa10"]), nominal)
+    assert kin.n_parameters == 50 and kin.names[0] == "utr_joint1_dtheta" and kin.names[-1] == "pa10_base_tz"
+    got = kin.geometry(truth)
+    for name in ("source", "detector", "u", "v"):
+        assert np.allclose(getattr(got, name), getattr(actual, name), atol=1e-9), name
+    assert 0.3 < np.linalg.norm(actual.detector - nominal.detector, axis=1).mean() < 3.0  # mm: errors of ~1 mm
+    # first order: the Jacobian's view motions reproduce the forward kinematics' to 1% of the motion
+    K = kin.jacobian(np.zeros(50))
+    small = 0.2 * truth
+    lin = apply_pose_corrections(nominal, K @ small, tuple(PARAMETERS))
+    exact = kin.geometry(small)
+    motion = np.abs(exact.detector - nominal.detector).max()
+    assert np.abs(lin.detector - exact.detector).max() < 0.01 * motion
+    assert np.abs(lin.source - exact.source).max() < 0.01 * np.abs(exact.source - nominal.source).max()
+    # the gauge: a rigid motion of the whole scanner (0.5 mm, 1e-3 rad about z through the isocentre)
+    c, s = np.cos(1e-3), np.sin(1e-3)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    moved = pose_differences(nominal, nominal.transformed(R, (0.5, 0.0, 0.0)))
+    predicted = kin.gauge(nominal) @ np.array([0.5, 0.0, 0.0, 0.0, 0.0, 1e-3])
+    assert np.abs(moved - predicted).max() < 1e-3 * np.abs(moved).max()  # second order: (1e-3)^2 x 650 mm
+    with pytest.raises(ValueError, match="robot_joints"):
+        RobotKinematics((info["q_utr"][:5], info["q_pa10"]), nominal)
+    with pytest.raises(ValueError, match="do not give geometry's views"):
+        RobotKinematics((info["q_utr"], info["q_pa10"]), actual)
+    p = np.zeros((6, *nominal.shape), np.float32)
+    grid = cbct.VolumeGrid(8, 4.0)
+    with pytest.raises(ValueError, match="robot_joints"):
+        refine_poses(p, nominal, grid, model="robots")
+    with pytest.raises(ValueError, match="parameters"):
+        refine_poses(p, nominal, grid, model="robots", robot_joints=(info["q_utr"], info["q_pa10"]),
+                     parameters=("detector_u",))
+    with pytest.raises(ValueError, match="robot_joints"):
+        refine_poses(p, nominal, grid, robot_joints=(info["q_utr"], info["q_pa10"]))
+    with pytest.raises(ValueError, match="model"):
+        refine_poses(p, nominal, grid, model="dh")
+
+
+@pytest.fixture(scope="module")
+def robots_case():
+    """A 96 mm Shepp-Logan phantom (32^3 voxels of 3 mm) on the robots' short scan (20 views,
+    the detector binned 6x), its exact projections through poses that the robots' DH
+    deviations made (seed 1: mean errors 0.46 mm source, 1.13 mm detector), refined with
+    model="robots" (one level, 6 rounds)."""
+    nominal, grid = _arc_scan()
+    actual, info, truth = _robot_truth(nominal)
+    phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
+    projections = phantom.line_integrals(actual, device="cpu")
+    result = refine_poses(projections, nominal, grid, model="robots", robot_joints=(info["q_utr"], info["q_pa10"]),
+                          levels=(1,), iterations=(6,), device="cpu")
+    return nominal, actual, result
+
+
+def test_robots_model_corrects_the_robots_errors(robots_case):
+    """Fitting the 50 DH deviations through the forward kinematics (the views coupled) moves the
+    poses towards the truth where free per-view poses (measured on the same data, default
+    parameters: detector error 1.13 -> 1.29 mm) do not: after the rigid motion of the whole scan
+    that the images cannot see, the mean position errors fall from 0.63 / 0.66 mm (source /
+    detector) to about 0.3 mm; raw, the detector's from 1.13 to 0.82 mm."""
+    nominal, actual, result = robots_case
+    _assert_cost_never_rises(result)
+    assert result.model == "robots" and result.corrections.shape == (50,) and len(result.parameters) == 50
+    before, after = _aligned_errors(nominal, actual), _aligned_errors(result.geometry, actual)
+    for key in ("source_mm", "detector_mm"):
+        assert after[key].mean() < 0.6 * before[key].mean(), key
+    assert pose_errors(result.geometry, actual)["detector_mm"].mean() < 0.8 * pose_errors(nominal, actual)["detector_mm"].mean()
+
+
+@pytest.mark.xfail(strict=True, reason="the 200 um target is not met by model='robots' either at the sizes measured: "
+                   "0.29 / 0.32 mm (source / detector, after the rigid motion of the whole scan the images cannot "
+                   "see) at 32^3 of 3 mm, 20 views; raw 0.35 / 0.82 mm, since that rigid part (0.41 mm here) is "
+                   "not recoverable from the images at all")
+def test_robots_model_recovers_positions_within_200_um(robots_case):
+    nominal, actual, result = robots_case
+    err = _aligned_errors(result.geometry, actual)
+    assert err["source_mm"].mean() < 0.2 and err["detector_mm"].mean() < 0.2

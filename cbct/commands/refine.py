@@ -39,6 +39,9 @@ def add_arguments(parser) -> None:
                         help="comma-separated pose parameters to fit per view (default: "
                              "detector_u,detector_v,detector_roll,detector_n; see cbct.refine.PARAMETERS)")
     parser.add_argument("--method", default="joseph", choices=("joseph", "siddon"), help="matched projector (default joseph)")
+    parser.add_argument("--model", default="poses", choices=("poses", "robots"),
+                        help="poses: free per-view poses (default); robots: the robots' DH deviations, which needs "
+                             "each view's joint values: not available from a config (use cbct.refine_poses)")
     add_common(parser)
 
 
@@ -51,6 +54,9 @@ def run(args) -> int:
 
     if args.compress:
         raise ValueError("--compress: refine writes a text pose file; nothing to compress")
+    if args.model == "robots":
+        raise ValueError("--model robots: needs each view's UTR and PA-10 joint values, which a back-projector config "
+                         "does not hold; call cbct.refine_poses(..., model='robots', robot_joints=(q_utr, q_pa10))")
     levels = _ints("--levels")(args.levels)
     iterations = _ints("--iterations")(args.iterations)
     if len(iterations) == 1:
