@@ -1,6 +1,6 @@
 """Volumes for ITK, 3D Slicer and the neuroimaging tools: MetaImage, NRRD and NIfTI.
 
-The physical position of every voxel is the one of :class:`cbct.VolumeGrid` (SPEC §9): our world
+The physical position of every voxel is the one of :class:`cbct.VolumeGrid`: our world
 frame is ITK's physical frame (LPS), ``origin`` = the centre of voxel ``[0, 0, 0]`` =
 ``VolumeGrid.origin_mm``, ``spacing`` = ``(dx, dy, dz)``, identity direction; the array is
 ``(nz, ny, nx)`` as ITK's NumPy view.

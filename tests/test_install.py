@@ -154,7 +154,9 @@ def test_first_run_compile_is_announced_once_and_kept_out_of_timings(tmp_path):
         t0 = time.perf_counter()
         device.preload_kernels(["tiny_kernels"], "cpu")
         wall = time.perf_counter() - t0
-        print(wall, device.compile_seconds(), device.seconds_since(t0))
+        timed = device.seconds_since(t0)
+        wall_after = time.perf_counter() - t0  # seconds_since reads the clock between wall and wall_after
+        print(wall, wall_after, device.compile_seconds(), timed)
     ''')
     env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "cache"),
                PYTHONPATH=os.pathsep.join([str(tmp_path), PACKAGE_ROOT]))
@@ -166,11 +168,12 @@ def test_first_run_compile_is_announced_once_and_kept_out_of_timings(tmp_path):
     notice = "cbct: compiling Warp kernels for this machine (first run only"
     assert first.stderr.count(notice) == 1, first.stderr
     assert notice not in second.stderr  # cached: no notice
-    wall, compiled, timed = (float(v) for v in first.stdout.split())
+    wall, wall_after, compiled, timed = (float(v) for v in first.stdout.split())
     assert compiled > 0.05 and compiled <= wall + 1e-6  # a real compile, inside the measured wall time
-    assert timed == pytest.approx(wall - compiled, abs=2e-3)
-    wall2, compiled2, timed2 = (float(v) for v in second.stdout.split())
-    assert compiled2 == 0.0 and timed2 == pytest.approx(wall2, abs=2e-3)
+    # the compile is subtracted exactly: the clock was read between wall and wall_after (no load-dependent slack)
+    assert wall - compiled - 1e-6 <= timed <= wall_after - compiled + 1e-6
+    wall2, wall_after2, compiled2, timed2 = (float(v) for v in second.stdout.split())
+    assert compiled2 == 0.0 and wall2 - 1e-6 <= timed2 <= wall_after2 + 1e-6
 
 
 def test_seconds_since_subtracts_only_the_overlap_with_compiles(monkeypatch):

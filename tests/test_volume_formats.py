@@ -1,4 +1,4 @@
-"""MetaImage / NRRD / NIfTI volumes (cbct.volume_formats) in ITK's conventions (SPEC §9): read
+"""MetaImage / NRRD / NIfTI volumes (cbct.volume_formats) in ITK's conventions (those of cbct.VolumeGrid): read
 back by the library itself and by ITK, and a point at a known mm position lands on the right
 voxel."""
 
