@@ -138,6 +138,7 @@ def corrected_geometry(correction: str, projections, nominal: Geometry, actual: 
         geometry = result.geometry
         errors = pose_errors(geometry, actual)
         info = {"refinement_cost": [float(c) for c in result.cost], "refinement_levels": list(result.levels),
+                "refinement_rejected_rounds": int(result.rejected_rounds),
                 **{f"residual_{k}_mean": float(v.mean()) for k, v in errors.items()},
                 **{f"residual_{k}_max": float(v.max()) for k, v in errors.items()}}
     info["correction_seconds"] = time.perf_counter() - t0
