@@ -229,7 +229,9 @@ def _magnitude_notes(results: dict) -> str:
                  "64 mm), and its exact line integrals are not band-limited (ideal step edges, whose error grows "
                  "like the square root of the shift, not linearly), so its e is many times Table 5-2's.")
     else:
-        text += ("this study's head is life size (skull 138 x 184 mm) with the field of view a central region of it, "
+        width_mm = results["scan"]["volume_shape"][2] * results["scan"]["voxel_size_mm"][0]
+        where = ("the whole head in the field of view" if width_mm >= 150 else "the field of view a central region of it")
+        text += (f"this study's head is life size (skull 138 x 184 mm) with {where}, "
                  "so the edge density per unit volume is a head's, and it is band-limited by a stated Gaussian PSF "
                  f"(sigma {phantom.get('blur_mm', 0):g} mm) where a cranial CT volume is band-limited by its scanner; "
                  "the dissertation's head CT (its edges, noise texture and the scanner's own MTF) is not available, "
