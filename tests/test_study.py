@@ -337,6 +337,22 @@ def test_paired_verdicts_on_constructed_data():
         paired_verdict([1.0, 2.0], [1.0])
 
 
+def test_one_seed_orderings_say_they_are_untested():
+    """With one seed the report's orderings rest on the sign of one difference each, and say so;
+    with several seeds the note is absent."""
+    from cbct.study.report import _orderings
+
+    def results(*per_case):
+        return {"cases": [{"case": n, "per_seed_vs_gold": {"relative_error_percent": es},
+                           "vs_gold": {"relative_error_percent": {"mean": float(np.mean(es))}}}
+                          for n, es in per_case]}
+
+    one = _orderings(results((2, [1.0]), (3, [2.0])))
+    assert "difference +1 (one seed): holds" in one[0] and "no spread to test against" in one[-1]
+    two = _orderings(results((2, [1.0, 1.1]), (3, [2.0, 2.3])))
+    assert "sd over 2 seeds" in two[0] and "no spread" not in two[-1]
+
+
 def test_ratio_table_and_linear_predictions_on_constructed_results():
     from cbct.study.report import TABLE_5_2_RATIOS, linear_ratio_predictions, ratio_table
 

@@ -323,8 +323,11 @@ def _orderings(results: dict) -> list[str]:
     if not lines:
         lines.append("- (too few cases for the orderings of Table 5-2)")
     lines.append("")
+    one_seed = all(len(_per_seed(c)) == 1 for c in by_case.values())
     lines.append("Each difference is per seed (the cases share their draws, so the pairing removes the draws' own "
-                 "variation); a claim holds where the mean difference exceeds two standard errors of the mean.")
+                 "variation); a claim holds where the mean difference exceeds two standard errors of the mean."
+                 + (" With one seed there is no spread to test against: each claim above is decided by the sign of "
+                    "its single difference, and several seeds (--seeds) are needed to test it." if one_seed else ""))
     return lines
 
 
