@@ -7,8 +7,9 @@ Rows: upload of the projections (360 x 374 x 1014 float32, 546 MB) and of a 512^
 a pageable numpy array (``wp.array(numpy)``) and from a pinned host array (``wp.copy``), the
 downloads likewise (``.numpy()``, ``wp.copy`` into pinned), each in GB/s; then FDK and the Joseph
 forward projection (512 planes, ``texture-half-quads``) both ways, so the host-to-host excess
-over device-to-device can be set against the copies (issue 28: ASTRA's host-to-host paths were
-2.1-2.7x faster than ours while ours were faster on the device).
+over device-to-device can be set against the copies (ASTRA's host-to-host paths were 2.1-2.7x
+faster than ours while ours were faster on the device), and the library's own staged copies
+(``cbct.device.to_device`` / ``to_host``) beside the raw ones.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
     import warp as wp
 
     import cbct
-    from cbct.device import init_warp, resolve_device
+    from cbct.device import init_warp, resolve_device, to_device, to_host
 
     init_warp()
     device = resolve_device(device)
@@ -54,7 +55,12 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
             f"upload {name}, pinned (wp.copy)": lambda: wp.copy(dev, pinned),
             f"download {name}, pageable (.numpy())": lambda: dev.numpy(),
             f"download {name}, pinned (wp.copy)": lambda: wp.copy(pinned, dev),
+            # the library's own paths: two pinned staging buffers, the host copy on several threads
+            f"upload {name}, cbct.device.to_device": lambda: to_device(host, device),
+            f"download {name}, cbct.device.to_host (new array)": lambda: to_host(dev),
+            f"download {name}, cbct.device.to_host (into a touched out=)": lambda: to_host(dev, out=touched),
         }
+        touched = np.zeros_like(host)
         for label, fn in cases.items():
             t = time_call(fn, device=device, repeat=5)
             rows.append({"name": label, "seconds": t["seconds"], "rate": gb / t["seconds"], "rate_unit": "GB/s"})
@@ -76,8 +82,10 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
     sampler = "texture-half-quads" if device != "cpu" else "exact"
     # ASTRA's host-to-host calls write into arrays the caller allocated once; these rows do the same
     ops["fdk host->host into a preallocated out="] = lambda: cbct.fdk(proj, geometry, grid, device=device, out=fdk_out)
-    ops["forward joseph host->host into a preallocated out="] = lambda: cbct.forward_project(
-        vol, geometry, grid, method="joseph", n_steps=size, sampler=sampler, device=device, out=proj_out)
+    # out= streams, and the streaming path has no texture sampler: this row uses half-quads
+    ops["forward joseph host->host into a preallocated out= (half-quads)"] = lambda: cbct.forward_project(
+        vol, geometry, grid, method="joseph", n_steps=size, sampler="half-quads" if device != "cpu" else "exact",
+        device=device, out=proj_out)
     ops["fresh host volume: np.empty + first touch (page faults)"] = lambda: np.copyto(np.empty_like(vol), vol)
     ops["host volume copy into a touched array"] = lambda: np.copyto(fdk_out, vol)
     for label, fn in ops.items():

@@ -4,6 +4,10 @@ Every public call takes ``device=``: ``None`` means ``"cuda"`` when a CUDA GPU i
 else ``"cpu"``.  Warp runs a CPU launch on one thread, but ``wp.launch`` releases the GIL, so
 work split into independent pieces (volume slabs, view chunks) and launched from a thread
 pool uses every core: :func:`cpu_parallel_map` does that.
+
+Host arrays reach a CUDA device and come back through :func:`to_device` and :func:`to_host`,
+which copy through pinned staging buffers (a copy from pageable memory runs at a few GB/s, from
+pinned memory at the bus's speed).
 """
 
 from __future__ import annotations
@@ -15,8 +19,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable, Sequence, TypeVar
 
+import numpy as np
+
 __all__ = ["init_warp", "resolve_device", "cuda_available", "cpu_workers", "cpu_parallel_map",
-           "preload_kernels", "compile_seconds", "seconds_since"]
+           "preload_kernels", "compile_seconds", "seconds_since", "to_device", "to_host"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -258,3 +264,139 @@ def split_range(n: int, parts: int) -> list[tuple[int, int]]:
     parts = max(1, min(int(parts), int(n)))
     edges = [round(k * n / parts) for k in range(parts + 1)]
     return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+# -- host <-> device copies through pinned staging ---------------------------------------------------
+# CUDA copies a pageable host array through the driver's own small pinned buffer, synchronously:
+# 1.4-8 GB/s measured on an H200 host against 55 GB/s from pinned memory
+# (benchmarks/probe_transfers.py).  Large copies therefore go through two pinned buffers: the host
+# copies one piece into a buffer (numpy on several threads) while the DMA of the other runs.
+_STAGE_ELEMENTS = 1 << 24  # float32 per staging buffer: 64 MiB
+_DIRECT_ELEMENTS = 1 << 18  # below 1 MiB one plain copy costs less than the staging's set-up
+_HOST_COPY_THREADS = 8
+
+
+class _Staging:
+    """Two pinned host buffers and the events that say when each one's last copy finished."""
+
+    def __init__(self, wp, elements: int):
+        self.lock = threading.Lock()
+        self.buffers = [wp.empty(elements, dtype=wp.float32, device="cpu", pinned=True) for _ in range(2)]
+        self.views = [b.numpy() for b in self.buffers]
+        self.events = [None, None]
+
+
+_staging_buffers: dict[tuple[str, int], _Staging] = {}
+_staging_lock = threading.Lock()
+_copy_pool: ThreadPoolExecutor | None = None
+
+
+def _staging(wp, device: str, elements: int) -> _Staging:
+    with _staging_lock:
+        stage = _staging_buffers.get((device, elements))
+        if stage is None:
+            stage = _staging_buffers[(device, elements)] = _Staging(wp, elements)
+        return stage
+
+
+def _host_copy(dst, src) -> None:
+    """``dst[:] = src`` for 1-D float32 arrays, split over threads (numpy releases the GIL)."""
+    global _copy_pool
+    threads = min(_HOST_COPY_THREADS, cpu_workers(), max(1, dst.size // _DIRECT_ELEMENTS))
+    if threads == 1:
+        np.copyto(dst, src)
+        return
+    with _staging_lock:
+        if _copy_pool is None:
+            _copy_pool = ThreadPoolExecutor(max_workers=_HOST_COPY_THREADS, thread_name_prefix="cbct-copy")
+    pieces = split_range(dst.size, threads)
+    list(_copy_pool.map(lambda ab: np.copyto(dst[ab[0]:ab[1]], src[ab[0]:ab[1]]), pieces))
+
+
+def _chunks(n: int, size: int) -> list[tuple[int, int]]:
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def to_device(host, device: str, stage_elements: int = _STAGE_ELEMENTS):
+    """A float32 ``wp.array`` on ``device`` holding ``host`` (a numpy array of any shape).
+
+    On the CPU it shares ``host``'s memory when that is C-contiguous float32 (else a converted
+    copy).  On a CUDA device the copy goes through two pinned staging buffers of
+    ``stage_elements`` floats, the host filling one while the other's DMA runs; it has finished
+    when this returns, so ``host`` may be changed at once.
+    """
+    wp = init_warp()
+    host = np.ascontiguousarray(host, dtype=np.float32)
+    if device == "cpu" or not str(device).startswith("cuda"):
+        return wp.array(host, dtype=wp.float32, device=device, copy=False)
+    dest = wp.empty(host.shape, dtype=wp.float32, device=device)
+    flat = host.reshape(-1)
+    if flat.size <= _DIRECT_ELEMENTS:
+        wp.copy(dest, wp.array(flat, dtype=wp.float32, device="cpu", copy=False), count=flat.size)
+        return dest
+    stage = _staging(wp, device, int(stage_elements))
+    stream = wp.get_stream(device)
+    with stage.lock:
+        for k, (a, b) in enumerate(_chunks(flat.size, int(stage_elements))):
+            slot = k % 2
+            if stage.events[slot] is not None:
+                wp.synchronize_event(stage.events[slot])  # this buffer's previous DMA is done
+            _host_copy(stage.views[slot][: b - a], flat[a:b])
+            wp.copy(dest, stage.buffers[slot], dest_offset=a, count=b - a, stream=stream)
+            stage.events[slot] = stream.record_event()
+        for slot in range(2):
+            if stage.events[slot] is not None:
+                wp.synchronize_event(stage.events[slot])
+                stage.events[slot] = None
+    return dest
+
+
+def to_host(array, out=None, stage_elements: int = _STAGE_ELEMENTS) -> np.ndarray:
+    """The contents of the float32 ``wp.array`` ``array`` as a numpy array.
+
+    ``out``: a C-contiguous float32 numpy array of the same size to write into (returned, with
+    ``array``'s shape); else a new array (on the CPU, a view of ``array``'s memory).  From a CUDA
+    device the copy goes through two pinned staging buffers, the device filling one while the
+    host empties the other; it waits for the kernels queued before it on the device's stream.
+    """
+    wp = init_warp()
+    shape = tuple(array.shape)
+    if out is not None:
+        if (not isinstance(out, np.ndarray) or out.dtype != np.float32 or not out.flags.c_contiguous
+                or not out.flags.writeable or out.size != array.size):
+            raise ValueError(f"out: expected a writable C-contiguous float32 numpy array of {array.size} elements "
+                             f"(shape {shape}), got {getattr(out, 'dtype', type(out).__name__)} "
+                             f"{getattr(out, 'shape', '')}")
+    if not array.device.is_cuda:
+        values = array.numpy()
+        if out is None:
+            return values
+        np.copyto(out.reshape(shape), values)
+        return out.reshape(shape)
+    result = np.empty(shape, dtype=np.float32) if out is None else out.reshape(shape)
+    flat = result.reshape(-1)
+    if not array.is_contiguous:
+        array = array.contiguous()
+    if flat.size <= _DIRECT_ELEMENTS:
+        wp.copy(wp.array(flat, dtype=wp.float32, device="cpu", copy=False), array, count=flat.size)
+        return result
+    stage = _staging(wp, str(array.device), int(stage_elements))
+    stream = wp.get_stream(array.device)
+    chunks = _chunks(flat.size, int(stage_elements))
+
+    def fetch(k: int) -> None:
+        a, b = chunks[k]
+        wp.copy(stage.buffers[k % 2], array, src_offset=a, count=b - a, stream=stream)
+        stage.events[k % 2] = stream.record_event()
+
+    with stage.lock:
+        for k in range(min(2, len(chunks))):
+            fetch(k)
+        for k, (a, b) in enumerate(chunks):
+            slot = k % 2
+            wp.synchronize_event(stage.events[slot])
+            stage.events[slot] = None
+            _host_copy(flat[a:b], stage.views[slot][: b - a])
+            if k + 2 < len(chunks):
+                fetch(k + 2)
+    return result

@@ -39,7 +39,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
+from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range, to_device, to_host
 from .geometry import Geometry, VolumeGrid
 from .projectors import (
     _check_geometry,
@@ -708,7 +708,7 @@ class _DeviceFilter:
         nv, nu = self.geometry.shape
         n_views = b - a
         if not _is_warp_array(projections):
-            projections = wp.array(np.ascontiguousarray(projections, dtype=np.float32), dtype=wp.float32, device=dev)
+            projections = to_device(projections, dev)
         if pre_weight is None:
             pre = wp.zeros((0, 0, 0), dtype=wp.float32, device=dev)
         else:
@@ -992,7 +992,7 @@ class _Backprojector:
             run(self.slabs[0])
 
     def result(self, return_device: bool):
-        return self.volume if return_device else self.volume.numpy()
+        return self.volume if return_device else to_host(self.volume)
 
 
 def _check_view_weights(weights, n_views: int) -> np.ndarray:

@@ -42,7 +42,7 @@ from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
-from .device import init_warp, resolve_device
+from .device import init_warp, resolve_device, to_host
 from .geometry import VolumeGrid
 from .operator import MATCHED_METHODS, Projector
 from .projectors import _check_geometry, _check_grid, _device_float32, _is_warp_array, _ray_sampling
@@ -200,7 +200,7 @@ def _setup(projections, b, x0, geometry, grid, device, projector="siddon", n_ste
 
 
 def _finish(x, residual_norms, return_device: bool) -> IterativeResult:
-    return IterativeResult(x if return_device else x.numpy(), np.asarray(residual_norms, dtype=np.float64))
+    return IterativeResult(x if return_device else to_host(x), np.asarray(residual_norms, dtype=np.float64))
 
 
 # the solvers' keyword lists are written out in each (not **kwargs) so that help() and editors
@@ -542,7 +542,7 @@ def tv_denoise(volume, tv_weight: float, *, grid: VolumeGrid | None = None, iter
     _check_finite(alg, "volume", volume, z.flatten())
     out = wp.empty(grid.shape, dtype=wp.float32, device=device)
     _TVProx(alg, grid, lo, hi)(z, weight, iterations, out)
-    return out if return_device else out.numpy()
+    return out if return_device else to_host(out)
 
 
 def _norm_bound(alg: _Algebra, A, At, grid: VolumeGrid, rounds: int = 3) -> float:

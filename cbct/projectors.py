@@ -27,7 +27,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
+from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range, to_device, to_host
 from .geometry import Geometry, VolumeGrid, _check_geometry, _check_grid  # noqa: F401 (shared with fdk, streaming)
 from .limits import max_ray_steps
 from .frameworks import framework_arrays  # torch / CuPy / JAX arrays in, the same kind out
@@ -58,11 +58,23 @@ def _host_float32(name: str, arr, shape: tuple[int, ...], what: str) -> np.ndarr
         raise ValueError(f"{name}: expected shape {tuple(shape)} {what}, got {a.shape}")
     with np.errstate(over="ignore"):  # float64 beyond float32's range: reported below
         c = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(c)):
+    if not _all_finite(c):
         if np.all(np.isfinite(a)):
             raise ValueError(f"{name}: has values beyond float32's range (|x| <= 3.4e38), up to {np.abs(a).max():.3g}")
         raise ValueError(f"{name}: contains non-finite values (NaN or Inf)")
     return c
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """``np.all(np.isfinite(values))`` in pieces that stay in cache, on every core."""
+    flat = values.reshape(-1)
+    piece = 1 << 20
+    starts = range(0, flat.size, piece)
+    if len(starts) <= 1:
+        return bool(np.isfinite(flat).all())
+    groups = split_range(len(starts), cpu_workers())
+    return all(cpu_parallel_map(
+        lambda g: all(bool(np.isfinite(flat[starts[k]:starts[k] + piece]).all()) for k in range(*g)), groups))
 
 
 def _device_float32(name: str, arr, shape: tuple[int, ...], what: str, device: str):
@@ -77,8 +89,7 @@ def _device_float32(name: str, arr, shape: tuple[int, ...], what: str, device: s
         if str(arr.device) != device or not arr.is_contiguous:
             arr = wp.clone(arr, device=device)
         return arr
-    host = _host_float32(name, arr, shape, what)
-    return wp.array(host, dtype=wp.float32, device=device, copy=device != "cpu")
+    return to_device(_host_float32(name, arr, shape, what), device)
 
 
 def _view_chunks(n_views: int, pixels_per_view: int, max_pixels: int = _MAX_CHUNK_PIXELS) -> list[tuple[int, int]]:
@@ -488,7 +499,7 @@ def forward_project(
             group = pieces[g : g + workers]
             cpu_parallel_map(lambda ab: launch(ab[0], ab[1], out, ab[0]), group, workers)
             _report(progress, group[-1][1], n_views)
-        return out if return_device else out.numpy()
+        return out if return_device else to_host(out)
 
     if return_device:
         out = wp.zeros((n_views, nv, nu), dtype=wp.float32, device=device)
@@ -501,7 +512,7 @@ def forward_project(
     buf = wp.empty((chunks[0][1] - chunks[0][0], nv, nu), dtype=wp.float32, device=device)
     for a, b in chunks:
         launch(a, b, buf, 0)
-        result[a:b] = buf.numpy()[: b - a]
+        to_host(buf[: b - a], out=result[a:b])
         _report(progress, b, n_views)
     return result
 
@@ -575,7 +586,7 @@ def backproject(
     rays = _edge_index_geometry(geometry, grid, device)
     if method == "joseph":
         vol = _backproject_joseph(projections, geometry, grid, n_steps, rays, device, progress)
-        return vol if return_device else vol.numpy()
+        return vol if return_device else to_host(vol)
     vol = wp.zeros(grid.shape, dtype=wp.float32, device=device)
     nz = grid.nz
     slabs = split_range(nz, cpu_workers()) if device == "cpu" else [(0, nz)]
@@ -592,7 +603,7 @@ def backproject(
         else:
             run_slab(slabs[0])
         _report(progress, b, n_views)
-    return vol if return_device else vol.numpy()
+    return vol if return_device else to_host(vol)
 
 
 def _projection_chunk(projections, a: int, b: int, shape: tuple, what: str, device: str):
@@ -600,7 +611,7 @@ def _projection_chunk(projections, a: int, b: int, shape: tuple, what: str, devi
     wp = init_warp()
     if _is_warp_array(projections):
         return _device_float32("projections", projections[a:b], (b - a, *shape), what, device)
-    return wp.array(projections[a:b], dtype=wp.float32, device=device, copy=device != "cpu")
+    return to_device(projections[a:b], device)
 
 
 def _backproject_joseph(projections, geometry: Geometry, grid: VolumeGrid, n_steps: int, edge_geometry, device: str,
