@@ -79,7 +79,6 @@ def run(device: str = "cuda", size: int = 512) -> list[dict]:
     }
     fdk_out = np.zeros(grid.shape, dtype=np.float32)
     proj_out = np.zeros(proj.shape, dtype=np.float32)
-    sampler = "texture-half-quads" if device != "cpu" else "exact"
     # ASTRA's host-to-host calls write into arrays the caller allocated once; these rows do the same
     ops["fdk host->host into a preallocated out="] = lambda: cbct.fdk(proj, geometry, grid, device=device, out=fdk_out)
     # out= streams, and the streaming path has no texture sampler: this row uses half-quads

@@ -608,7 +608,6 @@ def backproject(
 
 def _projection_chunk(projections, a: int, b: int, shape: tuple, what: str, device: str):
     """Views ``a:b`` of a numpy or ``wp.array`` stack as a float32 ``wp.array`` on ``device``."""
-    wp = init_warp()
     if _is_warp_array(projections):
         return _device_float32("projections", projections[a:b], (b - a, *shape), what, device)
     return to_device(projections[a:b], device)
