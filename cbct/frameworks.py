@@ -18,8 +18,11 @@ argument:
 
 An object that is none of the three (say, a library's own array type exposing DLPack) gets back
 an array that exposes DLPack on the same device: a NumPy array on the CPU, a ``wp.array`` (which
-has ``__dlpack__`` and ``__cuda_array_interface__``) on a GPU.  Objects with only
-``__cuda_array_interface__`` are not recognised: wrap them with their library's DLPack export.
+has ``__dlpack__`` and ``__cuda_array_interface__``) on a GPU.  An object with only
+``__cuda_array_interface__`` (version 2 or 3: Numba's device arrays, PyCUDA's, a library's own)
+is wrapped the same way, without a copy (``wp.array`` on its pointer, the GPU found from the
+pointer by the CUDA driver); it must be C-contiguous float32, and when it names a ``stream`` the
+device is synchronised before Warp reads it (the interface gives no event to wait on).
 
 The operators compute in float32: torch, CuPy and JAX arrays of other float dtypes are converted
 by their framework on the array's own device first (that one copy stays on the device) and the
@@ -44,7 +47,8 @@ _DL_CPU, _DL_CUDA, _DL_CUDA_MANAGED = 1, 2, 13
 
 def array_kind(x) -> str | None:
     """``"torch"``, ``"cupy"``, ``"jax"``, ``"dlpack"`` (another object with ``__dlpack__`` and
-    ``__dlpack_device__``) or None (NumPy, Warp, anything else: the operator takes it as is)."""
+    ``__dlpack_device__``), ``"cai"`` (one with only ``__cuda_array_interface__``) or None (NumPy,
+    Warp, anything else: the operator takes it as is)."""
     if isinstance(x, np.ndarray):
         return None
     module = type(x).__module__ or ""
@@ -59,6 +63,8 @@ def array_kind(x) -> str | None:
         return None
     if hasattr(x, "__dlpack__") and hasattr(x, "__dlpack_device__"):
         return "dlpack"
+    if hasattr(x, "__cuda_array_interface__"):
+        return "cai"
     return None
 
 
@@ -94,9 +100,56 @@ def _to_float32(x, kind: str):
     return x  # a plain DLPack object: converted by the operator on the CPU, refused on a GPU
 
 
+def _cuda_pointer_ordinal(ptr: int) -> int:
+    """The CUDA device that owns ``ptr`` (the driver's ``cuPointerGetAttribute``)."""
+    import ctypes
+    import sys
+
+    driver = ctypes.CDLL("nvcuda.dll" if sys.platform == "win32" else "libcuda.so.1")
+    ordinal = ctypes.c_int(-1)
+    device_ordinal_attribute = 9  # CU_POINTER_ATTRIBUTE_DEVICE_ORDINAL
+    rc = driver.cuPointerGetAttribute(ctypes.byref(ordinal), device_ordinal_attribute, ctypes.c_uint64(ptr))
+    if rc != 0 or ordinal.value < 0:
+        raise ValueError(f"array: its __cuda_array_interface__ pointer {ptr:#x} is not CUDA memory "
+                         f"(cuPointerGetAttribute returned {rc})")
+    return int(ordinal.value)
+
+
+def _from_cuda_array_interface(x):
+    """A ``wp.array`` on the memory an object describes with ``__cuda_array_interface__``."""
+    desc = x.__cuda_array_interface__
+    shape = tuple(int(n) for n in desc.get("shape", ()))
+    typestr = desc.get("typestr", "?")
+    try:
+        dtype = np.dtype(typestr)
+    except TypeError:
+        dtype = None
+    if dtype is None or dtype != np.dtype("<f4"):
+        raise ValueError(f"array: expected float32 ('<f4') in its __cuda_array_interface__, got {typestr!r}; "
+                         "convert it on its device first")
+    strides = desc.get("strides")
+    c_strides = tuple(int(np.prod(shape[k + 1:], dtype=np.int64)) * 4 for k in range(len(shape)))
+    if strides is not None and tuple(int(b) for b in strides) != c_strides and int(np.prod(shape)) > 1:
+        raise ValueError(f"array: expected a C-contiguous __cuda_array_interface__ (strides {c_strides} or None), "
+                         f"got strides {tuple(strides)}")
+    if desc.get("mask") is not None:
+        raise ValueError("array: a masked __cuda_array_interface__ is not supported")
+    wp = init_warp()
+    if wp.get_cuda_device_count() == 0:
+        raise ValueError("array: it has a __cuda_array_interface__, but Warp sees no CUDA GPU")
+    ptr = int(desc["data"][0])
+    device = wp.get_device(f"cuda:{_cuda_pointer_ordinal(ptr)}")
+    if desc.get("stream") is not None:
+        wp.synchronize_device(device)  # the producer's work on its stream is done before Warp reads
+    return wp.array(x, dtype=wp.float32, device=device)  # wraps the pointer and keeps x alive
+
+
 def _into(x, kind: str):
     """``(array for the operator, Warp device or None)`` without a host copy: a ``wp.array``
     wrapping the input's GPU memory, or a NumPy view of its host memory."""
+    if kind == "cai":
+        data = _from_cuda_array_interface(x)
+        return data, data.device
     x = _to_float32(x, kind)
     if _gpu_ordinal(x, kind) is not None:
         wp = init_warp()

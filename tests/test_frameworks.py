@@ -21,6 +21,7 @@ import pytest
 import cbct
 from cbct import Projector, VolumeGrid, circular_geometry
 from cbct.device import cuda_available, init_warp
+from cbct.frameworks import array_kind
 
 OPERATORS = ("forward_project", "backproject", "fdk", "Projector", "Projector.T")
 
@@ -54,7 +55,7 @@ def _apply(name, data, geometry, grid, device=None):
 class _Accesses:
     """What the Warp kernels touch while active: the (device, start, end) memory range of every
     array passed to ``wp.launch``, ``wp.launch_tiled`` or ``wp.copy``, and the shape of every CUDA
-    array copied to the host with ``.numpy()``."""
+    array copied to the host (``.numpy()``, or ``wp.copy`` into host memory)."""
 
     def __init__(self, monkeypatch):
         import importlib
@@ -102,6 +103,10 @@ class _Accesses:
         def spy(*args, **kwargs):
             self._record(args)
             self._record(kwargs.values())
+            if real is self.wp.copy and len(args) >= 2:  # a download through cbct.device.to_host's staging
+                dest, src = args[0], args[1]
+                if src.device.is_cuda and not dest.device.is_cuda:
+                    self.to_host.append(tuple(src.shape))
             return real(*args, **kwargs)
 
         return spy
@@ -334,3 +339,56 @@ def test_the_warp_device_branch_runs_on_the_cpu_device(kind, name, monkeypatch):
     np.testing.assert_array_equal(values, ref)
     assert accesses.cpu_input_in_place(name, host), "the kernels read a copy of the input"
     assert accesses.written_in_place("cpu", ptr, ref.nbytes), "the result is a copy of what the kernels wrote"
+
+
+class _InterfaceOnly:
+    """An array that speaks only ``__cuda_array_interface__`` (as Numba's or PyCUDA's device
+    arrays): no DLPack, no framework module cbct knows."""
+
+    def __init__(self, desc, owner=None):
+        self._desc, self._owner = desc, owner
+
+    @property
+    def __cuda_array_interface__(self):
+        return self._desc
+
+
+@pytest.mark.parametrize("desc, message", [
+    ({"shape": (4, 5), "typestr": "<f8", "data": (1 << 20, False), "version": 3},
+     r"array: expected float32 \('<f4'\) in its __cuda_array_interface__, got '<f8'"),
+    ({"shape": (4, 5), "typestr": "<f4", "strides": (4, 16), "data": (1 << 20, False), "version": 3},
+     r"array: expected a C-contiguous __cuda_array_interface__ \(strides \(20, 4\) or None\), got strides \(4, 16\)"),
+    ({"shape": (4, 5), "typestr": "<f4", "data": (1 << 20, False), "mask": object(), "version": 3},
+     r"array: a masked __cuda_array_interface__ is not supported"),
+])
+def test_interface_only_arrays_are_checked_before_any_gpu_work(desc, message):
+    geometry, grid = _problem()
+    assert array_kind(_InterfaceOnly(desc)) == "cai"
+    with pytest.raises(ValueError, match="^" + message):
+        cbct.forward_project(_InterfaceOnly(desc), geometry, grid)
+
+
+@pytest.mark.skipif(cuda_available(), reason="checks the message of a machine without a GPU")
+def test_interface_only_array_without_a_gpu_says_so():
+    geometry, grid = _problem()
+    desc = {"shape": grid.shape, "typestr": "<f4", "data": (1 << 20, False), "version": 3}
+    with pytest.raises(ValueError, match=r"^array: it has a __cuda_array_interface__, but Warp sees no CUDA GPU"):
+        cbct.forward_project(_InterfaceOnly(desc), geometry, grid)
+
+
+@pytest.mark.parametrize("name", OPERATORS)
+def test_cuda_interface_only_arrays_are_read_in_place(name, monkeypatch):
+    fw = _framework("cupy")
+    geometry, grid = _problem()
+    host = _input(name, geometry, grid)
+    ref = _reference(name, host, geometry, grid)
+    x = fw.to_device(host)
+    wrapped = _InterfaceOnly(x.__cuda_array_interface__, owner=x)  # CuPy's v3 interface names its stream
+    accesses = _Accesses(monkeypatch)
+    got = _apply(name, wrapped, geometry, grid)
+    monkeypatch.undo()
+    wp = init_warp()
+    assert isinstance(got, wp.array) and str(got.device) == fw.device(x) and tuple(got.shape) == ref.shape
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+    assert accesses.read_in_place(fw.device(x), fw.ptr(x), host.nbytes), "the kernels read a copy of the input"
+    assert host.shape not in accesses.to_host, accesses.to_host
