@@ -141,7 +141,9 @@ def _from_cuda_array_interface(x):
     device = wp.get_device(f"cuda:{_cuda_pointer_ordinal(ptr)}")
     if desc.get("stream") is not None:
         wp.synchronize_device(device)  # the producer's work on its stream is done before Warp reads
-    return wp.array(x, dtype=wp.float32, device=device)  # wraps the pointer and keeps x alive
+    data = wp.array(ptr=ptr, dtype=wp.float32, shape=shape, device=device)  # no copy, not owned
+    data._ref = x  # keeps the producer's allocation alive while Warp uses it (as wp.array does)
+    return data
 
 
 def _into(x, kind: str):
