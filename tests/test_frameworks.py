@@ -182,7 +182,7 @@ def test_jax_cpu_arrays_in_jax_arrays_out(name, monkeypatch):
     geometry, grid = _problem()
     host = _input(name, geometry, grid)
     ref = _reference(name, host, geometry, grid)
-    x = jnp.asarray(host)
+    x = jax.device_put(host, jax.devices("cpu")[0])  # a JAX with CUDA would put jnp.asarray on the GPU
     accesses = _Accesses(monkeypatch)
     got = _apply(name, x, geometry, grid, device="cpu")
     assert isinstance(got, jax.Array) and got.dtype == jnp.float32
@@ -197,7 +197,7 @@ def test_jax_float64_is_converted_to_float32():
     host = _input("forward_project", geometry, grid)
     enable_x64 = jax.enable_x64 if hasattr(jax, "enable_x64") else pytest.importorskip("jax.experimental").enable_x64
     with enable_x64(True):
-        x = jax.numpy.asarray(host.astype(np.float64))
+        x = jax.device_put(host.astype(np.float64), jax.devices("cpu")[0])
         assert x.dtype == np.float64
         got = cbct.forward_project(x, geometry, grid, device="cpu")
     assert got.dtype == np.float32
@@ -327,7 +327,8 @@ def test_the_warp_device_branch_runs_on_the_cpu_device(kind, name, monkeypatch):
         x = _DLPackOnly(host)
     monkeypatch.setattr(frameworks, "_gpu_ordinal", lambda array, kind: 0)  # "on a device"
     accesses = _Accesses(monkeypatch)
-    got = _apply(name, x, geometry, grid)
+    # a Projector is made for one device (on a GPU machine the GPU by default): here the CPU
+    got = _apply(name, x, geometry, grid, device="cpu" if name.startswith("Projector") else None)
     monkeypatch.undo()
     wp = init_warp()
     if kind == "torch":
@@ -392,3 +393,28 @@ def test_cuda_interface_only_arrays_are_read_in_place(name, monkeypatch):
     np.testing.assert_allclose(got.numpy(), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
     assert accesses.read_in_place(fw.device(x), fw.ptr(x), host.nbytes), "the kernels read a copy of the input"
     assert host.shape not in accesses.to_host, accesses.to_host
+
+
+@pytest.mark.parametrize("name", OPERATORS)
+def test_cuda_jax_arrays_stay_on_their_gpu_without_a_copy(name, monkeypatch):
+    jax = pytest.importorskip("jax")
+    if not cuda_available():
+        pytest.skip("no CUDA device for Warp")
+    try:
+        gpu = jax.devices("gpu")[0]
+    except RuntimeError:
+        pytest.skip("this JAX has no GPU back end")
+    geometry, grid = _problem()
+    host = _input(name, geometry, grid)
+    ref = _reference(name, host, geometry, grid)
+    x = jax.device_put(host, gpu)
+    accesses = _Accesses(monkeypatch)
+    got = _apply(name, x, geometry, grid)
+    monkeypatch.undo()
+    assert isinstance(got, jax.Array) and got.devices() == x.devices() and got.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+    device = f"cuda:{gpu.id}"
+    assert accesses.read_in_place(device, x.unsafe_buffer_pointer(), host.nbytes), "the kernels read a copy of the input"
+    assert accesses.written_in_place(device, got.unsafe_buffer_pointer(), ref.nbytes), \
+        "the result is a copy of what the kernels wrote"
+    assert host.shape not in accesses.to_host and ref.shape not in accesses.to_host, accesses.to_host
