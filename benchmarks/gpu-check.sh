@@ -10,7 +10,7 @@
 #   bash benchmarks/gpu-check.sh astra              # ASTRA's FP3D/BP3D/FDK_CUDA beside ours (benchmarks/NOTES-astra.md)
 #   bash benchmarks/gpu-check.sh cluster            # study throughput: serial, local:1, local:2 (Dask)
 # (no arguments: all of them).  Logs and JSON go to ${OUT:-.}; regenerate benchmarks/RESULTS.md with
-#   python -m benchmarks.results_md benchmarks/runs/*.json --preamble benchmarks/RESULTS-preamble.md
+#   python -m benchmarks.results_md   (after adding the new JSON under benchmarks/runs/ to benchmarks/RESULTS-runs.txt)
 # STEP_TIMEOUT (seconds, default 580) bounds each step, so one failure does not eat the call.
 # The CUDA tests compare with the CPU, so the GPU host's Warp needs its CPU back end too: the
 # staged Warp (../shared/device/prepare-warp) leaves out warp-clang.so (70 MB, 20 MB as xz), so

@@ -44,3 +44,25 @@ def test_results_md_gives_astras_time_over_ours_and_skips_list_details():
     assert "| FDK, device->device | 0.3 | cbct.fdk, half | 0.12 | 2.5x |" in text
     assert "| fdk accuracy/ours (half) vs phantom (central FOV) | 0.125 rel. L2 error |" in text
     assert "| calibration | refine_poses |" in text
+
+
+def test_results_md_is_what_its_listed_runs_regenerate(capsys, tmp_path):
+    """benchmarks/RESULTS.md is exactly what `python -m benchmarks.results_md` makes from the runs
+    listed in RESULTS-runs.txt after the preamble (nobody edited a figure by hand, no listed run is
+    missing), and rendering given runs without --out prints instead of overwriting the file."""
+    import os
+
+    from benchmarks import results_md
+
+    with open(os.path.join(results_md.HERE, "RESULTS.md"), encoding="utf-8") as fh:
+        committed = fh.read()
+    runs = results_md._listed_runs()
+    assert len(runs) >= 10 and all(os.path.isfile(r) for r in runs)
+    assert results_md.render(runs, os.path.join(results_md.HERE, "RESULTS-preamble.md")) == committed
+    before = os.path.getmtime(os.path.join(results_md.HERE, "RESULTS.md"))
+    assert results_md.main([runs[0]]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("# Benchmark results") and os.path.basename(runs[0]) in printed
+    assert os.path.getmtime(os.path.join(results_md.HERE, "RESULTS.md")) == before
+    assert results_md.main([str(tmp_path / "missing.json")]) == 2
+    assert "missing.json" in capsys.readouterr().err
