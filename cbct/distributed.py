@@ -364,11 +364,7 @@ def read_view_rows(source: str, shape, views, starts, height: int) -> np.ndarray
         raise ValueError(f"{source}: rows outside the projections' shape {(n, nv, nu)} requested")
     fmt = io.file_format(source)
     if fmt == "raw":
-        expected = n * nv * nu * 4
-        actual = os.stat(source).st_size
-        if actual != expected:
-            raise ValueError(f"{source}: file has {actual} bytes, expected {expected} ({n} x {nv} x {nu} samples of "
-                             "4 bytes)")
+        expected = io.check_raw_size(source, (n, nv, nu), 4)
         offsets = ((views * nv + starts) * nu * 4).tolist()
         length = int(height) * nu * 4
         with open(source, "rb", buffering=0) as f:

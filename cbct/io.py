@@ -88,6 +88,7 @@ __all__ = [
     "remove_leftover_temporaries",
     "file_format",
     "read_raw",
+    "check_raw_size",
     "write_raw",
     "read_angles",
     "write_angles",
@@ -324,6 +325,19 @@ def _raw_dtype(dtype) -> np.dtype:
 
 
 @_names_damaged_file
+def check_raw_size(path: str, shape, itemsize: int, offset: int = 0) -> int:
+    """The byte count a raw file of ``shape`` samples of ``itemsize`` bytes after ``offset`` bytes
+    must have; a ``ValueError`` giving both sizes when ``path`` has another (checked before any
+    read, so a wrong shape or a truncated file is never read as data)."""
+    expected = int(offset) + int(np.prod(shape, dtype=np.int64)) * int(itemsize)
+    actual = os.stat(path).st_size
+    if actual != expected:
+        dims = " x ".join(str(int(n)) for n in shape)
+        raise ValueError(f"{path}: file has {actual} bytes, expected {expected} ({dims} samples of {int(itemsize)} "
+                         f"bytes" + (f" + {int(offset)} offset" if offset else "") + ")")
+    return expected
+
+
 def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = False) -> np.ndarray:
     """Read a headerless raw file of ``shape`` samples of ``dtype`` (C order).
 
@@ -346,15 +360,7 @@ def read_raw(path, shape, dtype=_RAW_DTYPE, *, offset: int = 0, mmap: bool = Fal
     offset = int(offset)
     if offset < 0:
         raise ValueError(f"offset: expected a non-negative byte count, got {offset}")
-    expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    actual = os.stat(path).st_size
-    if actual != expected:
-        dims = " x ".join(str(n) for n in shape)
-        raise ValueError(
-            f"{path}: file has {actual} bytes, expected {expected} ({dims} samples of {dtype.itemsize} bytes"
-            + (f" + {offset} offset" if offset else "")
-            + ")"
-        )
+    check_raw_size(path, shape, dtype.itemsize, offset)
     if mmap:
         return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
     with open(path, "rb") as f:
@@ -1298,11 +1304,7 @@ def _array_reader(name: str, array, shape, what: str) -> BlockReader:
 
 def _raw_reader(path: str, shape) -> BlockReader:
     shape = _shape_tuple(shape)
-    expected = int(np.prod(shape, dtype=np.int64)) * 4
-    actual = os.stat(path).st_size
-    if actual != expected:
-        dims = " x ".join(str(n) for n in shape)
-        raise ValueError(f"{path}: file has {actual} bytes, expected {expected} ({dims} samples of 4 bytes)")
+    expected = check_raw_size(path, shape, 4)
     row = int(np.prod(shape[1:], dtype=np.int64))
     f = open(path, "rb")
 
