@@ -13,9 +13,9 @@ arrays in place through DLPack, ``astra.data3d.link``):
 
 * forward projection: ASTRA ``FP3D_CUDA`` (``cuda3d`` projector: one sample per voxel plane
   along each ray's dominant axis, bilinear in the plane, from a texture) against ours with the
-  Joseph projector at one plane per voxel (``n_steps=512``, ASTRA's sampling class) and at 2048
-  planes (the dissertation's steps), the fastest sampler (``texture-half-quads``) and the exact
-  one;
+  Joseph projector at one plane per voxel (``n_steps=512``, ASTRA's sampling class), at 2048
+  planes (the dissertation's steps) and on the voxel-centre planes (``n_steps="voxel-centres"``,
+  ASTRA's own rule), the fastest sampler (``texture-half-quads``) and the exact one;
 * backprojection: ASTRA ``BP3D_CUDA`` (voxel-driven, bilinear from a texture) against our
   voxel-driven FDK backprojection kernels on the same (unfiltered) views: ``half`` (float16
   quads) and ``columns`` (float32 quads on CUDA).  The two differ in their per-voxel weights
@@ -327,7 +327,9 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
         time_astra("fp", "forward", ops.fp, (vol_host, fp_host), (vol_dev, sino_dev), rays, "G rays/s")
         astra_fp = from_astra_projections(sino_dev.numpy())
         ours_fp = {}
-        for planes in p["planes"]:
+        # equal steps over the support at one plane per voxel and at the dissertation's 2048, and
+        # the voxel-centre planes (ASTRA's own rule: benchmarks/probe_joseph_planes.py)
+        for planes in (*p["planes"], "voxel-centres"):
             for sampler in ("texture-half-quads", "exact"):
                 key = f"joseph-{sampler} ({planes} planes)"
 
@@ -358,11 +360,16 @@ def _compare(astra, version: str, p: dict, device: str, repeat: int) -> list[dic
         for key, out in ours_fp.items():
             rows.append({"name": f"forward accuracy/ours {key} vs analytic line integrals", **base, "seconds": None,
                          "rate": _rel(out, exact), "rate_unit": "rel. L2 error"})
+        rows.append({"name": "forward agreement/ASTRA FP3D vs ours joseph-exact (voxel-centres planes)", **base,
+                     "seconds": None, "rate": _rel(astra_fp, ours_fp["joseph-exact (voxel-centres planes)"]),
+                     "rate_unit": "rel. L2 diff"})
         for key, ref, what in ((f"joseph-texture-half-quads ({one} planes)", "astra fp d2d", "device->device"),
                                (f"joseph-texture-half-quads ({p['planes'][1]} planes)", "astra fp d2d",
                                 "device->device"),
+                               ("joseph-texture-half-quads (voxel-centres planes)", "astra fp d2d", "device->device"),
+                               ("h2h voxel-centres", "astra fp h2h", "host->host"),
                                (f"h2h {one}", "astra fp h2h", "host->host")):
-            label = key if key.startswith("joseph") else f"joseph-texture-half-quads ({one} planes)"
+            label = key if key.startswith("joseph") else f"joseph-texture-half-quads ({key[4:]} planes)"
             rows.append({"name": f"speed/ASTRA FP3D time over ours {label}, {what}", **base, "seconds": None,
                          "rate": timed[ref] / timed[key], "rate_unit": "x"})
         ours_fp = astra_fp = sino_dev = fp_host = vol_dev = None  # free the device arrays

@@ -204,6 +204,9 @@ def run(size: int = 64, views: int = 36, device: str = "cpu", replica: bool = Tr
         add(f"ours joseph-exact n_steps={steps}",
             lambda steps=steps: cbct.forward_project(volume, geometry, grid, method="joseph", n_steps=steps,
                                                      device=device))
+    add("ours joseph-exact n_steps=voxel-centres",
+        lambda: cbct.forward_project(volume, geometry, grid, method="joseph", n_steps="voxel-centres", device=device),
+        "the library's centre-plane rule (Warp)")
     add("ours siddon", lambda: cbct.forward_project(volume, geometry, grid, method="siddon", device=device))
     if replica:
         add(f"numpy replica of ours (n_steps={n})", lambda: plane_projection(volume, geometry, grid, our_planes(n)))
@@ -211,6 +214,10 @@ def run(size: int = 64, views: int = 36, device: str = "cpu", replica: bool = Tr
                      "rate": _rel(results[f"numpy replica of ours (n_steps={n})"],
                                   results[f"ours joseph-exact n_steps={n}"]),
                      "rate_unit": "rel. L2 diff", "note": "same rule, two implementations: must be ~1e-7"})
+    rows.append({"name": "check/centre planes, axis per ray (numpy) vs ours joseph-exact n_steps=voxel-centres (Warp)",
+                 "size": label, "rate": _rel(results["centre planes, axis per ray (numpy)"],
+                                             results["ours joseph-exact n_steps=voxel-centres"]),
+                 "rate_unit": "rel. L2 diff", "note": "same rule, two implementations: must be ~1e-7"})
     rows.append({**axis_aligned_check(volume, grid, device), "size": f"{size}^3"})
     centre = "centre planes, axis per ray (numpy)"
     for other, note in ((f"ours joseph-exact n_steps={n}", "ASTRA vs ours at 512^3 on the H200: 9.4e-4"),

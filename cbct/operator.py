@@ -45,7 +45,7 @@ class Projector:
     method : ``"siddon"`` or ``"joseph"``
         Exact intersection lengths of the voxel-constant volume, or the trilinear interpolant
         sampled on planes of each ray's dominant axis (``n_steps`` planes per axis; default
-        ``2 * max(grid.shape)``).
+        ``2 * max(grid.shape)``; ``"voxel-centres"``: one plane per voxel centre, ASTRA's rule).
     device : None, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
         Where both run (None: CUDA if present, else the CPU); fixed when the object is made.
     """
@@ -53,7 +53,7 @@ class Projector:
     geometry: Geometry
     grid: VolumeGrid
     method: str = "siddon"
-    n_steps: int | None = None
+    n_steps: int | str | None = None
     device: str | None = None
 
     def __post_init__(self):
@@ -65,6 +65,8 @@ class Projector:
             raise ValueError(f"method: expected one of {', '.join(repr(m) for m in MATCHED_METHODS)} (the methods "
                              f"with a matched transpose), got {self.method!r}")
         steps, _ = _ray_sampling(self.method, self.n_steps, None, self.grid)
+        if self.method == "joseph" and self.n_steps == "voxel-centres":
+            steps = "voxel-centres"  # kept as given: the calls below resolve it again
         object.__setattr__(self, "n_steps", steps if self.method == "joseph" else None)
         object.__setattr__(self, "device", resolve_device(self.device))
 
@@ -126,7 +128,7 @@ class Projector:
         return LinearOperator((n_out, n_in), matvec=matvec, rmatvec=rmatvec, dtype=np.float32)
 
     def __repr__(self) -> str:
-        steps = f", n_steps={self.n_steps}" if self.n_steps is not None else ""
+        steps = f", n_steps={self.n_steps!r}" if self.n_steps is not None else ""
         return (f"Projector({self.geometry.n_views} views of {self.geometry.nu}x{self.geometry.nv}, grid "
                 f"{'x'.join(str(n) for n in self.grid.shape[::-1])}, method={self.method!r}{steps}, "
                 f"device={self.device!r})")

@@ -34,6 +34,10 @@ from .frameworks import framework_arrays  # torch / CuPy / JAX arrays in, the sa
 
 __all__ = ["forward_project", "backproject"]
 
+# n_steps of the Joseph voxel-centre planes: kernels.joseph_projection.VOXEL_CENTRES (that module
+# imports warp, which this one only initialises on first use)
+_VOXEL_CENTRES = 0
+
 # Upper bound on detector pixels per uploaded chunk of views (floats): 2^24 = 64 MiB.
 _MAX_CHUNK_PIXELS = 1 << 24
 
@@ -356,8 +360,13 @@ def _ray_sampling(method: str, n_steps, step_mm, grid: VolumeGrid) -> tuple[int,
         return 1, float(step_mm)
     if n_steps is None:
         n_steps = 2 * max(grid.shape)
+    if isinstance(n_steps, str) and n_steps == "voxel-centres":
+        if method != "joseph":
+            raise ValueError(f"n_steps: 'voxel-centres' is a rule of method='joseph', got method={method!r}")
+        return _VOXEL_CENTRES, 0.0
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-        raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
+        raise ValueError("n_steps: expected a positive integer" + (" or 'voxel-centres'" if method == "joseph" else "")
+                         + f", got {n_steps!r}")
     limit = max_ray_steps(grid.shape)
     if n_steps > limit:
         raise ValueError(f"n_steps: expected at most {limit} steps per ray for a grid of {max(grid.shape)} voxels a side "
@@ -407,10 +416,15 @@ def forward_project(
         face gets the planes its chord crosses.  Builds a zero-bordered copy of the volume per
         dominant axis in use (two for a circular scan about z), so it needs up to three more
         volumes of device memory (half of that with ``sampler="half"``).
-    n_steps : int, optional
+    n_steps : int or ``"voxel-centres"``, optional
         Samples per ray for ``"raymarch"``, planes across the support per axis for
         ``"joseph"`` (default ``2 * max(grid.shape)``; the dissertation used 2048).  Not allowed
-        with ``"siddon"``.
+        with ``"siddon"``.  ``"joseph"`` also takes ``"voxel-centres"``: one plane through the
+        voxel centres of the ray's axis per voxel (ASTRA's cone forward projector's rule; weight
+        one voxel over ``|d_A|``), more accurate against the object the voxels sample than
+        equal steps over the support, whose planes drift off the centres
+        (``benchmarks/probe_joseph_planes.py``: 2.2-2.5 % closer to the analytic Shepp-Logan
+        line integrals at 128^3 and 256^3 than ``n_steps = n``).
     step_mm : float, optional
         For ``"raymarch"`` instead of ``n_steps``: the longest step (mm); each ray takes
         ``ceil(chord / step_mm)`` equal steps over its chord through the support, so short

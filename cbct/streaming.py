@@ -1269,7 +1269,7 @@ def _forward_stream(
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.forward_project", "method": method, "sampler": sampler, "n_steps": n_steps if not step_mm else None, "step_mm": step_mm or None,
+            "function": "cbct.forward_project", "method": method, "sampler": sampler, "n_steps": None if step_mm else ("voxel-centres" if method == "joseph" and n_steps == 0 else n_steps), "step_mm": step_mm or None,
             "memory_bytes": plan.budget_bytes})
     ledger = _Ledger(plan.budget_bytes, plan.separate_pools)
     K = _load_kernels(device)

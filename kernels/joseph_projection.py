@@ -6,7 +6,10 @@ planes instead of at fixed fractions of each ray's chord: for the axis ``A`` alo
 runs fastest (largest ``|d_A|`` in edge-index units), the planes ``c_A = -0.5 + (m + 0.5) h``,
 ``m = 0 .. n_steps - 1``, ``h = (n_A + 1) / n_steps``, split the support ``[-0.5, n_A + 0.5]``
 into ``n_steps`` equal steps, and every plane inside the ray's chord gives one sample of
-weight ``h / |d_A|`` (parametric).  A ray that enters and leaves through the two faces normal
+weight ``h / |d_A|`` (parametric).  ``n_steps = 0`` (:data:`VOXEL_CENTRES`) puts the planes on
+the voxel centres instead, ``c_A = m + 0.5``, ``m = 0 .. n_A - 1``, ``h = 1``: ASTRA's cone
+forward projector's rule, closer to the line integrals of the object the voxels sample than the
+equal steps over the support (whose planes drift off the centres; ``benchmarks/probe_joseph_planes.py``).  A ray that enters and leaves through the two faces normal
 to ``A`` therefore gets exactly the ray-marcher's ``n_steps`` samples at the same points; a ray
 clipped by the other faces gets the planes its chord crosses (fewer, at the same spacing).
 
@@ -39,6 +42,8 @@ wp.set_module_options({"enable_backward": False})
 # Zero voxels around the copy on every side: the support's half voxel needs one (the interpolant
 # reaches voxel -1 and n), and float rounding at the chord's ends may step a hair beyond it.
 BORDER = 2
+# n_steps value of the voxel-centre planes (one sample per voxel-centre plane of the ray's axis)
+VOXEL_CENTRES = 0
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 
@@ -178,21 +183,29 @@ class PlaneWalk:
 def plane_walk(s: wp.vec3, d: wp.vec3, s0: float, s1: float, s2: float, d0: float, d1: float, d2: float, n2: int,
                a_min: float, a_max: float, n_steps: int) -> PlaneWalk:
     """The walk of the ray ``s + a d`` (``(s0, s1, s2)``, ``(d0, d1, d2)``: the same in the copy's
-    axes) over the planes ``c2 = -0.5 + (m + 0.5) h``, ``h = (n2 + 1) / n_steps``, inside its
-    chord ``[a_min, a_max]``."""
-    h = float(n2 + 1) / float(n_steps)
+    axes) over the planes ``c2 = c_first + m h`` inside its chord ``[a_min, a_max]``:
+    ``c_first = -0.5 + h / 2``, ``h = (n2 + 1) / n_steps``, ``m < n_steps`` for ``n_steps > 0``;
+    the voxel-centre planes ``c_first = 0.5``, ``h = 1``, ``m < n2`` for ``n_steps = 0``
+    (:data:`VOXEL_CENTRES`)."""
+    h = 1.0
+    c_first = 0.5
+    n_planes = n2
+    if n_steps > 0:
+        h = float(n2 + 1) / float(n_steps)
+        c_first = 0.5 * h - 0.5
+        n_planes = n_steps
     z_a = s2 + a_min * d2
     z_b = s2 + a_max * d2
     lo = wp.min(z_a, z_b)
     hi = wp.max(z_a, z_b)
     inv = 1.0 / d2
     # sample m on plane c2 at a = (c2 - s2) / d2 = a0 + m h / d2: linear in m
-    a0 = (0.5 * h - 0.5 - s2) * inv
+    a0 = (c_first - s2) * inv
     walk = PlaneWalk()
-    walk.m_lo = wp.max(0, int(wp.ceil((lo + 0.5) / h - 0.5)))
-    walk.m_hi = wp.min(n_steps - 1, int(wp.floor((hi + 0.5) / h - 0.5)))
+    walk.m_lo = wp.max(0, int(wp.ceil((lo - c_first) / h)))
+    walk.m_hi = wp.min(n_planes - 1, int(wp.floor((hi - c_first) / h)))
     walk.e = wp.vec3(s0 - 0.5 + float(BORDER) + a0 * d0, s1 - 0.5 + float(BORDER) + a0 * d1,
-                     0.5 * h - 1.0 + float(BORDER))
+                     c_first - 0.5 + float(BORDER))
     walk.g = wp.vec3(h * inv * d0, h * inv * d1, h)
     walk.origin = s + a0 * d
     walk.step = (h * inv) * d

@@ -684,7 +684,31 @@ def test_project_bad_input_fails_cleanly(tmp_path, capsys):
     assert "is also an input file" in capsys.readouterr().err
     assert main(["project", str(cfg), str(tmp_path / "nothing.raw")]) == 2
     assert "nothing.raw: file does not exist" in capsys.readouterr().err
+    assert main(["project", str(cfg), str(tmp_path / "vol.raw"), "--steps", "centres"]) == 2
+    err = capsys.readouterr().err
+    assert "--steps: expected an integer or voxel-centres, got 'centres'" in err and err.count("\n") == 1, err
+    assert main(["project", str(cfg), str(tmp_path / "vol.raw"), "--steps", "voxel-centres"]) == 2
+    assert "--steps: voxel-centres is a rule of --method joseph" in capsys.readouterr().err
     _no_temp_files(tmp_path)
+
+
+def test_project_on_voxel_centre_planes(tmp_path):
+    """``cbct project --method joseph --steps voxel-centres`` writes what the API computes."""
+    cfg = _scan_files(tmp_path)
+    grid = VolumeGrid(8, 1.0)
+    volume = np.random.default_rng(4).random(grid.shape).astype(np.float32)
+    io.write_raw(tmp_path / "vol.raw", volume)
+    out = tmp_path / "p.raw"
+    assert main(["project", str(cfg), str(tmp_path / "vol.raw"), "-o", str(out), "--method", "joseph", "--steps",
+                 "voxel-centres", "--device", "cpu", "-q"]) == 0
+    from cbct.config import load_config
+
+    config = load_config(cfg)
+    expected = cbct.forward_project(volume, config.geometry, config.grid, method="joseph", n_steps="voxel-centres",
+                                    device="cpu")
+    got = io.read_raw(out, expected.shape)
+    assert np.abs(expected).max() > 0
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())
 
 
 # -- progress bar -------------------------------------------------------------------------------

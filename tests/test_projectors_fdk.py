@@ -851,8 +851,9 @@ def test_texture_raymarch_matches_the_exact_raymarch(device):
 
 def _joseph_numpy(volume, geometry, grid, n_steps):
     """Independent float64 Joseph sum: each ray's dominant axis (voxel units), its samples where
-    the planes ``-0.5 + (m + 0.5) (n_A + 1) / n_steps`` cross its chord through the support box
-    ``[-0.5, n + 0.5]`` (edge-index units), trilinear values from scipy (zero outside)."""
+    the planes ``-0.5 + (m + 0.5) (n_A + 1) / n_steps`` (``n_steps="voxel-centres"``: ``m + 0.5``,
+    ``m < n_A``, spacing one voxel) cross its chord through the support box ``[-0.5, n + 0.5]``
+    (edge-index units), trilinear values from scipy (zero outside)."""
     from scipy.ndimage import map_coordinates
 
     size = np.asarray(grid.voxel_size_mm, dtype=np.float64)
@@ -871,10 +872,17 @@ def _joseph_numpy(volume, geometry, grid, n_steps):
         axis = np.argmax(np.abs(d), axis=1)
         rows = np.arange(len(d))
         d_axis = d[rows, axis]
-        h = (n_xyz[axis] + 1) / n_steps
-        planes = -0.5 + (np.arange(n_steps)[None, :] + 0.5) * h[:, None]  # (rays, n_steps)
+        if n_steps == "voxel-centres":  # the planes through the voxel centres m + 0.5, m < n_A
+            h = np.ones(len(d))
+            m = np.arange(int(n_xyz.max()))[None, :]
+            planes = 0.5 + m * h[:, None]
+            exists = m < n_xyz[axis][:, None]
+        else:
+            h = (n_xyz[axis] + 1) / n_steps
+            planes = -0.5 + (np.arange(n_steps)[None, :] + 0.5) * h[:, None]  # (rays, n_steps)
+            exists = True
         a = (planes - s[axis][:, None]) / d_axis[:, None]
-        inside = (a >= a_min[:, None]) & (a <= a_max[:, None])
+        inside = (a >= a_min[:, None]) & (a <= a_max[:, None]) & exists
         points = s[None, None, :] + a[..., None] * d[:, None, :]  # (rays, n_steps, xyz)
         coords = points[..., ::-1] - 0.5 + 1.0  # (z, y, x) array indices in the padded volume
         values = map_coordinates(padded, coords.reshape(-1, 3).T, order=1, mode="nearest").reshape(a.shape)
@@ -909,6 +917,48 @@ def test_joseph_matches_an_independent_plane_sampling_reference(device):
     for sampler, cpu_tol in (("texture-quads", 1e-5), ("texture-half-quads", 5e-4)):
         mixed = forward_project(x, g, grid, method="joseph", n_steps=40, device=device, sampler=sampler)
         assert np.abs(mixed - reference).max() <= (1e-2 if device != "cpu" else cpu_tol) * np.abs(reference).max()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_joseph_on_voxel_centre_planes(device):
+    """n_steps="voxel-centres" (ASTRA's rule): the independent float64 sum on the centre planes
+    of every axis, a matched pair (<A x, y> = <x, A^T y>), and closer than n_steps = n to the
+    analytic line integrals of the Shepp-Logan phantom at the dissertation's proportions (the
+    probe's problem at 64^3; benchmarks/probe_joseph_planes.py measured the centre rule 1.7 %
+    closer there, 2.2-2.5 % from 128^3 on, ASTRA's margin at 512^3 2.3 %)."""
+    from benchmarks.probe_joseph_planes import problem
+    from kernels.joseph_projection import VOXEL_CENTRES
+    from phantoms import shepp_logan_3d
+
+    assert projectors._VOXEL_CENTRES == VOXEL_CENTRES
+    rng = np.random.default_rng(8)
+    g = random_geometry(rng, n=5, shape=(9, 11), distance=40.0)
+    grid = VolumeGrid((10, 12, 9), (1.2, 0.8, 1.0), origin_mm=(-5.0, -3.0, -4.0))
+    x = rng.random(grid.shape).astype(np.float32)
+    reference = _joseph_numpy(x, g, grid, "voxel-centres")
+    got = forward_project(x, g, grid, method="joseph", n_steps="voxel-centres", device=device)
+    assert np.abs(got - reference).max() <= 2e-6 * np.abs(reference).max()
+    assert np.abs(got - forward_project(x, g, grid, method="joseph", n_steps=10, device=device)).max() > \
+        1e-3 * np.abs(reference).max()  # not the equal-step rule under another name
+    y = rng.random((g.n_views, *g.shape)).astype(np.float32)
+    back = backproject(y, g, grid, method="joseph", n_steps="voxel-centres", device=device)
+    lhs, rhs = float(np.vdot(got.astype(np.float64), y)), float(np.vdot(x.astype(np.float64), back))
+    assert abs(lhs - rhs) <= 1e-5 * abs(lhs)
+    geometry, big = problem(64, 12)
+    phantom = shepp_logan_3d(200.0)
+    volume = phantom.voxelize(big, device=device)
+    exact = phantom.line_integrals(geometry, device=device).astype(np.float64)
+
+    def error(n_steps):
+        p = forward_project(volume, geometry, big, method="joseph", n_steps=n_steps, device=device)
+        return np.linalg.norm(p - exact) / np.linalg.norm(exact)
+
+    centres, equal_steps = error("voxel-centres"), error(64)
+    assert centres < 0.99 * equal_steps, (centres, equal_steps)
+    with pytest.raises(ValueError, match="^n_steps: 'voxel-centres' is a rule of method='joseph', got method='raymarch'"):
+        forward_project(x, g, grid, method="raymarch", n_steps="voxel-centres", device=device)
+    with pytest.raises(ValueError, match=r"^n_steps: expected a positive integer or 'voxel-centres', got 'centres'"):
+        forward_project(x, g, grid, method="joseph", n_steps="centres", device=device)
 
 
 def test_joseph_finds_dominant_axes_that_only_a_few_pixels_have():

@@ -33,6 +33,7 @@ file is the same for any ``--memory``.  The output's metadata records ``noise_i0
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 
@@ -40,6 +41,16 @@ from ._common import (add_common, add_memory, analytic_phantom, check_compress, 
                       memory_budget, provenance, run_with_option_names, say)
 
 HELP = "forward-project a volume file with the geometry of a back-projector config file"
+
+
+def _steps(text: str):
+    """``--steps``: a positive integer, or ``voxel-centres``."""
+    if text == "voxel-centres":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or voxel-centres, got {text!r}") from None
 
 
 def add_arguments(parser) -> None:
@@ -57,9 +68,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--method", choices=("siddon", "raymarch", "joseph"), default="siddon",
                         help="exact intersection lengths (siddon, default), trilinear ray marching, or the same "
                              "trilinear sum on planes of each ray's dominant axis (joseph: plane copies of the volume in memory)")
-    parser.add_argument("--steps", type=int, default=None,
+    parser.add_argument("--steps", type=_steps, default=None, metavar="N",
                         help="samples per ray for --method raymarch, planes per axis for --method joseph "
-                             "(default: the projector's)")
+                             "(default: the projector's); --method joseph also takes voxel-centres (one plane "
+                             "per voxel centre, ASTRA's rule)")
     parser.add_argument("--step-mm", type=float, default=None, metavar="MM",
                         help="--method raymarch: longest step (mm) instead of --steps; each ray takes "
                              "ceil(chord / MM) steps over its chord through the volume")
@@ -167,7 +179,9 @@ def _run(args) -> int:
     inputs = [p for p in cfg.input_paths if p != cfg.projections_path] + [volume_path]
     check_output_path(output, inputs, where)
     check_compress(args, output, where)
-    if args.steps is not None and args.steps <= 0:
+    if args.steps == "voxel-centres" and args.method != "joseph":
+        raise ValueError("--steps: voxel-centres is a rule of --method joseph")
+    if isinstance(args.steps, int) and args.steps <= 0:
         raise ValueError(f"--steps: expected a positive integer, got {args.steps}")
     if args.steps is not None and args.method not in ("raymarch", "joseph"):
         raise ValueError("--steps: only used with --method raymarch or joseph")
