@@ -333,7 +333,9 @@ def test_robots_model_corrects_the_robots_errors(robots_case):
                    "see) at 32^3 of 3 mm, 20 views; raw 0.35 / 0.82 mm, since that rigid part (0.41 mm here) is "
                    "not recoverable from the images at all. Not a resolution limit: 40 views gave 0.30 / 0.27 mm, "
                    "48^3 of 2 mm 0.32 / 0.34 mm, the cost flat by the 6th round in each; the residual is across "
-                   "the rays (0.25 / 0.32 mm), not along them (0.11 / 0.05 mm) (2026-12-20)")
+                   "the rays (0.25 / 0.32 mm), not along them (0.11 / 0.05 mm); registering against the exact "
+                   "phantom volume still leaves 0.25 / 0.22 mm, and no eigenvalue cut (1e-4 to 0.1) or 15 rounds "
+                   "does better (2026-12-20)")
 def test_robots_model_recovers_positions_within_200_um(robots_case):
     nominal, actual, result = robots_case
     err = _aligned_errors(result.geometry, actual)
