@@ -351,13 +351,15 @@ def to_device(host, device: str, stage_elements: int = _STAGE_ELEMENTS):
     return dest
 
 
-def to_host(array, out=None, stage_elements: int = _STAGE_ELEMENTS) -> np.ndarray:
+def to_host(array, out=None, stage_elements: int = _STAGE_ELEMENTS, *, keep_staging: bool = True) -> np.ndarray:
     """The contents of the float32 ``wp.array`` ``array`` as a numpy array.
 
     ``out``: a C-contiguous float32 numpy array of the same size to write into (returned, with
     ``array``'s shape); else a new array (on the CPU, a view of ``array``'s memory).  From a CUDA
     device the copy goes through two pinned staging buffers, the device filling one while the
     host empties the other; it waits for the kernels queued before it on the device's stream.
+    ``keep_staging=False``: buffers of this call only, freed when it returns (a caller that
+    books its memory, as the streaming paths do), instead of the ones kept per device.
     """
     wp = init_warp()
     shape = tuple(array.shape)
@@ -380,7 +382,10 @@ def to_host(array, out=None, stage_elements: int = _STAGE_ELEMENTS) -> np.ndarra
     if flat.size <= _DIRECT_ELEMENTS:
         wp.copy(wp.array(flat, dtype=wp.float32, device="cpu", copy=False), array, count=flat.size)
         return result
-    stage = _staging(wp, str(array.device), int(stage_elements))
+    if keep_staging:
+        stage = _staging(wp, str(array.device), int(stage_elements))
+    else:
+        stage = _Staging(wp, int(stage_elements))
     stream = wp.get_stream(array.device)
     chunks = _chunks(flat.size, int(stage_elements))
 

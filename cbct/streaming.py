@@ -45,7 +45,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range
+from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range, to_host
 from .geometry import Geometry, VolumeGrid
 
 __all__ = [
@@ -592,6 +592,38 @@ def _paths(source) -> list:
     return [os.path.abspath(name)] if isinstance(name, str) else []
 
 
+# the largest pinned staging buffer a streamed download books (floats; two of them at once)
+_DOWNLOAD_STAGE_ELEMENTS = 1 << 24
+# below this many floats per buffer the staging is not worth its set-up: a plain copy instead
+_MIN_DOWNLOAD_STAGE_ELEMENTS = 1 << 16
+
+
+def _download(wp, source, dest: np.ndarray, ledger: "_Ledger") -> None:
+    """``dest[:] = source`` (a device array into a C-contiguous host array): from CUDA through
+    two pinned staging buffers booked in ``ledger`` for the copy's duration, sized to what the
+    budget leaves (a CUDA copy into pageable memory runs at ~1.3 GB/s, through pinned at
+    10-20 GB/s); a plain ``wp.copy`` on the CPU or when the budget leaves no room."""
+    elements = _DOWNLOAD_STAGE_ELEMENTS
+    if ledger.budget is not None:
+        room = ledger.budget - ledger.current[ledger._pool("host")]
+        elements = min(elements, max(0, room) // 8)
+    if source.device.is_cuda and elements >= _MIN_DOWNLOAD_STAGE_ELEMENTS and dest.flags.c_contiguous:
+        with ledger.hold("download staging", 8 * elements, "host"):
+            to_host(source, out=dest, stage_elements=elements, keep_staging=False)
+        return
+    wp.copy(_wrap_host(wp, dest), source)
+    wp.synchronize_device(source.device)
+
+
+def _host_staging(wp, shape: tuple, device) -> tuple:
+    """A float32 host buffer of ``shape`` for copies from ``device``: pinned for a CUDA device
+    (the driver's DMA reads and writes it at the bus's speed), ``(numpy view, owner)``."""
+    if wp.get_device(device).is_cuda:
+        owner = wp.empty(shape, dtype=wp.float32, device="cpu", pinned=True)
+        return owner.numpy(), owner
+    return np.zeros(shape, dtype=np.float32), None
+
+
 def _wrap_host(wp, array: np.ndarray):
     """A zero-copy CPU ``wp.array`` view of a C-contiguous float32 numpy array."""
     return wp.array(array, dtype=wp.float32, device="cpu", copy=False)
@@ -946,9 +978,9 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
     if cuda and store["where"] != "device":
         chunk_device = wp.zeros((chunk, *view_shape), dtype=wp.float32, device=device)
         ledger.take("views chunk", chunk_device.capacity, "device")
-    staging = None
+    staging = staging_owner = None
     if cuda and writer is not None:
-        staging = np.zeros((plan.staging_planes, ny, nx), dtype=np.float32)
+        staging, staging_owner = _host_staging(wp, (plan.staging_planes, ny, nx), device)
         ledger.take("staging", staging.nbytes, "host")
     mats = np.ascontiguousarray(matrices)
     n_slabs = len(plan.slabs)
@@ -975,18 +1007,17 @@ def _fdk_backprojection_phase(wp, grid, matrices, weights, plan, ledger, store, 
             with ledger.hold("kernel copy", (b - a) * kernel_copy, "device" if cuda else "host"):
                 bp.add(views, mats[a:b], weights[a:b], padded=padded)
             step(b - a, f"backprojected {b}/{n} views" + (f" into slab {s + 1}/{n_slabs}" if n_slabs > 1 else ""))
-        _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda)
+        _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda, ledger)
         del bp
 
 
-def _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda):
+def _deliver_slab(wp, volume, z0, z1, writer, result, staging, cuda, ledger):
     if not cuda:
         if writer is not None:
             writer.write(z0, volume.numpy())
         return  # a view of the result: already in place
     if result is not None:
-        wp.copy(_wrap_host(wp, result[z0:z1]), volume)
-        wp.synchronize_device(volume.device)
+        _download(wp, volume, result[z0:z1], ledger)
         return
     k = staging.shape[0]
     for p in range(0, z1 - z0, k):
@@ -1368,7 +1399,7 @@ class _ForwardRun:
             buffer = wp.zeros((chunk, self.nv, self.nu), dtype=wp.float32, device=self.device)
             self.ledger.take("views chunk", buffer.capacity, "device")
         if self.staged and writer is not None:
-            staging = np.zeros((chunk, self.nv, self.nu), dtype=np.float32)
+            staging, self.staging_owner = _host_staging(wp, (chunk, self.nv, self.nu), self.device)
             self.ledger.take("staging", staging.nbytes, "host")
         return buffer, staging
 
@@ -1381,8 +1412,7 @@ class _ForwardRun:
         wp = self.wp
         if result is not None:
             if self.staged:
-                wp.copy(_wrap_host(wp, result[a:b]), target)
-                wp.synchronize_device(self.device)
+                _download(wp, target, result[a:b], self.ledger)
             return
         if not self.staged:
             writer.write(a, target.numpy())

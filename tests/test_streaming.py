@@ -420,7 +420,19 @@ def test_streaming_on_cuda_matches_the_in_memory_paths(tmp_path):
         fdk_streaming(PROJECTIONS, GEOMETRY, GRID, memory_bytes=budget, out=got, device="cuda", stats=stats)
         assert len(stats["plan"]["slabs"]) >= 2 and stats["peak_device_bytes"] <= budget
         assert np.abs(got - whole).max() <= 1e-5 * np.abs(whole).max()
+    # no budget: the slabs come down through pinned staging (cbct.streaming._download); to a
+    # file: through the planner's host staging, pinned on CUDA
+    got = np.zeros(GRID.shape, np.float32)
+    cbct.fdk(PROJECTIONS, GEOMETRY, GRID, device="cuda", out=got)
+    assert np.abs(got - whole).max() <= 1e-5 * np.abs(whole).max()
+    cbct.fdk(PROJECTIONS, GEOMETRY, GRID, device="cuda", out=str(tmp_path / "v.raw"), memory=440_000)
+    assert np.abs(io.read_raw(tmp_path / "v.raw", GRID.shape) - whole).max() <= 1e-5 * np.abs(whole).max()
     ref = cbct.forward_project(VOLUME, GEOMETRY, GRID, device="cuda")
+    got = np.zeros(ref.shape, np.float32)
+    cbct.forward_project(VOLUME, GEOMETRY, GRID, device="cuda", out=got)
+    assert np.array_equal(bits(got), bits(ref))
+    cbct.forward_project(VOLUME, GEOMETRY, GRID, device="cuda", out=str(tmp_path / "p.raw"), memory=400_000)
+    assert np.array_equal(bits(io.read_raw(tmp_path / "p.raw", ref.shape)), bits(ref))
     stats = {}
     got = forward_project_streaming(VOLUME, GEOMETRY, GRID, memory_bytes=400_000, device="cuda", stats=stats)
     assert not stats["plan"]["resident"]

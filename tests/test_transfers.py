@@ -65,6 +65,9 @@ def test_cuda_round_trip_through_the_staging_is_exact(size, stage):
     out = np.full(size, -1.0, dtype=np.float32)
     assert np.shares_memory(to_host(dev, out=out, stage_elements=stage), out)
     np.testing.assert_array_equal(out, host_before)
+    out[:] = -1.0  # buffers of this call only (the streaming paths, which book them)
+    to_host(dev, out=out, stage_elements=stage, keep_staging=False)
+    np.testing.assert_array_equal(out, host_before)
 
 
 @needs_cuda
