@@ -327,7 +327,7 @@ def to_device(host, device: str, stage_elements: int = _STAGE_ELEMENTS):
     """
     wp = init_warp()
     host = np.ascontiguousarray(host, dtype=np.float32)
-    if device == "cpu" or not str(device).startswith("cuda"):
+    if not str(device).startswith("cuda"):
         return wp.array(host, dtype=wp.float32, device=device, copy=False)
     dest = wp.empty(host.shape, dtype=wp.float32, device=device)
     flat = host.reshape(-1)

@@ -197,6 +197,12 @@ class _Ledger:
                                f"{format_bytes(self.current[pool])} of {format_bytes(self.budget)})")
         return int(nbytes)
 
+    def room(self, where: str) -> int | None:
+        """Bytes the budget still leaves in ``where``'s pool (None: no budget)."""
+        if self.budget is None:
+            return None
+        return max(0, self.budget - self.current[self._pool(where)])
+
     def give(self, nbytes: int, where: str) -> None:
         self.current[self._pool(where)] -= int(nbytes)
 
@@ -603,10 +609,8 @@ def _download(wp, source, dest: np.ndarray, ledger: "_Ledger") -> None:
     two pinned staging buffers booked in ``ledger`` for the copy's duration, sized to what the
     budget leaves (a CUDA copy into pageable memory runs at ~1.3 GB/s, through pinned at
     10-20 GB/s); a plain ``wp.copy`` on the CPU or when the budget leaves no room."""
-    elements = _DOWNLOAD_STAGE_ELEMENTS
-    if ledger.budget is not None:
-        room = ledger.budget - ledger.current[ledger._pool("host")]
-        elements = min(elements, max(0, room) // 8)
+    room = ledger.room("host")
+    elements = _DOWNLOAD_STAGE_ELEMENTS if room is None else min(_DOWNLOAD_STAGE_ELEMENTS, room // 8)
     if source.device.is_cuda and elements >= _MIN_DOWNLOAD_STAGE_ELEMENTS and dest.flags.c_contiguous:
         with ledger.hold("download staging", 8 * elements, "host"):
             to_host(source, out=dest, stage_elements=elements, keep_staging=False)
@@ -1282,7 +1286,7 @@ def _forward_stream(
     grid = _check_grid(grid)
     if method not in ("siddon", "raymarch", "joseph"):
         raise ValueError(f"method: expected 'siddon', 'raymarch' or 'joseph', got {method!r}")
-    from .projectors import _ray_sampling
+    from .projectors import _VOXEL_CENTRES, _ray_sampling
 
     n_steps, step_mm = _ray_sampling(method, n_steps, step_mm, grid)
     sampler = _streaming_sampler(method, sampler)
@@ -1300,7 +1304,7 @@ def _forward_stream(
         from .provenance import provenance_record
 
         attrs = provenance_record(device=device, configuration={
-            "function": "cbct.forward_project", "method": method, "sampler": sampler, "n_steps": None if step_mm else ("voxel-centres" if method == "joseph" and n_steps == 0 else n_steps), "step_mm": step_mm or None,
+            "function": "cbct.forward_project", "method": method, "sampler": sampler, "n_steps": None if step_mm else ("voxel-centres" if method == "joseph" and n_steps == _VOXEL_CENTRES else n_steps), "step_mm": step_mm or None,
             "memory_bytes": plan.budget_bytes})
     ledger = _Ledger(plan.budget_bytes, plan.separate_pools)
     K = _load_kernels(device)
