@@ -16,7 +16,8 @@ a small warm-up run of the same functions):
   of rounds whose step was rejected.
 
 ``CBCT_BENCH_CALIBRATION=refine`` (or ``markers``; default both) runs only those rows, e.g. to
-fit the full-size refinement into a short device lease.
+fit the full-size refinement into a short device lease.  ``CBCT_BENCH_REFINE_CGLS=N`` gives the
+refinement N CGLS iterations after FDK per reconstruction instead of the library's default.
 """
 
 from __future__ import annotations
@@ -86,7 +87,9 @@ def _refine_row(quick: bool, device) -> dict:
                  iterations=(1, 1), device=device)
     synchronize(device)
     t0 = time.perf_counter()
-    result = refine_poses(projections, nominal, grid, levels=levels, iterations=iterations, device=device)
+    cgls_iterations = _cgls_iterations(DEFAULT_RECONSTRUCTION_ITERATIONS)
+    result = refine_poses(projections, nominal, grid, levels=levels, iterations=iterations,
+                          reconstruction_iterations=cgls_iterations, device=device)
     synchronize(device)
     seconds = time.perf_counter() - t0
     refined = m.relative_error_percent(cbct.fdk(projections, result.geometry, grid, device=device), gold, mask=mask)
@@ -96,7 +99,18 @@ def _refine_row(quick: bool, device) -> dict:
             "iterations": list(iterations), "relative_error_case6_percent": errors[6],
             "relative_error_refined_percent": refined, "relative_error_case2_percent": errors[2],
             "cost": result.cost, "start_cost": result.start_cost, "rejected_rounds": result.rejected_rounds,
-            "reconstruction_iterations": DEFAULT_RECONSTRUCTION_ITERATIONS}
+            "reconstruction_iterations": cgls_iterations}
+
+
+def _cgls_iterations(default: int) -> int:
+    import os
+
+    text = os.environ.get("CBCT_BENCH_REFINE_CGLS")
+    if text is None:
+        return default
+    if not text.isdigit():
+        raise ValueError(f"CBCT_BENCH_REFINE_CGLS: expected a non-negative integer, got {text!r}")
+    return int(text)
 
 
 ROWS = {"markers": _marker_row, "refine": _refine_row}
