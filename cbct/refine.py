@@ -452,7 +452,12 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         (raw 0.35 / 0.82 mm: the rigid part, 0.41 mm here, is invisible to the images); at 48^3 of
         2 mm, 30 views, levels 2, 1 with 4, 3 rounds, 0.28 / 0.24 mm (raw 0.42 / 0.74 mm).  Free
         per-view poses on the first made the detector error worse (1.13 -> 1.29 mm).  The 200 um
-        target is not met in these measurements.
+        target is not met in these measurements, and the images of such an object cannot give
+        it (``benchmarks/probe_refine_identifiability.py``): the voxel model's error moves the best
+        fit millimetres away (against the exact voxelised phantom, with the weakly seen
+        directions allowed to move, poses 2.4 mm from the truth fit better than the truth), so
+        those directions are held (the curvature cut); with data consistent with the voxel
+        model the fit reaches 0.15 / 0.13 mm.
     robot_joints : ``model="robots"`` only: ``(q_utr, q_pa10)``, each view's joint values
         (``(n_views, 5)`` mm / rad and ``(n_views, 6)`` rad) with which the nominal robots
         realise ``geometry`` (e.g. ``info["q_utr"]``, ``info["q_pa10"]`` of

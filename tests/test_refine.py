@@ -328,14 +328,13 @@ def test_robots_model_corrects_the_robots_errors(robots_case):
     assert pose_errors(result.geometry, actual)["detector_mm"].mean() < 0.8 * pose_errors(nominal, actual)["detector_mm"].mean()
 
 
-@pytest.mark.xfail(strict=True, reason="the 200 um target is not met by model='robots' either at the sizes measured: "
-                   "0.29 / 0.32 mm (source / detector, after the rigid motion of the whole scan the images cannot "
-                   "see) at 32^3 of 3 mm, 20 views; raw 0.35 / 0.82 mm, since that rigid part (0.41 mm here) is "
-                   "not recoverable from the images at all. Not a resolution limit: 40 views gave 0.30 / 0.27 mm, "
-                   "48^3 of 2 mm 0.32 / 0.34 mm, the cost flat by the 6th round in each; the residual is across "
-                   "the rays (0.25 / 0.32 mm), not along them (0.11 / 0.05 mm); registering against the exact "
-                   "phantom volume still leaves 0.25 / 0.22 mm, and no eigenvalue cut (1e-4 to 0.1) or 15 rounds "
-                   "does better (2026-12-20)")
+@pytest.mark.xfail(strict=True, reason="the 200 um target is not met by model='robots' either: 0.29 / 0.32 mm "
+                   "(source / detector, after the rigid motion of the whole scan the images cannot see) at 32^3 of 3 mm, "
+                   "20 views; raw 0.35 / 0.82 mm. benchmarks/probe_refine_identifiability.py (2026-12-20) shows why: the "
+                   "voxel model's own error moves the best fit millimetres from the truth (against the exact voxelised "
+                   "phantom, with the weak directions free, poses 2.4 mm away fit the analytic projections better than the "
+                   "true ones: cost 1.796e-3 vs 1.809e-3), while with projections consistent with the voxel model the same "
+                   "refinement reaches 0.15 / 0.13 mm; 40 views, 48^3 of 2 mm or a 192 mm phantom do no better")
 def test_robots_model_recovers_positions_within_200_um(robots_case):
     nominal, actual, result = robots_case
     err = _aligned_errors(result.geometry, actual)

@@ -1,0 +1,158 @@
+"""Why marker-free refinement does not recover the robots' positions to 200 um (issue 26).
+
+``python -m benchmarks.probe_refine_identifiability [--json OUT]`` (2-core CPU: ~2 min).
+
+The scan of ``tests/test_refine.py``'s ``robots_case``: a 96 mm Shepp-Logan phantom (32^3 voxels
+of 3 mm), the robots' short arc (20 views, the reference detector binned 6x), the views made by
+DH deviations of an uncalibrated robot's size (+-0.3 mm, +-0.05 deg, seed 1), refined with
+``model="robots"`` (one level).  Each row gives the mean source / detector position errors after
+the one rigid motion of the whole scan that the images cannot see, and the refinement's cost (the
+misfit of the projections against the reconstruction from the poses, low-passed by ``smooth_px``,
+relative to the projections' norm) at the refined poses and at the true ones:
+
+* the analytic projections (the phantom's exact line integrals), the volume reconstructed from the
+  poses (what ``refine_poses`` does), with the directions of the DH deviations whose curvature is
+  under 1e-2 (the default), 1e-3 and 1e-4 of the largest left unmoved;
+* the analytic projections against the exact voxelised phantom (``reference_volume``): no
+  reconstruction, only the voxel model's own error;
+* projections *consistent with the voxel model* (Joseph projections of the voxelised phantom
+  through the true poses) against that volume: no model error at all.
+
+The reading (``benchmarks/RESULTS.md``): where the model is exact the same refinement converges
+towards the truth (under 200 um once the weak directions are allowed to move); with the analytic
+projections poses millimetres away fit the images as well as the truth, or better.  The positions
+are then limited by the voxel model's error, not by the optimiser.
+
+The curvature cut is ``cbct.refine._ROBOT_SVD_CUT``, a module constant; this probe sets it for its
+own rows and puts it back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from contextlib import contextmanager
+
+import numpy as np
+
+SMOOTH_PX = 1.0
+
+
+@contextmanager
+def _svd_cut(value):
+    import cbct.refine as refine
+
+    saved = refine._ROBOT_SVD_CUT
+    refine._ROBOT_SVD_CUT = value
+    try:
+        yield
+    finally:
+        refine._ROBOT_SVD_CUT = saved
+
+
+def _scan():
+    """The robots' arc scan of tests/test_refine.py (_arc_scan, _robot_truth)."""
+    import cbct
+    from cbct.study import StudyConfig, nominal_scan
+    from robots.errors import robot_derived_poses
+
+    nominal, grid = nominal_scan(StudyConfig(size=32, slices=None, views=20, seeds=1, mtf=False, trajectory="arc",
+                                             phantom="shepp-logan", voxel_size_mm=3.0,
+                                             pixel_pitch_mm=(0.388 * 6, 0.776 * 6)))
+    Ts, Td, info = robot_derived_poses(nominal.source, nominal.detector, nominal.u, nominal.v, seed=1, encoder=False,
+                                       dh_residual_mm=0.3, dh_residual_deg=0.05)
+    actual = cbct.Geometry.from_poses(Ts, Td, nominal.shape, nominal.pixel_pitch_mm)
+    return nominal, grid, actual, (info["q_utr"], info["q_pa10"])
+
+
+def _aligned_errors(geometry, actual) -> tuple[float, float]:
+    """Mean source / detector position errors (mm) after the best rigid motion of the whole scan."""
+    from cbct.marker_calibration import pose_errors
+
+    a = np.vstack([geometry.source, geometry.detector])
+    b = np.vstack([actual.source, actual.detector])
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    err = pose_errors(geometry.transformed(R, cb - R @ ca), actual)
+    return float(err["source_mm"].mean()), float(err["detector_mm"].mean())
+
+
+def _cost(projections, geometry, grid, volume, smooth_px) -> float:
+    """refine_poses' cost at level 1: the low-passed misfit against ``volume`` (None: FDK then
+    the default CGLS iterations from ``geometry``), relative to the projections' norm."""
+    from scipy.ndimage import gaussian_filter
+
+    import cbct
+    from cbct.operator import Projector
+    from cbct.refine import DEFAULT_RECONSTRUCTION_ITERATIONS
+
+    A = Projector(geometry, grid, "joseph", device="cpu")
+    if volume is None:
+        volume = cbct.fdk(projections, geometry, grid, filter="hann", device="cpu")
+        volume = cbct.cgls(A, projections, iterations=DEFAULT_RECONSTRUCTION_ITERATIONS, x0=volume).volume
+    r = A(volume) - projections
+    if smooth_px > 0:
+        r = gaussian_filter(r, (0.0, smooth_px, smooth_px), mode="constant")
+    return float(np.sum(r.astype(np.float64) ** 2) / np.sum(projections.astype(np.float64) ** 2))
+
+
+def run() -> list[dict]:
+    from cbct.operator import Projector
+    from cbct.refine import refine_poses
+    from phantoms import shepp_logan_3d
+
+    nominal, grid, actual, joints = _scan()
+    phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
+    analytic = phantom.line_integrals(actual, device="cpu")
+    voxels = phantom.voxelize(grid, device="cpu")
+    consistent = Projector(actual, grid, "joseph", device="cpu")(voxels)
+    rows = []
+    source0, detector0 = _aligned_errors(nominal, actual)
+    rows.append({"name": "nominal poses (before)", "source_mm": source0, "detector_mm": detector0})
+    cases = [("analytic data, reconstructed volume", analytic, None, cut, 6, SMOOTH_PX) for cut in (1e-2, 1e-3, 1e-4)]
+    cases += [("analytic data, reconstructed volume", analytic, None, 1e-4, 6, 3.0),
+              ("analytic data, exact voxelised volume", analytic, voxels, 1e-2, 6, SMOOTH_PX),
+              ("analytic data, exact voxelised volume", analytic, voxels, 1e-6, 12, SMOOTH_PX),
+              ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-2, 8, SMOOTH_PX),
+              ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-6, 12, SMOOTH_PX),
+              ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-6, 30, SMOOTH_PX)]
+    for name, data, volume, cut, rounds, smooth_px in cases:
+        t0 = time.perf_counter()
+        with _svd_cut(cut):
+            result = refine_poses(data, nominal, grid, model="robots", robot_joints=joints, levels=(1,),
+                                  iterations=(rounds,), reference_volume=volume, smooth_px=smooth_px, device="cpu")
+        seconds = time.perf_counter() - t0
+        source, detector = _aligned_errors(result.geometry, actual)
+        rows.append({"name": name, "curvature_cut": cut, "rounds": rounds, "smooth_px": smooth_px, "seconds": seconds,
+                     "source_mm": source, "detector_mm": detector,
+                     "cost_refined": _cost(data, result.geometry, grid, volume, smooth_px),
+                     "cost_recorded": result.cost[-1], "cost_truth": _cost(data, actual, grid, volume, smooth_px)})
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.probe_refine_identifiability", description=__doc__.split("\n")[0])
+    parser.add_argument("--json", metavar="OUT", help="write the rows to this JSON file")
+    args = parser.parse_args(argv)
+    rows = run()
+    print(f"{'case':46s} {'cut':>6s} {'rounds':>6s} {'smooth':>6s} {'source':>8s} {'detector':>8s} {'cost refined':>13s} "
+          f"{'cost truth':>11s}")
+    for r in rows:
+        if "cost_truth" in r:
+            settings = f"{r['curvature_cut']:6.0e} {r['rounds']:6d} {r['smooth_px']:4.1f}px"
+            costs = f"{r['cost_refined']:13.4e} {r['cost_truth']:11.4e}"
+        else:
+            settings, costs = f"{'-':>6s} {'-':>6s} {'-':>6s}", ""
+        print(f"{r['name']:46s} {settings} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm {costs}")
+    if args.json:
+        from cbct.atomic import atomic_write
+
+        with atomic_write(args.json, "w") as f:
+            json.dump({"rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
