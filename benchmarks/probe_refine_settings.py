@@ -9,7 +9,8 @@ full size); refined with levels 2, 1 and 3, 2 rounds, then each variant's change
 JSON line per variant: the relative errors against the gold standard (error-free FDK) of case 2,
 case 6 and case 6 refined, the ratio to case 2, the cost per round and the mean detector position
 error after.  Measured on 2026-12-20 (``benchmarks/NOTES-gpu.md``): base 17.95% (case 2 6.67%),
-cg10 16.05%, tilts 17.11%, smooth0 16.99%, it64 21.08%, smooth2 21.72%, src 21.38%, l421 23.00%.
+cg10 16.05%, cg20 14.60%, cg10-tilts 17.37%, cg10-smooth0 16.92%, tilts 17.11%, smooth0 16.99%,
+it64 21.08%, smooth2 21.72%, src 21.38%, l421 23.00%.
 """
 
 from __future__ import annotations
@@ -21,6 +22,10 @@ import time
 VARIANTS = {
     "base": {},
     "cg10": dict(reconstruction_iterations=10),
+    "cg20": dict(reconstruction_iterations=20),
+    "cg10-tilts": dict(reconstruction_iterations=10, parameters=("detector_u", "detector_v", "detector_roll", "detector_n",
+                                                                 "detector_tilt_u", "detector_tilt_v")),
+    "cg10-smooth0": dict(reconstruction_iterations=10, smooth_px=0.0),
     "tilts": dict(parameters=("detector_u", "detector_v", "detector_roll", "detector_n", "detector_tilt_u",
                               "detector_tilt_v")),
     "src": dict(parameters=("detector_u", "detector_v", "detector_roll", "detector_n", "source_u", "source_v")),
