@@ -434,7 +434,8 @@ def refine_poses(projections, geometry: Geometry, grid: VolumeGrid, *, parameter
         4 mm with the dissertation's detector binned 8x (126 x 46, 90 views, levels 2, 1 with 3, 2
         rounds; unrefined 28.9% against the gold standard, case 2 6.7%): refined 25.6% with 0
         iterations (the cost check below rejecting most rounds; 43.7% before it), 21.1% with 2,
-        18.0% with 5, 16.1% with 10 (33, 52, 81 and 224 s on 2 shared CPU cores).  Masking instead the
+        18.0% with 5, 16.1% with 10 (33, 52, 81 and 224 s on 2 shared CPU cores), 14.6% with 20
+        (``benchmarks/probe_refine_settings.py``; 90 s on 2 unshared cores, 31 s with 5).  Masking instead the
         pixels whose rays cross voxels outside the field of view did not help (21.3% with 5).  At 128^3 of 2 mm
         with the detector binned 4x (253 x 93, 90 views, levels 2, 1 with 3, 1 rounds; the coarse
         level of the full-size run): 38.5% before, 21.2% after with 5 (case 2 11.0%; 694 s).
