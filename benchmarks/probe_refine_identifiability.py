@@ -16,7 +16,9 @@ relative to the projections' norm) at the refined poses and at the true ones:
 * the analytic projections against the exact voxelised phantom (``reference_volume``): no
   reconstruction, only the voxel model's own error;
 * projections *consistent with the voxel model* (Joseph projections of the voxelised phantom
-  through the true poses) against that volume: no model error at all.
+  through the true poses), reconstructed from the poses (the reconstruction's own misfit left:
+  FDK and 5 CGLS iterations from a 200-degree arc do not reproduce the data) and against that
+  volume (no model error at all).
 
 The reading (``benchmarks/RESULTS.md``): where the model is exact the same refinement converges
 towards the truth (under 200 um once the weak directions are allowed to move); with the analytic
@@ -115,6 +117,8 @@ def run() -> list[dict]:
     cases += [("analytic data, reconstructed volume", analytic, None, 1e-4, 6, 3.0),
               ("analytic data, exact voxelised volume", analytic, voxels, 1e-2, 6, SMOOTH_PX),
               ("analytic data, exact voxelised volume", analytic, voxels, 1e-6, 12, SMOOTH_PX),
+              ("voxel-consistent data, reconstructed volume", consistent, None, 1e-2, 8, SMOOTH_PX),
+              ("voxel-consistent data, reconstructed volume", consistent, None, 1e-6, 12, SMOOTH_PX),
               ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-2, 8, SMOOTH_PX),
               ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-6, 12, SMOOTH_PX),
               ("voxel-consistent data, exact voxelised volume", consistent, voxels, 1e-6, 30, SMOOTH_PX)]
