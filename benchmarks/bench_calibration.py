@@ -62,17 +62,16 @@ def _marker_row(quick: bool, device) -> dict:
             "balls_used_min": int(cal.detections.n_used.min())}
 
 
-def _refine_row(quick: bool, device) -> dict:
+def case_6_scan(nominal, grid, device):
+    """Case 6 (seed 0) of the modified Shepp-Logan phantom filling ``grid``, as the refinement rows
+    score it: ``(phantom, gold, mask, errors, actual, projections)`` -- the gold standard (FDK of
+    the error-free projections), the field-of-view mask, the unrefined relative errors (%) of
+    cases 2 and 6 against it, and case 6's actual poses and exact projections."""
     import cbct
     from cbct import metrics as m
-    from cbct.refine import DEFAULT_RECONSTRUCTION_ITERATIONS, refine_poses
-    from cbct.study import StudyConfig, nominal_scan
     from cbct.study import actual_geometry
     from phantoms import shepp_logan_3d
 
-    config = StudyConfig(size=48, views=60, seeds=1, mtf=False) if quick else StudyConfig.full(seeds=1, mtf=False)
-    nominal, grid = nominal_scan(config)
-    levels, iterations = ((2, 1), (4, 2)) if quick else ((4, 2, 1), (4, 2, 1))
     phantom = shepp_logan_3d(fov_mm=grid.nx * grid.voxel_size_mm[0])
     mask = m.fov_mask(grid, nominal, margin_px=1.0)
     gold = cbct.fdk(phantom.line_integrals(nominal, device=device), nominal, grid, device=device)
@@ -81,6 +80,19 @@ def _refine_row(quick: bool, device) -> dict:
         actual, _ = actual_geometry(_case(n), nominal, 0)
         projections = phantom.line_integrals(actual, device=device)
         errors[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device=device), gold, mask=mask)
+    return phantom, gold, mask, errors, actual, projections
+
+
+def _refine_row(quick: bool, device) -> dict:
+    import cbct
+    from cbct import metrics as m
+    from cbct.refine import DEFAULT_RECONSTRUCTION_ITERATIONS, refine_poses
+    from cbct.study import StudyConfig, nominal_scan
+
+    config = StudyConfig(size=48, views=60, seeds=1, mtf=False) if quick else StudyConfig.full(seeds=1, mtf=False)
+    nominal, grid = nominal_scan(config)
+    levels, iterations = ((2, 1), (4, 2)) if quick else ((4, 2, 1), (4, 2, 1))
+    phantom, gold, mask, errors, _, projections = case_6_scan(nominal, grid, device)
     # warm-up: the same kernels on a tiny problem
     tiny_nominal, tiny_grid = nominal_scan(StudyConfig(size=16, views=8, seeds=1, mtf=False))
     refine_poses(phantom.line_integrals(tiny_nominal, device=device), tiny_nominal, tiny_grid, levels=(2, 1),

@@ -38,11 +38,11 @@ VARIANTS = {
 
 def main(argv=None) -> int:
     import cbct
+    from benchmarks.bench_calibration import case_6_scan
     from cbct import metrics as m
     from cbct.marker_calibration import pose_errors
     from cbct.refine import refine_poses
-    from cbct.study import StudyConfig, actual_geometry, default_cases, nominal_scan
-    from phantoms import shepp_logan_3d
+    from cbct.study import StudyConfig, nominal_scan
 
     names = sys.argv[1:] if argv is None else argv
     unknown = [n for n in names if n not in VARIANTS]
@@ -52,15 +52,7 @@ def main(argv=None) -> int:
     config = StudyConfig(size=64, slices=None, voxel_size_mm=4.0, views=90, detector=(374 // 8, 1014 // 8),
                          pixel_pitch_mm=(0.388 * 8, 0.776 * 8), seeds=1, mtf=False)
     nominal, grid = nominal_scan(config)
-    phantom = shepp_logan_3d(fov_mm=256.0)
-    mask = m.fov_mask(grid, nominal, margin_px=1.0)
-    gold = cbct.fdk(phantom.line_integrals(nominal, device="cpu"), nominal, grid, device="cpu")
-    cases = {c.number: c for c in default_cases()}
-    error = {}
-    for n in (2, 6):
-        actual, _ = actual_geometry(cases[n], nominal, 0)
-        projections = phantom.line_integrals(actual, device="cpu")
-        error[n] = m.relative_error_percent(cbct.fdk(projections, nominal, grid, device="cpu"), gold, mask=mask)
+    _, gold, mask, error, actual, projections = case_6_scan(nominal, grid, "cpu")
     for name in names:
         options = dict(levels=(2, 1), iterations=(3, 2))
         options.update(VARIANTS[name])
