@@ -72,12 +72,7 @@ def _aligned_errors(geometry, actual) -> tuple[float, float]:
     """Mean source / detector position errors (mm) after the best rigid motion of the whole scan."""
     from cbct.marker_calibration import pose_errors
 
-    a = np.vstack([geometry.source, geometry.detector])
-    b = np.vstack([actual.source, actual.detector])
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-    err = pose_errors(geometry.transformed(R, cb - R @ ca), actual)
+    err = pose_errors(geometry, actual, align="rigid")
     return float(err["source_mm"].mean()), float(err["detector_mm"].mean())
 
 

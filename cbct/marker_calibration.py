@@ -528,16 +528,34 @@ def _fit_poses(centres, x, valid, nominal: Geometry, start):
     return Geometry(source, detector, u, v, nominal.shape), err_fit
 
 
-def pose_errors(estimate: Geometry, truth: Geometry) -> dict:
+def pose_errors(estimate: Geometry, truth: Geometry, *, align: str | None = None) -> dict:
     """Per-view differences between two geometries of the same views.
 
     Returns ``source_mm`` and ``detector_mm`` (n_views,) distances between the source positions
     and between the detector centres, and ``orientation_deg`` (n_views,) the angle of the
     rotation taking one detector frame (unit u, unit v, normal) to the other.
+
+    ``align="rigid"`` first moves ``estimate`` by the one rigid motion of the whole scan that
+    best fits its source and detector centres to ``truth``'s (least squares, Kabsch): the
+    comparison for a geometry estimated from images of an unknown object, which cannot see a
+    motion of scanner and object together.  The motion is returned too, as ``rotation`` (3x3)
+    and ``translation_mm`` (3,), with ``x -> rotation @ x + translation_mm``.
     """
     estimate, truth = _check_geometry(estimate), _check_geometry(truth)
     if estimate.n_views != truth.n_views:
         raise ValueError(f"truth: expected {estimate.n_views} views, got {truth.n_views}")
+    if align not in (None, "rigid"):
+        raise ValueError(f"align: expected None or 'rigid', got {align!r}")
+    motion = {}
+    if align == "rigid":
+        a = np.vstack([estimate.source, estimate.detector])
+        b = np.vstack([truth.source, truth.detector])
+        ca, cb = a.mean(axis=0), b.mean(axis=0)
+        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+        # the sign keeps a rotation (no reflection) when the centres lie close to a plane
+        R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+        motion = {"rotation": R, "translation_mm": cb - R @ ca}
+        estimate = estimate.transformed(R, motion["translation_mm"])
 
     def frames(g):
         uh = g.u / np.linalg.norm(g.u, axis=1)[:, None]
@@ -550,4 +568,5 @@ def pose_errors(estimate: Geometry, truth: Geometry) -> dict:
         "source_mm": np.linalg.norm(estimate.source - truth.source, axis=1),
         "detector_mm": np.linalg.norm(estimate.detector - truth.detector, axis=1),
         "orientation_deg": np.degrees(np.arccos(cos)),
+        **motion,
     }

@@ -135,3 +135,35 @@ def test_marker_calibration_of_a_study_scan():
     assert np.allclose(transfer_poses(full(actual), nominal, full(nominal)).to_cone_vec(), actual.to_cone_vec())
     with pytest.raises(ValueError, match="target_nominal"):
         transfer_poses(full(actual), nominal[:4], full(nominal))
+
+
+def test_pose_errors_align_rigid_is_the_least_squares_motion_of_the_whole_scan():
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    truth = cbct.circular_geometry(np.linspace(0, 2 * np.pi, 24, endpoint=False), 500.0, 1000.0, 1.0, (20, 28))
+    R = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    t = np.array([5.0, -3.0, 2.0])
+    # a pure motion of the whole scan: nothing left after the alignment, the motion undone
+    moved = truth.transformed(R, t)
+    assert pose_errors(moved, truth)["source_mm"].min() > 5.0
+    e = pose_errors(moved, truth, align="rigid")
+    for key in ("source_mm", "detector_mm", "orientation_deg"):
+        assert np.abs(e[key]).max() < 1e-6, key
+    assert np.allclose(e["rotation"], R.T, atol=1e-12) and np.allclose(e["translation_mm"], -R.T @ t, atol=1e-9)
+    # per-view errors as well: the motion found is the one a general least-squares fit finds
+    rng = np.random.default_rng(3)
+    jittered = truth.with_poses(source=truth.source + rng.normal(0, 0.5, truth.source.shape),
+                                detector=truth.detector + rng.normal(0, 0.5, truth.detector.shape)).transformed(R, t)
+    e = pose_errors(jittered, truth, align="rigid")
+    a = np.vstack([jittered.source, jittered.detector])
+    b = np.vstack([truth.source, truth.detector])
+    fit = least_squares(lambda p: (a @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:] - b).ravel(),
+                        np.concatenate([Rotation.from_matrix(R.T).as_rotvec() * 0.9, np.zeros(3)]), xtol=1e-14,
+                        ftol=1e-14, gtol=1e-14)
+    assert np.allclose(e["rotation"], Rotation.from_rotvec(fit.x[:3]).as_matrix(), atol=1e-9)
+    assert np.allclose(e["translation_mm"], fit.x[3:], atol=1e-6)
+    residual = np.sqrt((fit.fun.reshape(-1, 3) ** 2).sum(axis=1))
+    assert np.allclose(e["source_mm"], residual[:24], atol=1e-6) and np.allclose(e["detector_mm"], residual[24:], atol=1e-6)
+    with pytest.raises(ValueError, match=r"^align: expected None or 'rigid', got 'affine'$"):
+        pose_errors(moved, truth, align="affine")

@@ -243,17 +243,6 @@ def _robot_truth(nominal, seed=1):
     return cbct.Geometry.from_poses(Ts, Td, nominal.shape, nominal.pixel_pitch_mm), info, truth
 
 
-def _aligned_errors(geometry, actual):
-    """pose_errors after the one rigid motion of the whole scan (Kabsch on every source and
-    detector centre) that best fits it to ``actual``: the part the images can fix."""
-    a = np.vstack([geometry.source, geometry.detector])
-    b = np.vstack([actual.source, actual.detector])
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-    return pose_errors(geometry.transformed(R, cb - R @ ca), actual)
-
-
 def test_robot_kinematics_are_the_robots_error_model():
     """RobotKinematics' views at the true deviations are robots.errors.robot_derived_poses'
     actual views; its Jacobian and gauge match finite motions to first order."""
@@ -322,7 +311,7 @@ def test_robots_model_corrects_the_robots_errors(robots_case):
     nominal, actual, result = robots_case
     _assert_cost_never_rises(result)
     assert result.model == "robots" and result.corrections.shape == (50,) and len(result.parameters) == 50
-    before, after = _aligned_errors(nominal, actual), _aligned_errors(result.geometry, actual)
+    before, after = (pose_errors(g, actual, align="rigid") for g in (nominal, result.geometry))
     for key in ("source_mm", "detector_mm"):
         assert after[key].mean() < 0.6 * before[key].mean(), key
     assert pose_errors(result.geometry, actual)["detector_mm"].mean() < 0.8 * pose_errors(nominal, actual)["detector_mm"].mean()
@@ -337,5 +326,5 @@ def test_robots_model_corrects_the_robots_errors(robots_case):
                    "refinement reaches 0.15 / 0.13 mm; 40 views, 48^3 of 2 mm or a 192 mm phantom do no better")
 def test_robots_model_recovers_positions_within_200_um(robots_case):
     nominal, actual, result = robots_case
-    err = _aligned_errors(result.geometry, actual)
+    err = pose_errors(result.geometry, actual, align="rigid")
     assert err["source_mm"].mean() < 0.2 and err["detector_mm"].mean() < 0.2
