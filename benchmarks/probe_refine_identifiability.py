@@ -23,7 +23,10 @@ relative to the projections' norm) at the refined poses and at the true ones:
 The reading (``benchmarks/RESULTS.md``): where the model is exact the same refinement converges
 towards the truth (under 200 um once the weak directions are allowed to move); with the analytic
 projections poses millimetres away fit the images as well as the truth, or better.  The positions
-are then limited by the voxel model's error, not by the optimiser.
+are then limited by the voxel model's error, not by the optimiser.  A second table splits each
+row's error by direction (:func:`_residual_split`): what the default refinement leaves is chiefly
+each view's small rotation about the isocentre, whose imprint on the images is a few hundredths
+of a pixel.
 
 The curvature cut is ``cbct.refine._ROBOT_SVD_CUT``, a module constant; this probe sets it for its
 own rows and puts it back.
@@ -76,6 +79,39 @@ def _aligned_errors(geometry, actual) -> tuple[float, float]:
     return float(err["source_mm"].mean()), float(err["detector_mm"].mean())
 
 
+def _residual_split(geometry, actual, radius_mm: float) -> dict:
+    """Where the position error left after the rigid alignment lies, view by view, in the frame of
+    the view's central ray: along the ray, and across it split into the small rotation of the
+    view about the isocentre (the source moves by a, the detector centre by -(M - 1) a, M the
+    magnification) and the rest.  The rotation turns the view direction by |a| / SOD: it moves
+    the image of a point ``radius_mm`` from the isocentre by that angle x radius x M, which is
+    what the images can see of it; the rest shifts the whole image and is seen at once."""
+    from cbct.marker_calibration import pose_errors
+
+    err = pose_errors(geometry, actual, align="rigid")
+    moved = geometry.transformed(err["rotation"], err["translation_mm"])
+    ray = actual.detector - actual.source
+    sdd = np.linalg.norm(ray, axis=1)
+    ray /= sdd[:, None]
+    sod = np.linalg.norm(actual.source, axis=1)  # the isocentre at the origin (SPEC)
+    m = sdd / sod
+    ds, dd = moved.source - actual.source, moved.detector - actual.detector
+    across_s = ds - np.sum(ds * ray, axis=1)[:, None] * ray
+    across_d = dd - np.sum(dd * ray, axis=1)[:, None] * ray
+    # least squares of the across parts onto the mode (a, -(M - 1) a)
+    a = (across_s - (m - 1)[:, None] * across_d) / (1 + (m - 1) ** 2)[:, None]
+    angle = np.linalg.norm(a, axis=1) / sod
+    pitch = np.linalg.norm(actual.u, axis=1)
+    return {"along_ray_source_mm": float(np.abs(np.sum(ds * ray, axis=1)).mean()),
+            "along_ray_detector_mm": float(np.abs(np.sum(dd * ray, axis=1)).mean()),
+            "view_rotation_source_mm": float(np.linalg.norm(a, axis=1).mean()),
+            "view_rotation_deg": float(np.degrees(angle).mean()),
+            "view_rotation_image_px": float((angle * radius_mm * m / pitch).mean()),
+            "other_across_source_mm": float(np.linalg.norm(across_s - a, axis=1).mean()),
+            "other_across_detector_mm": float(np.linalg.norm(across_d + (m - 1)[:, None] * a, axis=1).mean()),
+            "image_shift_px": float((np.linalg.norm(across_s * (1 - m)[:, None] - across_d, axis=1) / pitch).mean())}
+
+
 def _cost(projections, geometry, grid, volume, smooth_px) -> float:
     """refine_poses' cost at level 1: the low-passed misfit against ``volume`` (None: FDK then
     the default CGLS iterations from ``geometry``), relative to the projections' norm."""
@@ -107,7 +143,9 @@ def run() -> list[dict]:
     consistent = Projector(actual, grid, "joseph", device="cpu")(voxels)
     rows = []
     source0, detector0 = _aligned_errors(nominal, actual)
-    rows.append({"name": "nominal poses (before)", "source_mm": source0, "detector_mm": detector0})
+    radius_mm = grid.nx * grid.voxel_size_mm[0] / 2
+    rows.append({"name": "nominal poses (before)", "source_mm": source0, "detector_mm": detector0,
+                 **_residual_split(nominal, actual, radius_mm)})
     cases = [("analytic data, reconstructed volume", analytic, None, cut, 6, SMOOTH_PX) for cut in (1e-2, 1e-3, 1e-4)]
     cases += [("analytic data, reconstructed volume", analytic, None, 1e-4, 6, 3.0),
               ("analytic data, exact voxelised volume", analytic, voxels, 1e-2, 6, SMOOTH_PX),
@@ -125,7 +163,7 @@ def run() -> list[dict]:
         seconds = time.perf_counter() - t0
         source, detector = _aligned_errors(result.geometry, actual)
         rows.append({"name": name, "curvature_cut": cut, "rounds": rounds, "smooth_px": smooth_px, "seconds": seconds,
-                     "source_mm": source, "detector_mm": detector,
+                     "source_mm": source, "detector_mm": detector, **_residual_split(result.geometry, actual, radius_mm),
                      "cost_refined": _cost(data, result.geometry, grid, volume, smooth_px),
                      "cost_recorded": result.cost[-1], "cost_truth": _cost(data, actual, grid, volume, smooth_px)})
     return rows
@@ -145,6 +183,13 @@ def main(argv=None) -> int:
         else:
             settings, costs = f"{'-':>6s} {'-':>6s} {'-':>6s}", ""
         print(f"{r['name']:46s} {settings} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm {costs}")
+    print(f"\n{'case (same order): error left after the rigid alignment, by direction':72s}")
+    print(f"{'along ray s/d':>14s} {'view rotation (s)':>18s} {'its image':>10s} {'other across s/d':>17s} "
+          f"{'image shift':>11s}")
+    for r in rows:
+        print(f"{r['along_ray_source_mm']:6.3f}/{r['along_ray_detector_mm']:.3f}mm "
+              f"{r['view_rotation_source_mm']:7.3f}mm {r['view_rotation_deg']:6.4f}deg {r['view_rotation_image_px']:8.4f}px "
+              f"{r['other_across_source_mm']:7.3f}/{r['other_across_detector_mm']:.3f}mm {r['image_shift_px']:9.4f}px")
     if args.json:
         from cbct.atomic import atomic_write
 

@@ -323,7 +323,8 @@ def test_robots_model_corrects_the_robots_errors(robots_case):
                    "voxel model's own error moves the best fit millimetres from the truth (against the exact voxelised "
                    "phantom, with the weak directions free, poses 2.4 mm away fit the analytic projections better than the "
                    "true ones: cost 1.796e-3 vs 1.809e-3), while with projections consistent with the voxel model the same "
-                   "refinement reaches 0.15 / 0.13 mm; 40 views, 48^3 of 2 mm or a 192 mm phantom do no better")
+                   "refinement reaches 0.15 / 0.13 mm; 40 views, 48^3 of 2 mm or a 192 mm phantom do no better. What is left "
+                   "is chiefly each view turned about the object by 0.026 deg, 1.7% of a pixel at the phantom's edge")
 def test_robots_model_recovers_positions_within_200_um(robots_case):
     nominal, actual, result = robots_case
     err = pose_errors(result.geometry, actual, align="rigid")
