@@ -26,7 +26,8 @@ projections poses millimetres away fit the images as well as the truth, or bette
 are then limited by the voxel model's error, not by the optimiser.  A second table splits each
 row's error by direction (:func:`_residual_split`): what the default refinement leaves is chiefly
 each view's small rotation about the isocentre, whose imprint on the images is a few hundredths
-of a pixel.
+of a pixel.  Two last rows split the study's case 6 errors themselves (seed 0, no refinement) at
+the size of its test in ``tests/test_refine.py`` and at the dissertation's size.
 
 The curvature cut is ``cbct.refine._ROBOT_SVD_CUT``, a module constant; this probe sets it for its
 own rows and puts it back.
@@ -85,7 +86,8 @@ def _residual_split(geometry, actual, radius_mm: float) -> dict:
     view about the isocentre (the source moves by a, the detector centre by -(M - 1) a, M the
     magnification) and the rest.  The rotation turns the view direction by |a| / SOD: it moves
     the image of a point ``radius_mm`` from the isocentre by that angle x radius x M, which is
-    what the images can see of it; the rest shifts the whole image and is seen at once."""
+    what the images can see of it; the rest shifts the whole image and is seen at once.  Along
+    the ray the magnification changes: ``along_ray_image_px`` is how far that moves the same point."""
     from cbct.marker_calibration import pose_errors
 
     err = pose_errors(geometry, actual, align="rigid")
@@ -102,8 +104,14 @@ def _residual_split(geometry, actual, radius_mm: float) -> dict:
     a = (across_s - (m - 1)[:, None] * across_d) / (1 + (m - 1) ** 2)[:, None]
     angle = np.linalg.norm(a, axis=1) / sod
     pitch = np.linalg.norm(actual.u, axis=1)
-    return {"along_ray_source_mm": float(np.abs(np.sum(ds * ray, axis=1)).mean()),
-            "along_ray_detector_mm": float(np.abs(np.sum(dd * ray, axis=1)).mean()),
+    # along the ray, the magnification M = SDD / SOD changes (the source moving along the ray
+    # shortens both distances, the detector lengthens SDD): the image of that point moves by
+    # radius x dM
+    along_s, along_d = np.sum(ds * ray, axis=1), np.sum(dd * ray, axis=1)
+    d_magnification = m * ((along_d - along_s) / sdd + along_s / sod)
+    return {"along_ray_source_mm": float(np.abs(along_s).mean()),
+            "along_ray_detector_mm": float(np.abs(along_d).mean()),
+            "along_ray_image_px": float((np.abs(d_magnification) * radius_mm / pitch).mean()),
             "view_rotation_source_mm": float(np.linalg.norm(a, axis=1).mean()),
             "view_rotation_deg": float(np.degrees(angle).mean()),
             "view_rotation_image_px": float((angle * radius_mm * m / pitch).mean()),
@@ -169,14 +177,34 @@ def run() -> list[dict]:
     return rows
 
 
+def case_6_split() -> list[dict]:
+    """The study's case 6 (seed 0, no refinement): how its errors split by direction at the size
+    of ``tests/test_refine.py``'s case-6 test and at the dissertation's size."""
+    from cbct.study import StudyConfig, actual_geometry, default_cases, nominal_scan
+
+    case = {c.number: c for c in default_cases()}[6]
+    rows = []
+    for name, config in (("case 6, 48x48x32 of 0.5 mm, 60 views", StudyConfig(size=48, views=60, seeds=1, mtf=False)),
+                         ("case 6, full size", StudyConfig.full(seeds=1, mtf=False))):
+        nominal, grid = nominal_scan(config)
+        actual, _ = actual_geometry(case, nominal, 0)
+        source, detector = _aligned_errors(nominal, actual)
+        rows.append({"name": name, "source_mm": source, "detector_mm": detector,
+                     **_residual_split(nominal, actual, grid.nx * grid.voxel_size_mm[0] / 2)})
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.probe_refine_identifiability", description=__doc__.split("\n")[0])
     parser.add_argument("--json", metavar="OUT", help="write the rows to this JSON file")
     args = parser.parse_args(argv)
-    rows = run()
+    rows = run() + case_6_split()
     print(f"{'case':46s} {'cut':>6s} {'rounds':>6s} {'smooth':>6s} {'source':>8s} {'detector':>8s} {'cost refined':>13s} "
           f"{'cost truth':>11s}")
     for r in rows:
+        if "along_ray_image_px" in r and "rounds" not in r and r["name"].startswith("case 6"):
+            print(f"{r['name']:46s} {'(the errors themselves, no refinement)':>22s} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm")
+            continue
         if "cost_truth" in r:
             settings = f"{r['curvature_cut']:6.0e} {r['rounds']:6d} {r['smooth_px']:4.1f}px"
             costs = f"{r['cost_refined']:13.4e} {r['cost_truth']:11.4e}"
@@ -184,10 +212,10 @@ def main(argv=None) -> int:
             settings, costs = f"{'-':>6s} {'-':>6s} {'-':>6s}", ""
         print(f"{r['name']:46s} {settings} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm {costs}")
     print(f"\n{'case (same order): error left after the rigid alignment, by direction':72s}")
-    print(f"{'along ray s/d':>14s} {'view rotation (s)':>18s} {'its image':>10s} {'other across s/d':>17s} "
-          f"{'image shift':>11s}")
+    print(f"{'along ray s/d':>14s} {'its image':>10s} {'view rotation (s)':>18s} {'its image':>10s} "
+          f"{'other across s/d':>17s} {'image shift':>11s}")
     for r in rows:
-        print(f"{r['along_ray_source_mm']:6.3f}/{r['along_ray_detector_mm']:.3f}mm "
+        print(f"{r['along_ray_source_mm']:6.3f}/{r['along_ray_detector_mm']:.3f}mm {r['along_ray_image_px']:8.4f}px "
               f"{r['view_rotation_source_mm']:7.3f}mm {r['view_rotation_deg']:6.4f}deg {r['view_rotation_image_px']:8.4f}px "
               f"{r['other_across_source_mm']:7.3f}/{r['other_across_detector_mm']:.3f}mm {r['image_shift_px']:9.4f}px")
     if args.json:

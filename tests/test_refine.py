@@ -174,7 +174,9 @@ def test_a_round_that_raises_the_cost_is_rejected(truncated_case_6):
                    "is not met by free per-view poses: the images of a 24 mm object hardly separate a source shift from "
                    "a detector shift (measured with the robots' pivots: mean detector error 2.74 mm after refinement, "
                    "3.09 mm before; source 3.79 mm, not fitted; fitting source_u/v too made both worse, and even "
-                   "registering against the exact volume sends them to several mm)")
+                   "registering against the exact volume sends them to several mm). Of case 6's errors (3.7 / 3.0 mm after "
+                   "the rigid alignment) 2.3 mm is each view's rotation about the 24 mm field and 1.7 mm runs along the "
+                   "source's rays, which move the images by 0.20 and 0.07 px (benchmarks/probe_refine_identifiability.py)")
 def test_refinement_recovers_positions_within_200_um(case_6):
     nominal, actual, grid, result, error = case_6
     err = pose_errors(result.geometry, actual)
