@@ -86,13 +86,14 @@ def case_6_scan(nominal, grid, device):
 def _refine_row(quick: bool, device) -> dict:
     import cbct
     from cbct import metrics as m
+    from cbct.marker_calibration import pose_errors
     from cbct.refine import DEFAULT_RECONSTRUCTION_ITERATIONS, refine_poses
     from cbct.study import StudyConfig, nominal_scan
 
     config = StudyConfig(size=48, views=60, seeds=1, mtf=False) if quick else StudyConfig.full(seeds=1, mtf=False)
     nominal, grid = nominal_scan(config)
     levels, iterations = ((2, 1), (4, 2)) if quick else ((4, 2, 1), (4, 2, 1))
-    phantom, gold, mask, errors, _, projections = case_6_scan(nominal, grid, device)
+    phantom, gold, mask, errors, actual, projections = case_6_scan(nominal, grid, device)
     # warm-up: the same kernels on a tiny problem
     tiny_nominal, tiny_grid = nominal_scan(StudyConfig(size=16, views=8, seeds=1, mtf=False))
     refine_poses(phantom.line_integrals(tiny_nominal, device=device), tiny_nominal, tiny_grid, levels=(2, 1),
@@ -106,12 +107,20 @@ def _refine_row(quick: bool, device) -> dict:
     seconds = time.perf_counter() - t0
     refined = m.relative_error_percent(cbct.fdk(projections, result.geometry, grid, device=device), gold, mask=mask)
     nv, nu = nominal.shape
+    # mean position errors before and after, as they are and after the rigid motion of the whole
+    # scan that images of an unknown object cannot see (the 200 um target)
+    positions = {}
+    for when, g in (("before", nominal), ("after", result.geometry)):
+        for align, tag in ((None, ""), ("rigid", "_aligned")):
+            err = pose_errors(g, actual, align=align)
+            positions[f"source_error_{when}{tag}_mm"] = float(err["source_mm"].mean())
+            positions[f"detector_error_{when}{tag}_mm"] = float(err["detector_mm"].mean())
     return {"name": "refine_poses case 6", "size": f"{grid.nx}x{grid.ny}x{grid.nz}, {nominal.n_views}x{nv}x{nu}", "seconds": seconds,
             "rate": sum(iterations) / seconds, "rate_unit": "rounds/s", "levels": list(levels),
             "iterations": list(iterations), "relative_error_case6_percent": errors[6],
             "relative_error_refined_percent": refined, "relative_error_case2_percent": errors[2],
             "cost": result.cost, "start_cost": result.start_cost, "rejected_rounds": result.rejected_rounds,
-            "reconstruction_iterations": cgls_iterations}
+            "reconstruction_iterations": cgls_iterations, **positions}
 
 
 def _cgls_iterations(default: int) -> int:
