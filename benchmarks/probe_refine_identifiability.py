@@ -190,8 +190,25 @@ def case_6_split() -> list[dict]:
         actual, _ = actual_geometry(case, nominal, 0)
         source, detector = _aligned_errors(nominal, actual)
         rows.append({"name": name, "source_mm": source, "detector_mm": detector,
+                     "detector_mm_if_only_it_is_fitted": _detector_only_fit_error(nominal, actual),
                      **_residual_split(nominal, actual, grid.nx * grid.voxel_size_mm[0] / 2)})
     return rows
+
+
+def _detector_only_fit_error(nominal, actual) -> float:
+    """Mean detector position error (mm) after a fit of the detector alone (``refine_poses``'
+    default: the source stays nominal) that removes every image shift: the detector must then
+    sit (M - 1) x the source's error across the ray away from the truth (the image shift of a
+    source error ds across the ray is (1 - M) ds, of a detector error -dd), plus its own error
+    along the ray, which the images do not see."""
+    ray = actual.detector - actual.source
+    sdd = np.linalg.norm(ray, axis=1)
+    ray /= sdd[:, None]
+    m = sdd / np.linalg.norm(actual.source, axis=1)
+    ds, dd = nominal.source - actual.source, nominal.detector - actual.detector
+    across_s = ds - np.sum(ds * ray, axis=1)[:, None] * ray
+    left = (1 - m)[:, None] * across_s + np.sum(dd * ray, axis=1)[:, None] * ray
+    return float(np.linalg.norm(left, axis=1).mean())
 
 
 def main(argv=None) -> int:
@@ -203,7 +220,9 @@ def main(argv=None) -> int:
           f"{'cost truth':>11s}")
     for r in rows:
         if "along_ray_image_px" in r and "rounds" not in r and r["name"].startswith("case 6"):
-            print(f"{r['name']:46s} {'(the errors themselves, no refinement)':>22s} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm")
+            print(f"{r['name']:46s} {'(the errors themselves, no refinement)':>22s} {r['source_mm']:6.3f}mm {r['detector_mm']:6.3f}mm"
+                  f"; a detector-only fit that removes every image shift leaves the detector "
+                  f"{r['detector_mm_if_only_it_is_fitted']:.3f} mm (unaligned) from the truth")
             continue
         if "cost_truth" in r:
             settings = f"{r['curvature_cut']:6.0e} {r['rounds']:6d} {r['smooth_px']:4.1f}px"

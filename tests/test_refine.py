@@ -176,7 +176,9 @@ def test_a_round_that_raises_the_cost_is_rejected(truncated_case_6):
                    "3.09 mm before; source 3.79 mm, not fitted; fitting source_u/v too made both worse, and even "
                    "registering against the exact volume sends them to several mm). Of case 6's errors (3.7 / 3.0 mm after "
                    "the rigid alignment) 2.3 mm is each view's rotation about the 24 mm field and 1.7 mm runs along the "
-                   "source's rays, which move the images by 0.20 and 0.07 px (benchmarks/probe_refine_identifiability.py)")
+                   "source's rays, which move the images by 0.20 and 0.07 px, and the detector's 2.74 mm is where it must sit "
+                   "to cancel the image shift of the source's error: 2.83 mm predicted from the errors alone "
+                   "(benchmarks/probe_refine_identifiability.py)")
 def test_refinement_recovers_positions_within_200_um(case_6):
     nominal, actual, grid, result, error = case_6
     err = pose_errors(result.geometry, actual)
