@@ -1,6 +1,7 @@
 """Why marker-free refinement does not recover the robots' positions to 200 um (issue 26).
 
-``python -m benchmarks.probe_refine_identifiability [--json OUT]`` (2-core CPU: ~2 min).
+``python -m benchmarks.probe_refine_identifiability [--json OUT]`` (2-core CPU: ~4 min);
+``--resolution``: the default refinement at finer voxels and pixels and with more views (~8 min).
 
 The scan of ``tests/test_refine.py``'s ``robots_case``: a 96 mm Shepp-Logan phantom (32^3 voxels
 of 3 mm), the robots' short arc (20 views, the reference detector binned 6x), the views made by
@@ -57,15 +58,16 @@ def _svd_cut(value):
         refine._ROBOT_SVD_CUT = saved
 
 
-def _scan():
-    """The robots' arc scan of tests/test_refine.py (_arc_scan, _robot_truth)."""
+def _scan(size: int = 32, voxel_mm: float = 3.0, binning: int = 6, views: int = 20):
+    """The robots' arc scan of tests/test_refine.py (_arc_scan, _robot_truth); the default is its
+    size (the 96 mm phantom at 32^3 of 3 mm, the reference detector binned 6x, 20 views)."""
     import cbct
     from cbct.study import StudyConfig, nominal_scan
     from robots.errors import robot_derived_poses
 
-    nominal, grid = nominal_scan(StudyConfig(size=32, slices=None, views=20, seeds=1, mtf=False, trajectory="arc",
-                                             phantom="shepp-logan", voxel_size_mm=3.0,
-                                             pixel_pitch_mm=(0.388 * 6, 0.776 * 6)))
+    nominal, grid = nominal_scan(StudyConfig(size=size, slices=None, views=views, seeds=1, mtf=False, trajectory="arc",
+                                             phantom="shepp-logan", voxel_size_mm=voxel_mm,
+                                             pixel_pitch_mm=(0.388 * binning, 0.776 * binning)))
     Ts, Td, info = robot_derived_poses(nominal.source, nominal.detector, nominal.u, nominal.v, seed=1, encoder=False,
                                        dh_residual_mm=0.3, dh_residual_deg=0.05)
     actual = cbct.Geometry.from_poses(Ts, Td, nominal.shape, nominal.pixel_pitch_mm)
@@ -211,10 +213,55 @@ def _detector_only_fit_error(nominal, actual) -> float:
     return float(np.linalg.norm(left, axis=1).mean())
 
 
+# (voxels per side, voxel mm, detector binning, views, curvature cut): the same 96 mm phantom finer
+# and with more views, at the default cut and one lower
+RESOLUTION_ROWS = [(32, 3.0, 6, 20, 1e-2), (48, 2.0, 4, 20, 1e-2), (64, 1.5, 3, 20, 1e-2), (96, 1.0, 2, 20, 1e-2),
+                   (32, 3.0, 6, 60, 1e-2), (64, 1.5, 3, 60, 1e-2), (64, 1.5, 3, 60, 1e-3)]
+
+
+def resolution() -> list[dict]:
+    """The default refinement (``model="robots"``, one level, 6 rounds) of the analytic projections
+    at :data:`RESOLUTION_ROWS`' sizes: whether finer voxels and pixels or more views take the
+    error below 200 um (2-core CPU: ~8 min)."""
+    from cbct.refine import refine_poses
+    from phantoms import shepp_logan_3d
+
+    rows = []
+    for size, voxel_mm, binning, views, cut in RESOLUTION_ROWS:
+        nominal, grid, actual, joints = _scan(size, voxel_mm, binning, views)
+        projections = shepp_logan_3d(fov_mm=96.0).line_integrals(actual, device="cpu")
+        t0 = time.perf_counter()
+        with _svd_cut(cut):
+            result = refine_poses(projections, nominal, grid, model="robots", robot_joints=joints, levels=(1,),
+                                  iterations=(6,), device="cpu")
+        seconds = time.perf_counter() - t0
+        source0, detector0 = _aligned_errors(nominal, actual)
+        source, detector = _aligned_errors(result.geometry, actual)
+        rows.append({"name": f"{size}^3 of {voxel_mm} mm, detector binned {binning}x {nominal.shape}, {views} views",
+                     "curvature_cut": cut, "seconds": seconds, "source_before_mm": source0, "detector_before_mm": detector0,
+                     "source_mm": source, "detector_mm": detector, **_residual_split(result.geometry, actual, 48.0)})
+        r = rows[-1]
+        print(f"{r['name']:58s} cut {cut:5.0e}: {source0:.3f}/{detector0:.3f} -> {source:.3f}/{detector:.3f} mm; "
+              f"along {r['along_ray_source_mm']:.3f}/{r['along_ray_detector_mm']:.3f} mm, view rotation "
+              f"{r['view_rotation_source_mm']:.3f} mm ({r['view_rotation_image_px']:.3f} px), rest "
+              f"{r['other_across_source_mm']:.3f}/{r['other_across_detector_mm']:.3f} mm ({seconds:.0f} s)", flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.probe_refine_identifiability", description=__doc__.split("\n")[0])
     parser.add_argument("--json", metavar="OUT", help="write the rows to this JSON file")
+    parser.add_argument("--resolution", action="store_true",
+                        help="instead, the default refinement at finer voxels and pixels and with more views")
     args = parser.parse_args(argv)
+    if args.resolution:
+        rows = resolution()
+        if args.json:
+            from cbct.atomic import atomic_write
+
+            with atomic_write(args.json, "w") as f:
+                json.dump({"rows": rows}, f, indent=1)
+        return 0
     rows = run() + case_6_split()
     print(f"{'case':46s} {'cut':>6s} {'rounds':>6s} {'smooth':>6s} {'source':>8s} {'detector':>8s} {'cost refined':>13s} "
           f"{'cost truth':>11s}")
