@@ -1,7 +1,7 @@
 """Why marker-free refinement does not recover the robots' positions to 200 um (issue 26).
 
 ``python -m benchmarks.probe_refine_identifiability [--json OUT]`` (2-core CPU: ~4 min);
-``--resolution``: the default refinement at finer voxels and pixels and with more views (~8 min).
+``--resolution``: the default refinement at finer voxels and pixels and with more views (~14 min).
 
 The scan of ``tests/test_refine.py``'s ``robots_case``: a 96 mm Shepp-Logan phantom (32^3 voxels
 of 3 mm), the robots' short arc (20 views, the reference detector binned 6x), the views made by
@@ -216,24 +216,24 @@ def _detector_only_fit_error(nominal, actual) -> float:
 # (voxels per side, voxel mm, detector binning, views, curvature cut): the same 96 mm phantom finer
 # and with more views, at the default cut and one lower
 RESOLUTION_ROWS = [(32, 3.0, 6, 20, 1e-2), (48, 2.0, 4, 20, 1e-2), (64, 1.5, 3, 20, 1e-2), (96, 1.0, 2, 20, 1e-2),
-                   (32, 3.0, 6, 60, 1e-2), (64, 1.5, 3, 60, 1e-2), (64, 1.5, 3, 60, 1e-3)]
+                   (32, 3.0, 6, 60, 1e-2), (64, 1.5, 3, 60, 1e-2), (64, 1.5, 3, 60, 1e-3), (96, 1.0, 2, 60, 1e-3)]
 
 
-def resolution() -> list[dict]:
+def resolution(rows_spec=RESOLUTION_ROWS, device: str = "cpu") -> list[dict]:
     """The default refinement (``model="robots"``, one level, 6 rounds) of the analytic projections
-    at :data:`RESOLUTION_ROWS`' sizes: whether finer voxels and pixels or more views take the
-    error below 200 um (2-core CPU: ~8 min)."""
+    at ``rows_spec``' sizes (default :data:`RESOLUTION_ROWS`) on ``device``: whether finer voxels and pixels or more views take the
+    error below 200 um (2-core CPU: ~14 min)."""
     from cbct.refine import refine_poses
     from phantoms import shepp_logan_3d
 
     rows = []
-    for size, voxel_mm, binning, views, cut in RESOLUTION_ROWS:
+    for size, voxel_mm, binning, views, cut in rows_spec:
         nominal, grid, actual, joints = _scan(size, voxel_mm, binning, views)
-        projections = shepp_logan_3d(fov_mm=96.0).line_integrals(actual, device="cpu")
+        projections = shepp_logan_3d(fov_mm=96.0).line_integrals(actual, device=device)
         t0 = time.perf_counter()
         with _svd_cut(cut):
             result = refine_poses(projections, nominal, grid, model="robots", robot_joints=joints, levels=(1,),
-                                  iterations=(6,), device="cpu")
+                                  iterations=(6,), device=device)
         seconds = time.perf_counter() - t0
         source0, detector0 = _aligned_errors(nominal, actual)
         source, detector = _aligned_errors(result.geometry, actual)
@@ -253,9 +253,12 @@ def main(argv=None) -> int:
     parser.add_argument("--json", metavar="OUT", help="write the rows to this JSON file")
     parser.add_argument("--resolution", action="store_true",
                         help="instead, the default refinement at finer voxels and pixels and with more views")
+    parser.add_argument("--device", default="cpu", help="--resolution: the device to refine on (default cpu)")
     args = parser.parse_args(argv)
+    if args.device != "cpu" and not args.resolution:
+        parser.error("--device: only used with --resolution")
     if args.resolution:
-        rows = resolution()
+        rows = resolution(device=args.device)
         if args.json:
             from cbct.atomic import atomic_write
 
