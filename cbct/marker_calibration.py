@@ -548,14 +548,11 @@ def pose_errors(estimate: Geometry, truth: Geometry, *, align: str | None = None
         raise ValueError(f"align: expected None or 'rigid', got {align!r}")
     motion = {}
     if align == "rigid":
-        a = np.vstack([estimate.source, estimate.detector])
-        b = np.vstack([truth.source, truth.detector])
-        ca, cb = a.mean(axis=0), b.mean(axis=0)
-        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-        # the sign keeps a rotation (no reflection) when the centres lie close to a plane
-        R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-        motion = {"rotation": R, "translation_mm": cb - R @ ca}
-        estimate = estimate.transformed(R, motion["translation_mm"])
+        from robots.calibration import rigid_fit
+
+        T = rigid_fit(np.vstack([estimate.source, estimate.detector]), np.vstack([truth.source, truth.detector]))
+        motion = {"rotation": T[:3, :3], "translation_mm": T[:3, 3]}
+        estimate = estimate.transformed(T[:3, :3], T[:3, 3])
 
     def frames(g):
         uh = g.u / np.linalg.norm(g.u, axis=1)[:, None]

@@ -46,6 +46,7 @@ __all__ = [
     "robot_chain",
     "table_deviations",
     "random_rigid_transform",
+    "rigid_fit",
     "simulate_measurements",
     "calibrate",
     "simulate_calibration",
@@ -139,8 +140,9 @@ def simulate_measurements(chain: DHChain, q, true_deviation, measurement_transfo
     return exact + noise, exact
 
 
-def _kabsch(points, targets) -> np.ndarray:
-    """Rigid transform T minimising sum |R p + t - m|^2 (4x4)."""
+def rigid_fit(points, targets) -> np.ndarray:
+    """The rigid transform T (4x4) minimising sum |R p + t - m|^2 over paired ``(n, 3)`` points
+    ``p`` and targets ``m`` (Kabsch; a proper rotation, no reflection)."""
     pc, mc = points.mean(axis=0), targets.mean(axis=0)
     H = (points - pc).T @ (targets - mc)
     U, _, Vt = np.linalg.svd(H)
@@ -346,7 +348,7 @@ def calibrate(chain: DHChain, q, measured, *, fit_index=None, validation_index=N
 
     # initial measuring-frame transform: rigid fit of the nominal model to the measurements
     nominal = _positions(chain, q, probe)
-    T0 = _kabsch(nominal[fit], meas[fit])
+    T0 = rigid_fit(nominal[fit], meas[fit])
     scale = parameter_units(n)
     sqrt_lam = np.sqrt(regularisation)
 
