@@ -38,10 +38,6 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
-# at import, not on first use: an import is not safe to interrupt (a Ctrl-C inside scipy's
-# second-long first import can be lost, leave a half-made module or end the process by SIGINT
-# past the CLI's handler), and the first filtered view comes after the output's temporary file
-import scipy.fft
 
 from .device import cpu_parallel_map, cpu_workers, init_warp, resolve_device, split_range, to_device, to_host
 from .geometry import Geometry, VolumeGrid
@@ -471,6 +467,8 @@ def ramp_filter_rows(rows, pixel_pitch_mm, *, filter: str = "ram-lak", cutoff: f
 def _ramp_filter(rows: np.ndarray, filter: str, cutoff: float, workers: int) -> np.ndarray:
     """Unit-pitch ramp filter of float32 ``rows`` along the last axis (zero padded, scipy.fft
     on ``workers`` threads); returns a float32 array, not necessarily contiguous."""
+    import scipy.fft
+
     nu = rows.shape[-1]
     n = _padded_length(nu)
     response = ramp_filter_response(n, filter, cutoff).astype(np.float32)

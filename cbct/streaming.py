@@ -830,6 +830,11 @@ def _preflight_fdk(geometry, grid, memory_bytes, device, backprojector, rotation
                    separate_pools):
     import importlib
 
+    # the ramp filter's import, here and not on the first filtered view: callers open their output
+    # (a temporary file) after these checks, and an import is not safe to interrupt (a Ctrl-C inside
+    # scipy's second-long first import can be lost, leave a half-made module or end the process by
+    # SIGINT past the CLI's handler)
+    importlib.import_module("scipy.fft")
     F = importlib.import_module("cbct.fdk")
     angles = F.trajectory_angles(geometry, rotation_axis=rotation_axis)
     short = F._resolve_short_scan(angles, short_scan)
