@@ -82,6 +82,19 @@ def _aligned_errors(geometry, actual) -> tuple[float, float]:
     return float(err["source_mm"].mean()), float(err["detector_mm"].mean())
 
 
+def _ray_frame(estimate, actual):
+    """Per view of ``actual``: the central ray's unit direction, SDD, SOD (the isocentre at the
+    origin, SPEC), the magnification M, and ``estimate``'s source / detector errors split into
+    their parts along the ray (signed, mm) and across it (vectors)."""
+    ray = actual.detector - actual.source
+    sdd = np.linalg.norm(ray, axis=1)
+    ray /= sdd[:, None]
+    sod = np.linalg.norm(actual.source, axis=1)
+    ds, dd = estimate.source - actual.source, estimate.detector - actual.detector
+    along_s, along_d = np.sum(ds * ray, axis=1), np.sum(dd * ray, axis=1)
+    return (ray, sdd, sod, sdd / sod, along_s, along_d, ds - along_s[:, None] * ray, dd - along_d[:, None] * ray)
+
+
 def _residual_split(geometry, actual, radius_mm: float) -> dict:
     """Where the position error left after the rigid alignment lies, view by view, in the frame of
     the view's central ray: along the ray, and across it split into the small rotation of the
@@ -94,14 +107,7 @@ def _residual_split(geometry, actual, radius_mm: float) -> dict:
 
     err = pose_errors(geometry, actual, align="rigid")
     moved = geometry.transformed(err["rotation"], err["translation_mm"])
-    ray = actual.detector - actual.source
-    sdd = np.linalg.norm(ray, axis=1)
-    ray /= sdd[:, None]
-    sod = np.linalg.norm(actual.source, axis=1)  # the isocentre at the origin (SPEC)
-    m = sdd / sod
-    ds, dd = moved.source - actual.source, moved.detector - actual.detector
-    across_s = ds - np.sum(ds * ray, axis=1)[:, None] * ray
-    across_d = dd - np.sum(dd * ray, axis=1)[:, None] * ray
+    _, sdd, sod, m, along_s, along_d, across_s, across_d = _ray_frame(moved, actual)
     # least squares of the across parts onto the mode (a, -(M - 1) a)
     a = (across_s - (m - 1)[:, None] * across_d) / (1 + (m - 1) ** 2)[:, None]
     angle = np.linalg.norm(a, axis=1) / sod
@@ -109,7 +115,6 @@ def _residual_split(geometry, actual, radius_mm: float) -> dict:
     # along the ray, the magnification M = SDD / SOD changes (the source moving along the ray
     # shortens both distances, the detector lengthens SDD): the image of that point moves by
     # radius x dM
-    along_s, along_d = np.sum(ds * ray, axis=1), np.sum(dd * ray, axis=1)
     d_magnification = m * ((along_d - along_s) / sdd + along_s / sod)
     return {"along_ray_source_mm": float(np.abs(along_s).mean()),
             "along_ray_detector_mm": float(np.abs(along_d).mean()),
@@ -203,13 +208,8 @@ def _detector_only_fit_error(nominal, actual) -> float:
     sit (M - 1) x the source's error across the ray away from the truth (the image shift of a
     source error ds across the ray is (1 - M) ds, of a detector error -dd), plus its own error
     along the ray, which the images do not see."""
-    ray = actual.detector - actual.source
-    sdd = np.linalg.norm(ray, axis=1)
-    ray /= sdd[:, None]
-    m = sdd / np.linalg.norm(actual.source, axis=1)
-    ds, dd = nominal.source - actual.source, nominal.detector - actual.detector
-    across_s = ds - np.sum(ds * ray, axis=1)[:, None] * ray
-    left = (1 - m)[:, None] * across_s + np.sum(dd * ray, axis=1)[:, None] * ray
+    ray, _, _, m, _, along_d, across_s, _ = _ray_frame(nominal, actual)
+    left = (1 - m)[:, None] * across_s + along_d[:, None] * ray
     return float(np.linalg.norm(left, axis=1).mean())
 
 
